@@ -1,0 +1,36 @@
+# Two commands (see README):
+#   make demo   - set up a virtualenv and run the main job
+#   make test   - set up a virtualenv and run lint, type check and every test
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test lint typecheck bench clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/fts-scenario run config/scenarios/cross-4.yaml --out runs/demo
+
+lint: $(STAMP)
+	$(BIN)/ruff check guidance sim_bridge tests tools
+	$(BIN)/ruff format --check guidance sim_bridge tests tools
+
+typecheck: $(STAMP)
+	$(BIN)/mypy
+
+test: lint typecheck
+	$(BIN)/pytest -q
+
+bench: $(STAMP)
+	$(BIN)/fts-bench
+
+clean:
+	rm -rf $(VENV) .mypy_cache .pytest_cache .ruff_cache runs
