@@ -1,0 +1,1 @@
+"""Simulators for fts-guidance: batch (paper plant) and MAVLink vehicles."""
