@@ -1,0 +1,95 @@
+"""Wind fields w(r, t) (eq. 1, Assumption 1): constant, spatial (Fig. 3 repeated per eq. 42),
+and space-and-time varying. Each checks |w - w_av| <= delta_w on a sample grid when built and
+refuses with a ``WindBoundError`` naming the worst point.
+
+Shapes: positions ``(N, 2)`` [m, fleet frame (north, east)] -> wind ``(N, 2)`` [m/s].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from guidance.errors import ConfigError
+
+F64 = NDArray[np.float64]
+
+PERIOD_M = 200.0  # eq. (42): w(x +- 200, y +- 200, t) = w(x, y, t)
+
+
+class WindBoundError(ConfigError):
+    """A wind field exceeds the stated bound |w - w_av| <= delta_w."""
+
+
+@dataclass(frozen=True)
+class WindField:
+    """w(r, t) = w_av + delta_w * amplitude * g(r, t), with |g| <= 1 by construction.
+
+    kind: ``constant`` (g = 0 unless ``offset`` is given), ``spatial`` (Fig. 3-like smooth field on
+    [-100, 100]^2, repeated with period 200 m, eq. 42), ``spatiotemporal`` (the same pattern
+    drifting and pulsing in time). ``amplitude`` in [0, 1] scales the deviation; ``offset`` is a
+    constant deviation (m/s) added for the constant kind.
+    """
+
+    kind: str
+    w_av: tuple[float, float]
+    delta_w: float
+    amplitude: float = 1.0
+    offset: tuple[float, float] = (0.0, 0.0)
+    omega_rad_s: float = 0.05  # time variation rate for the spatiotemporal kind
+    drift_mps: float = 2.0  # pattern drift speed for the spatiotemporal kind
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("constant", "spatial", "spatiotemporal"):
+            raise ConfigError(
+                "wind.kind", self.kind, "must be one of constant, spatial, spatiotemporal"
+            )
+        self.check_bound()
+
+    def __call__(self, pos_m: F64, t_s: float) -> F64:
+        p = np.asarray(pos_m, dtype=np.float64)
+        w = np.empty_like(p)
+        w[:, 0] = self.w_av[0]
+        w[:, 1] = self.w_av[1]
+        if self.kind == "constant":
+            w[:, 0] += self.offset[0]
+            w[:, 1] += self.offset[1]
+            return w
+        k = math.pi / (PERIOD_M / 2.0)  # one period per 200 m
+        if self.kind == "spatial":
+            ax = k * p[:, 0]
+            ay = k * p[:, 1]
+            ph = 0.0
+        else:
+            ax = k * (p[:, 0] - self.drift_mps * t_s)
+            ay = k * (p[:, 1] + 0.5 * self.drift_mps * t_s)
+            ph = self.omega_rad_s * t_s
+        # (sin a cos b, cos a sin b) has norm <= 1 (sin^2 a cos^2 b + cos^2 a sin^2 b <= 1).
+        gx = np.sin(ax + ph) * np.cos(ay)
+        gy = np.cos(ax + ph) * np.sin(ay)
+        s = self.delta_w * self.amplitude
+        w[:, 0] += s * gx
+        w[:, 1] += s * gy
+        return w
+
+    def check_bound(self, samples: int = 41, times: tuple[float, ...] = (0.0, 7.3, 123.0)) -> None:
+        """Sample one period (and a few times) and refuse if |w - w_av| > delta_w anywhere."""
+        g = np.linspace(-PERIOD_M / 2, PERIOD_M / 2, samples)
+        xx, yy = np.meshgrid(g, g)
+        pts = np.stack([xx.ravel(), yy.ravel()], axis=1)
+        worst, where = 0.0, (0.0, 0.0, 0.0)
+        for t in times:
+            w = self(pts, t)
+            dev = np.hypot(w[:, 0] - self.w_av[0], w[:, 1] - self.w_av[1])
+            i = int(np.argmax(dev))
+            if dev[i] > worst:
+                worst, where = float(dev[i]), (float(pts[i, 0]), float(pts[i, 1]), t)
+        if worst > self.delta_w * (1.0 + 1e-12):
+            raise WindBoundError(
+                "wind",
+                f"|w - w_av| = {worst:.4f} m/s at (x, y, t) = {where}",
+                f"exceeds delta_w = {self.delta_w} m/s (Assumption 1)",
+            )
