@@ -14,9 +14,7 @@ class ConfigError(GuidanceError, ValueError):
     broke, ``source`` the ``file:line`` where it was read, when known.
     """
 
-    def __init__(
-        self, key: str, value: object, rule: str, source: str | None = None
-    ) -> None:
+    def __init__(self, key: str, value: object, rule: str, source: str | None = None) -> None:
         self.key = key
         self.value = value
         self.rule = rule

@@ -95,14 +95,38 @@ class LawConstants(NamedTuple):
 def constants(p: LawParams, d: Derived | None = None) -> LawConstants:
     d = derive(p) if d is None else d
     return LawConstants(
-        d_s=p.d_s, R_c=p.R_c, d_r=p.d_r, eps_i=p.eps_i, eps_s=p.eps_s, k_1=p.k_1, k_2=d.k_2,
-        k_3=p.k_3, k_4=p.k_4, R_1=d.R_1, alpha_r=p.alpha_r, alpha_1=p.alpha_1,
-        alpha_2=p.alpha_2, bump_a=d.bump_a, bump_b=d.bump_b, bump_c=d.bump_c, bump_d=d.bump_d,
-        u_e_const=d.u_e_const, mu=p.mu, lambda_=p.lambda_, beta_2=p.beta_2,
-        w_av_x=p.w_av[0], w_av_y=p.w_av[1], speed_max=p.speed_max,
-        velocity_max=p.velocity_max, accel_max=p.accel_max, udot_tau=p.udot_tau,
-        udot_max=p.udot_max, den_floor=p.den_floor, field_eps=p.field_eps,
-        goal_eps=p.goal_eps, coincident_eps=p.coincident_eps,
+        d_s=p.d_s,
+        R_c=p.R_c,
+        d_r=p.d_r,
+        eps_i=p.eps_i,
+        eps_s=p.eps_s,
+        k_1=p.k_1,
+        k_2=d.k_2,
+        k_3=p.k_3,
+        k_4=p.k_4,
+        R_1=d.R_1,
+        alpha_r=p.alpha_r,
+        alpha_1=p.alpha_1,
+        alpha_2=p.alpha_2,
+        bump_a=d.bump_a,
+        bump_b=d.bump_b,
+        bump_c=d.bump_c,
+        bump_d=d.bump_d,
+        u_e_const=d.u_e_const,
+        mu=p.mu,
+        lambda_=p.lambda_,
+        beta_2=p.beta_2,
+        w_av_x=p.w_av[0],
+        w_av_y=p.w_av[1],
+        speed_max=p.speed_max,
+        velocity_max=p.velocity_max,
+        accel_max=p.accel_max,
+        udot_tau=p.udot_tau,
+        udot_max=p.udot_max,
+        den_floor=p.den_floor,
+        field_eps=p.field_eps,
+        goal_eps=p.goal_eps,
+        coincident_eps=p.coincident_eps,
         cooperative=1.0 if p.speed_law == "eq24" else 0.0,
     )
 
@@ -117,7 +141,7 @@ def ft_gain(norm: float, power: float) -> float:
     """|x|^(p-1), the scalar factor of x |x|^(p-1); 0 at x = 0 (SPEC section 5)."""
     if norm <= 0.0:
         return 0.0
-    return norm ** (power - 1.0)
+    return math.pow(norm, power - 1.0)
 
 
 @njit(cache=True)
@@ -137,7 +161,7 @@ def nominal_speed(dist_goal: float, c: LawConstants) -> float:
         return c.k_1 * math.tanh(dist_goal)
     if dist_goal <= 0.0:
         return 0.0
-    return c.k_2 * dist_goal**c.alpha_r
+    return c.k_2 * math.pow(dist_goal, c.alpha_r)
 
 
 @njit(cache=True)
@@ -180,7 +204,7 @@ def _clip_norm(x: float, y: float, limit: float) -> tuple[float, float, bool]:
 
 
 @njit(cache=True)
-def _agent(  # noqa: PLR0912, PLR0915 - one equation after another, kept in paper order
+def _agent(
     c: LawConstants,
     i: int,
     r_hat: F64,
@@ -212,8 +236,14 @@ def _agent(  # noqa: PLR0912, PLR0915 - one equation after another, kept in pape
 
     # D8: non-finite input -> brake (zero ground velocity, u_hat_id = -w_av), flagged.
     self_ok = (
-        math.isfinite(rx) and math.isfinite(ry) and math.isfinite(ux) and math.isfinite(uy)
-        and math.isfinite(ex) and math.isfinite(ey) and math.isfinite(gx) and math.isfinite(gy)
+        math.isfinite(rx)
+        and math.isfinite(ry)
+        and math.isfinite(ux)
+        and math.isfinite(uy)
+        and math.isfinite(ex)
+        and math.isfinite(ey)
+        and math.isfinite(gx)
+        and math.isfinite(gy)
     )
     if not self_ok:
         flags |= FLAG_NONFINITE_SELF
@@ -225,8 +255,9 @@ def _agent(  # noqa: PLR0912, PLR0915 - one equation after another, kept in pape
                 continue
             px, py = nbr_pos[i, k, 0], nbr_pos[i, k, 1]
             vx, vy = nbr_vel[i, k, 0], nbr_vel[i, k, 1]
-            if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(vx)
-                    and math.isfinite(vy)):
+            if not (
+                math.isfinite(px) and math.isfinite(py) and math.isfinite(vx) and math.isfinite(vy)
+            ):
                 flags |= FLAG_NONFINITE_NEIGHBOUR
                 break
     if flags & FLAG_BRAKE:
@@ -242,7 +273,7 @@ def _agent(  # noqa: PLR0912, PLR0915 - one equation after another, kept in pape
             # eq. (27) without feed-forward, tracking the brake velocity
             dx, dy = ux - bx, uy - by
             g = c.lambda_ * ft_gain(math.sqrt(dx * dx + dy * dy), c.beta_2)
-            ax, ay, sat = _clip_norm(-g * dx, -g * dy, c.accel_max)
+            ax, ay, _ = _clip_norm(-g * dx, -g * dy, c.accel_max)
         out_a[i, 0] = ax
         out_a[i, 1] = ay
         out_udot[i, 0] = 0.0
@@ -442,9 +473,29 @@ def _law_kernel(
     out_count: NDArray[np.int64],
 ) -> None:
     for i in range(r_hat.shape[0]):
-        _agent(c, i, r_hat, u_hat, e, goal, nbr_pos, nbr_vel, nbr_mask, dt, u_id_prev,
-               u_id_dot_prev, has_prev, out_speed, out_dir, out_u_id, out_udot, out_a,
-               out_flags, out_nearest, out_count)
+        _agent(
+            c,
+            i,
+            r_hat,
+            u_hat,
+            e,
+            goal,
+            nbr_pos,
+            nbr_vel,
+            nbr_mask,
+            dt,
+            u_id_prev,
+            u_id_dot_prev,
+            has_prev,
+            out_speed,
+            out_dir,
+            out_u_id,
+            out_udot,
+            out_a,
+            out_flags,
+            out_nearest,
+            out_count,
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -554,11 +605,26 @@ class Law:
         count = np.empty(n, np.int64)
         dt = float(dt_s) if math.isfinite(dt_s) else 0.0
         _law_kernel(
-            self.c, r, u, e, g, pos, vel, mask, dt,
+            self.c,
+            r,
+            u,
+            e,
+            g,
+            pos,
+            vel,
+            mask,
+            dt,
             np.ascontiguousarray(memory.u_id_prev, dtype=np.float64),
             np.ascontiguousarray(memory.u_id_dot, dtype=np.float64),
             np.ascontiguousarray(memory.has_prev, dtype=np.bool_),
-            speed, direction, u_id, udot, acc, flags, nearest, count,
+            speed,
+            direction,
+            u_id,
+            udot,
+            acc,
+            flags,
+            nearest,
+            count,
         )
         ok = (flags & FLAG_BRAKE) == 0
         new_memory = ControlMemory(u_id.copy(), udot.copy(), ok)

@@ -28,7 +28,9 @@ class LawParams:
 
     # --- the paper's symbols (SPEC section 2) ---
     d_m: float = _f(4.0, "m", "minimum separation that must never be violated")
-    eps_s: float = _f(5.0, "m, m/s", "bound on sensing error of a neighbour's position and velocity")
+    eps_s: float = _f(
+        5.0, "m, m/s", "bound on sensing error of a neighbour's position and velocity"
+    )
     delta_e: float = _f(15.0, "m, m/s", "bound on the observer's estimation error (eq. 28)")
     d_s: float = _f(29.0, "m", "safe distance d_m + r_e + delta_e + eps_s (Thm 5)")
     R_c: float = _f(101.5, "m", "sensing radius (3.5 d_s in Sec. V)")
@@ -64,7 +66,9 @@ class LawParams:
     field_eps: float = _f(1e-3, "-", "|F| below this counts as zero: rule (7) applies (D5)")
     goal_eps: float = _f(1e-6, "m", "|r - r_g| below this counts as at the goal (D6)")
     coincident_eps: float = _f(1e-6, "m", "|r_i - r_j| below this counts as coincident (D7)")
-    u_ide0_max: float = _f(11.0, "m/s", "stated bound on the initial velocity error |u_ide(0)| (eq. 36)")
+    u_ide0_max: float = _f(
+        11.0, "m/s", "stated bound on the initial velocity error |u_ide(0)| (eq. 36)"
+    )
 
     @property
     def w_av_vec(self) -> tuple[float, float]:
@@ -177,9 +181,24 @@ def validate(p: LawParams, prefix: str = "law") -> list[str]:
         if not lo < v < 1.0:
             raise ConfigError(k(name), v, f"must satisfy {lo:g} < {name} < 1")
 
-    for name in ("d_m", "k_1", "k_3", "k_4", "mu", "lambda_", "speed_max", "velocity_max",
-                 "accel_max", "udot_tau", "udot_max", "control_rate_hz", "den_floor",
-                 "field_eps", "goal_eps", "coincident_eps"):
+    for name in (
+        "d_m",
+        "k_1",
+        "k_3",
+        "k_4",
+        "mu",
+        "lambda_",
+        "speed_max",
+        "velocity_max",
+        "accel_max",
+        "udot_tau",
+        "udot_max",
+        "control_rate_hz",
+        "den_floor",
+        "field_eps",
+        "goal_eps",
+        "coincident_eps",
+    ):
         positive(name)
     for name in ("eps_s", "delta_e", "Delta_e", "delta_w", "u_ide0_max"):
         non_negative(name)
@@ -191,7 +210,9 @@ def validate(p: LawParams, prefix: str = "law") -> list[str]:
     if not p.d_s > p.d_m:
         raise ConfigError(k("d_s"), p.d_s, f"must be > d_m = {p.d_m} (Thm 5)")
     if not p.d_m < p.d_r < p.R_c:
-        raise ConfigError(k("d_r"), p.d_r, f"must satisfy d_m = {p.d_m} < d_r < R_c = {p.R_c} (eq. 5)")
+        raise ConfigError(
+            k("d_r"), p.d_r, f"must satisfy d_m = {p.d_m} < d_r < R_c = {p.R_c} (eq. 5)"
+        )
     if not p.R_c > 2.0 * p.d_s:
         raise ConfigError(k("R_c"), p.R_c, f"must be > 2 d_s = {2 * p.d_s} (Assumption 3)")
     if p.speed_law not in ("eq39", "eq24"):
@@ -212,7 +233,9 @@ def validate(p: LawParams, prefix: str = "law") -> list[str]:
             "repulsive and r_ji . n_i can vanish (decision D3)"
         )
     if p.speed_max < p.k_1:
-        warnings.append(f"{k('speed_max')} = {p.speed_max} < k_1 = {p.k_1}: the nominal speed is clipped")
+        warnings.append(
+            f"{k('speed_max')} = {p.speed_max} < k_1 = {p.k_1}: the nominal speed is clipped"
+        )
     d = derive(p)
     if p.d_s < d.d_s_lower - 1e-9:
         warnings.append(

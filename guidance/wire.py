@@ -44,7 +44,9 @@ class WireError(GuidanceError, ValueError):
 
 def check_chunk(name: str, value: str) -> str:
     if not value or any(ch in _FORBIDDEN for ch in value) or value != value.strip():
-        raise WireError(name, f"{value!r} is not a single Zenoh key chunk (no / * $ ? #, not empty)")
+        raise WireError(
+            name, f"{value!r} is not a single Zenoh key chunk (no / * $ ? #, not empty)"
+        )
     return value
 
 
@@ -87,8 +89,16 @@ class NeighbourState:
                 raise WireError(name, f"{getattr(self, name)!r} is not finite (NaN never leaves)")
         return (
             STATE_STRUCT.pack(
-                SCHEMA_VERSION, self.kind, len(raw_id), self.seq & 0xFFFFFFFF, self.stamp_s,
-                self.north_m, self.east_m, self.down_m, self.vn_mps, self.ve_mps,
+                SCHEMA_VERSION,
+                self.kind,
+                len(raw_id),
+                self.seq & 0xFFFFFFFF,
+                self.stamp_s,
+                self.north_m,
+                self.east_m,
+                self.down_m,
+                self.vn_mps,
+                self.ve_mps,
             )
             + raw_id
         )
@@ -109,8 +119,14 @@ class NeighbourState:
             vid = payload[n:].decode("utf-8")
         except UnicodeDecodeError as exc:
             raise WireError("id", f"not UTF-8 ({exc})") from None
-        for name, v in (("stamp_s", stamp), ("north_m", pn), ("east_m", pe), ("down_m", pd),
-                        ("vn_mps", vn), ("ve_mps", ve)):
+        for name, v in (
+            ("stamp_s", stamp),
+            ("north_m", pn),
+            ("east_m", pe),
+            ("down_m", pd),
+            ("vn_mps", vn),
+            ("ve_mps", ve),
+        ):
             if not math.isfinite(v):
                 raise WireError(name, f"{v!r} is not finite")
         return NeighbourState(vid, kind, seq, stamp, pn, pe, pd, vn, ve)

@@ -45,10 +45,10 @@ class Plant:
 
     def position_rate(self, wind_mps: F64) -> F64:
         if self.kind == "paper":
-            return self.vel_mps + wind_mps  # eq. (1): r' = u + w
+            return np.asarray(self.vel_mps + wind_mps, np.float64)  # eq. (1): r' = u + w
         dev = wind_mps - np.asarray(self.w_av_mps)
         scale = self.residual_max_mps / max(self.delta_w_mps, 1e-9)
-        return self.vel_mps + scale * dev
+        return np.asarray(self.vel_mps + scale * dev, np.float64)
 
     def ground_velocity(self) -> F64:
         return self.position_rate(self._last_wind)
