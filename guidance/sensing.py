@@ -76,8 +76,8 @@ class SensingError:
             p = _disc(self._rng, shape, self.pos_bound_m)
             v = _disc(self._rng, shape, self.vel_bound_mps)
         else:
-            p = np.zeros(shape + (2,))
-            v = np.zeros(shape + (2,))
+            p = np.zeros((*shape, 2))
+            v = np.zeros((*shape, 2))
         self._pos_state = np.concatenate([self._pos_state, p], axis=1)
         self._vel_state = np.concatenate([self._vel_state, v], axis=1)
         self.n_targets = n_targets
@@ -93,7 +93,7 @@ class SensingError:
             self.grow(int(tgt.max()) + 1)
         shape = tgt.shape
         if self.model == "none":
-            return np.zeros(shape + (2,)), np.zeros(shape + (2,))
+            return np.zeros((*shape, 2)), np.zeros((*shape, 2))
         if self.model == "uniform":
             return (
                 _disc(self._rng, shape, self.pos_bound_m),
