@@ -363,7 +363,9 @@ def _agent(
                 v = (1.0 + c.eps_i) * J / den
             else:
                 v = c.eps_i * J / den
-            v = min(max(v, -c.speed_max), c.speed_max)
+            if abs(v) > c.speed_max:  # D1, before the soft-min so no inf reaches it
+                flags |= FLAG_SPEED_SATURATED
+                v = c.speed_max if v > 0.0 else -c.speed_max
             if d <= c.d_s:
                 in_ds_m, in_ds_acc = softmin_push(in_ds_m, in_ds_acc, v, c.mu)
             # eq. (40); at d = R_c it equals u_ic, so entering range is continuous.
@@ -374,7 +376,9 @@ def _agent(
             vn = math.sqrt(nbr_vel[i, k, 0] ** 2 + nbr_vel[i, k, 1] ** 2)
             u_e = c.u_e_const + c.eps_s * vn / c.d_s
             v = (c.eps_i * J + (1.0 - c.eps_i) * u_e * c.d_s) / den
-            v = min(max(v, -c.speed_max), c.speed_max)
+            if abs(v) > c.speed_max:  # D1, before the soft-min so no inf reaches it
+                flags |= FLAG_SPEED_SATURATED
+                v = c.speed_max if v > 0.0 else -c.speed_max
             if d <= c.d_s:
                 in_ds_m, in_ds_acc = softmin_push(in_ds_m, in_ds_acc, v, c.mu)
             if raw_den < 0.0 and d >= c.d_s:  # eq. (23): j in I_i

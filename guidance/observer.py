@@ -7,7 +7,8 @@ with e = y - r_hat the output error. One step propagates (r_hat, u_hat) from the
 position sample to the current one, holding e and a constant over the interval (zero-order hold:
 both were computed at the previous sample). Then the caller forms the new e = y - r_hat.
 
-Discretisation (decision D9): explicit Euler with the real dt. The correction terms are not
+Discretisation (decision D9): explicit Euler with the real dt (plus the exact dt^2/2 term of the
+held u_hat' in r_hat). The correction terms are not
 Lipschitz at e = 0, so Euler overshoots when k |e|^(alpha-1) dt > 1; the k_3 correction is capped
 so it never moves r_hat past the measurement (factor min(k_3 |e|^(alpha_1-1) dt, 1)). With the
 paper's gains at 50 Hz the cap acts only for |e| < (k_3 dt)^(1/(1-alpha_1)) ~ 1e-17 m; it matters
@@ -36,11 +37,17 @@ def _observer_kernel(
         ex, ey = e[i, 0], e[i, 1]
         en = math.sqrt(ex * ex + ey * ey)
         f1 = min(c.k_3 * ft_gain(en, c.alpha_1) * dt, 1.0)  # D9: never past the measurement
-        g2 = c.k_4 * ft_gain(en, c.alpha_2) * dt
-        r_out[i, 0] = r_hat[i, 0] + dt * (u_hat[i, 0] + c.w_av_x) + f1 * ex
-        r_out[i, 1] = r_hat[i, 1] + dt * (u_hat[i, 1] + c.w_av_y) + f1 * ey
-        u_out[i, 0] = u_hat[i, 0] + dt * a[i, 0] + g2 * ex
-        u_out[i, 1] = u_hat[i, 1] + dt * a[i, 1] + g2 * ey
+        g2 = c.k_4 * ft_gain(en, c.alpha_2)
+        # u_hat' is constant over the step (held a and e), so r_hat also gets its exact
+        # dt^2/2 term: the plant integrates the same held a the same way (no forcing from
+        # the discretisation itself).
+        dux = a[i, 0] + g2 * ex
+        duy = a[i, 1] + g2 * ey
+        h = 0.5 * dt * dt
+        r_out[i, 0] = r_hat[i, 0] + dt * (u_hat[i, 0] + c.w_av_x) + f1 * ex + h * dux
+        r_out[i, 1] = r_hat[i, 1] + dt * (u_hat[i, 1] + c.w_av_y) + f1 * ey + h * duy
+        u_out[i, 0] = u_hat[i, 0] + dt * dux
+        u_out[i, 1] = u_hat[i, 1] + dt * duy
 
 
 def observer_step(
