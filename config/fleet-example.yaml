@@ -1,0 +1,57 @@
+# fts-guidance service config: one file for the whole fleet; each process picks --vehicle ID.
+# Units: m, s, m/s, Hz. Fleet frame: north, east, down from fleet.origin (flat earth, guidance.geo).
+# docs/service.md describes every section.
+schema_version: 1
+
+fleet:
+  name: demo                       # Zenoh key chunk: fts/demo/state/<id>, goal/<id>, status/<id>
+  origin: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}
+  geofence: {north_min_m: -600, north_max_m: 600, east_min_m: -600, east_max_m: 600}
+  strict_goal_spacing: false       # Assumption 3 (goals >= 2 R_c apart): warn; true: refuse
+
+vehicles:                          # origin_offset_m: null -> from GPS_GLOBAL_ORIGIN / HOME_POSITION
+  - {id: v0, altitude_m: 20.0, goal_m: [250.0, 0.0], origin_offset_m: null}
+  - {id: v1, altitude_m: 25.0, goal_m: [0.0, 250.0], origin_offset_m: null}
+  - {id: v2, altitude_m: 30.0, goal_m: [-250.0, 0.0], origin_offset_m: null}
+  - {id: v3, altitude_m: 35.0, goal_m: [0.0, -250.0], origin_offset_m: [0.0, 0.0, 0.0]}
+
+zenoh:
+  connect: []                      # e.g. [tcp/127.0.0.1:7447]; --zenoh overrides
+  listen: []
+  multicast_scouting: false
+
+rates:
+  setpoint_hz: 25.0                # streamer re-send rate (PX4 wants > 2 Hz)
+  heartbeat_hz: 1.0
+  position_hz: 0.0                 # LOCAL_POSITION_NED requested; 0: law.control_rate_hz
+
+timeouts:
+  heartbeat_s: 10.0
+  origin_s: 10.0
+  first_sample_s: 10.0
+  sample_s: 0.5                    # no position sample for this long: brake and report
+  command_stale_s: 0.25            # streamer: command older than this -> zero-velocity setpoint
+  engage_stream_s: 1.2             # stream before OFFBOARD (PX4 needs > 1 s)
+  mode_ack_s: 3.0
+  link_lost_s: 3.0
+
+altitude: {gain_per_s: 1.0, max_speed_mps: 2.0}
+
+neighbours:                        # staleness rule, docs/service.md
+  stale_s: 0.3
+  hold_s: 2.0
+  forget_s: 60.0
+  max_speed_mps: 20.0
+  latency_s: 0.05                  # eps_s must cover injected error + latency x max speed
+
+sensing: {model: uniform, pos_bound_m: 2.0, vel_bound_mps: 2.0, seed: 0}
+
+records: {dir: runs/service}
+
+link:
+  type_mask: auto                  # auto: 1031 (vel + accel); ArduCopter < 4.1: 3527 (vel only)
+  ardupilot_hold_mode: brake       # brake | loiter, on shutdown
+
+law:                               # guidance.params.LawParams; on a real autopilot w_av ~ 0 (SPEC 12)
+  w_av: [0.0, 0.0]
+  delta_w: 0.5

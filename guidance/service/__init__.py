@@ -1,0 +1,1 @@
+"""fts-guidance: the per-vehicle service (MAVLink in and out, neighbours over Zenoh)."""

@@ -1,0 +1,165 @@
+"""The fleet bus: a narrow ``Bus`` port, its Zenoh implementation and an in-memory fake.
+
+What the service needs: publish bytes on a key, subscribe to a key expression with a callback,
+answer queries on a key (request bytes -> reply bytes). Callbacks run on the transport's
+thread and must only decode and store (latest value wins), never block. Keys come from
+``guidance.wire``; the command key ``fts/<fleet>/cmd/<id>`` is the service's own (below).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import logging
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+from ..errors import GuidanceError
+from ..wire import check_chunk
+
+log = logging.getLogger(__name__)
+
+SampleHandler = Callable[[str, bytes], None]
+QueryHandler = Callable[[str, bytes], bytes]
+
+
+class BusError(GuidanceError, ConnectionError):
+    """The bus cannot be opened (bad endpoint, nothing listening); names the endpoints."""
+
+
+def cmd_key(fleet: str, vehicle_id: str) -> str:
+    """Operator commands to one vehicle's service: JSON {"cmd": "engage" | "hold" | ...}."""
+    return f"fts/{check_chunk('fleet', fleet)}/cmd/{check_chunk('id', vehicle_id)}"
+
+
+def goal_wildcard(fleet: str) -> str:
+    return f"fts/{check_chunk('fleet', fleet)}/goal/*"
+
+
+class Bus(Protocol):
+    def publish(self, key: str, payload: bytes) -> None: ...
+
+    def subscribe(self, key_expr: str, handler: SampleHandler) -> None: ...
+
+    def serve(self, key: str, handler: QueryHandler) -> None: ...
+
+    def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]: ...
+
+    def close(self) -> None: ...
+
+
+class ZenohBus:
+    """A Zenoh session (peer mode) with explicit endpoints; multicast scouting off by default."""
+
+    def __init__(
+        self,
+        connect: Sequence[str] = (),
+        listen: Sequence[str] = (),
+        multicast_scouting: bool = False,
+    ) -> None:
+        import zenoh
+
+        self._zenoh = zenoh
+        conf = zenoh.Config()
+        try:
+            conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
+            if connect:
+                conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+            if listen:
+                conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+            self._session: Any = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            raise BusError(
+                f"zenoh: cannot open session (connect={list(connect)}, listen={list(listen)}): {exc}"
+            ) from None
+        self._keep: list[Any] = []
+        self._pubs: dict[str, Any] = {}
+        self._lock = threading.Lock()
+
+    def publish(self, key: str, payload: bytes) -> None:
+        with self._lock:
+            pub = self._pubs.get(key)
+            if pub is None:
+                pub = self._session.declare_publisher(key)
+                self._pubs[key] = pub
+        pub.put(payload)
+
+    def subscribe(self, key_expr: str, handler: SampleHandler) -> None:
+        def cb(sample: Any) -> None:
+            try:
+                handler(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:  # never let a handler bug kill zenoh's thread
+                log.exception("subscriber %s handler failed", key_expr)
+
+        self._keep.append(self._session.declare_subscriber(key_expr, cb))
+
+    def serve(self, key: str, handler: QueryHandler) -> None:
+        def cb(query: Any) -> None:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                query.reply(key, handler(str(query.key_expr), payload))
+            except Exception:  # never let a handler bug kill zenoh's thread
+                log.exception("queryable %s handler failed", key)
+
+        self._keep.append(self._session.declare_queryable(key, cb))
+
+    def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]:
+        out = []
+        for reply in self._session.get(key, payload=payload, timeout=timeout_s):
+            if reply.ok is not None:
+                out.append(reply.ok.payload.to_bytes())
+        return out
+
+    def close(self) -> None:
+        for ent in self._keep:
+            try:
+                ent.undeclare()
+            except self._zenoh.ZError:
+                pass
+        self._keep.clear()
+        self._session.close()
+
+
+class MemoryHub:
+    """Shared in-memory 'network' for ``MemoryBus`` instances (fakes), with drop on demand."""
+
+    def __init__(self) -> None:
+        self.subs: list[tuple[str, SampleHandler]] = []
+        self.queryables: dict[str, QueryHandler] = {}
+        self.drop = False
+        self.lock = threading.Lock()
+
+
+class MemoryBus:
+    """In-memory ``Bus``: synchronous delivery to every matching subscriber of the hub."""
+
+    def __init__(self, hub: MemoryHub) -> None:
+        self.hub = hub
+        self.published: list[tuple[str, bytes]] = []
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self.published.append((key, payload))
+        if self.hub.drop:
+            return
+        with self.hub.lock:
+            subs = list(self.hub.subs)
+        for expr, handler in subs:
+            if fnmatch.fnmatchcase(key, expr):
+                handler(key, payload)
+
+    def subscribe(self, key_expr: str, handler: SampleHandler) -> None:
+        with self.hub.lock:
+            self.hub.subs.append((key_expr, handler))
+
+    def serve(self, key: str, handler: QueryHandler) -> None:
+        with self.hub.lock:
+            self.hub.queryables[key] = handler
+
+    def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]:
+        with self.hub.lock:
+            handler = self.hub.queryables.get(key)
+        return [] if handler is None else [handler(key, payload)]
+
+    def close(self) -> None:
+        pass

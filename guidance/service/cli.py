@@ -1,0 +1,136 @@
+"""``fts-guidance``: one process per vehicle.
+
+    fts-guidance --config FILE --vehicle ID --mavlink URL [--zenoh ENDPOINTS] [--listen EP]
+                 [--set key=value ...] [--arm-takeoff] [--no-engage] [--record FILE]
+
+Exit codes (scripts rely on them):
+    0  clean shutdown (SIGINT / SIGTERM: brake, hold mode, stop streaming)
+    2  configuration error (bad file, unknown key, value out of range, unknown vehicle)
+    3  autopilot unreachable (cannot open the URL, or no heartbeat within timeouts.heartbeat_s)
+    4  setup failed (no origin, no position samples)
+    5  Zenoh session could not be opened
+    70 internal error (a bug: please report with the log)
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+
+from ..errors import ConfigError
+from .bus import BusError, ZenohBus
+from .config import load_service_config
+from .link import LinkError, MavlinkLink
+from .service import EXIT_BUS, EXIT_CONFIG, EXIT_LINK, EXIT_OK, EXIT_SETUP, Service, SetupError
+
+log = logging.getLogger(__name__)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fts-guidance",
+        description="Fly the finite-time observer + robust collision-avoidance law on one vehicle.",
+        epilog="Exit codes: 0 ok, 2 config, 3 autopilot unreachable, 4 setup, 5 zenoh.",
+    )
+    p.add_argument("--config", required=True, help="fleet YAML (config/fleet-example.yaml)")
+    p.add_argument("--vehicle", required=True, help="vehicle id in the config's vehicles list")
+    p.add_argument(
+        "--mavlink", required=True, help="pymavlink URL: udpin:0.0.0.0:14540, tcp:127.0.0.1:5760"
+    )
+    p.add_argument(
+        "--zenoh",
+        default=None,
+        help="comma-separated Zenoh connect endpoints (tcp/127.0.0.1:7447); overrides the config",
+    )
+    p.add_argument("--listen", default=None, help="comma-separated Zenoh listen endpoints")
+    p.add_argument("--no-zenoh", action="store_true", help="fly alone, without the fleet bus")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    p.add_argument("--arm-takeoff", action="store_true", help="arm and take off to the band")
+    p.add_argument("--no-engage", action="store_true", help="wait for an engage command")
+    p.add_argument("--record", default=None, help="per-run CSV path (default: records.dir)")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def _split(text: str | None) -> tuple[str, ...] | None:
+    if text is None:
+        return None
+    return tuple(x.strip() for x in text.split(",") if x.strip())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        cfg, warnings = load_service_config(args.config, args.set)
+        cfg.vehicle(args.vehicle)
+    except ConfigError as exc:
+        log.error("config error: %s", exc)
+        return EXIT_CONFIG
+    for w in warnings:
+        log.warning("config: %s", w)
+    record: Path | None
+    if args.record:
+        record = Path(args.record)
+    elif cfg.records.dir:
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        record = Path(cfg.records.dir) / f"{args.vehicle}-{stamp}.csv"
+    else:
+        record = None
+
+    bus = None
+    if not args.no_zenoh:
+        connect = _split(args.zenoh)
+        listen = _split(args.listen)
+        try:
+            bus = ZenohBus(
+                cfg.zenoh.connect if connect is None else connect,
+                cfg.zenoh.listen if listen is None else listen,
+                cfg.zenoh.multicast_scouting,
+            )
+        except BusError as exc:
+            log.error("%s", exc)
+            return EXIT_BUS
+    link = MavlinkLink(args.mavlink, cfg.vehicle(args.vehicle).target_system)
+    svc = Service(
+        cfg,
+        args.vehicle,
+        link,
+        bus,
+        arm_takeoff=args.arm_takeoff,
+        engage=not args.no_engage,
+        record_path=record,
+    )
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        log.info("signal %d: shutting down", signum)
+        svc.stop_event.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        return svc.run()
+    except LinkError as exc:
+        log.error("autopilot unreachable: %s", exc)
+        return EXIT_LINK
+    except SetupError as exc:
+        log.error("setup failed: %s", exc)
+        return EXIT_SETUP
+    finally:
+        if bus is not None:
+            bus.close()
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,511 @@
+"""The autopilot link: a narrow ``Link`` port, its pymavlink implementation and a fake.
+
+Inbound MAVLink goes through a dispatch table (one handler per message type, explicit no-ops,
+filtered by the autopilot's sysid/compid first, one try per handler so a bad message never
+kills the loop) and comes out as typed events. Outbound: HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER),
+SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED), COMMAND_LONG (set mode, arm, take off,
+SET_MESSAGE_INTERVAL 511, REQUEST_MESSAGE 512). Sends are serialised by a lock: the streamer,
+the heartbeat and the control thread share one connection.
+
+Type masks (SET_POSITION_TARGET_LOCAL_NED): ``TYPE_MASK_VEL_ACCEL`` = 1031 (0x0407: ignore
+x, y, z position and yaw; use velocity, acceleration and yaw rate = 0) where the firmware takes
+it (PX4; ArduCopter >= 4.1); ``TYPE_MASK_VEL_ONLY`` = 3527 for ArduCopter < 4.1, which drops a
+velocity + acceleration setpoint silently. All three velocity axes are always present (PX4
+ignores a mask that leaves vy or vz out).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from ..errors import GuidanceError
+from ..geo import GeoPoint
+from .modes import Autopilot, do_set_mode_params
+
+log = logging.getLogger(__name__)
+
+TYPE_MASK_VEL_ACCEL = 1031  # 0x0407
+TYPE_MASK_VEL_ONLY = 3527  # 0x0DC7
+MAV_FRAME_LOCAL_NED = 1
+MAV_COMP_ID_AUTOPILOT1 = 1
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_TYPE_GCS = 6
+MAV_AUTOPILOT_INVALID = 8
+MAV_AUTOPILOT_PX4 = 12
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_STATE_ACTIVE = 4
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_CMD_REQUEST_MESSAGE = 512
+MSG_ID_LOCAL_POSITION_NED = 32
+MSG_ID_GPS_GLOBAL_ORIGIN = 49
+MSG_ID_AUTOPILOT_VERSION = 148
+MSG_ID_HOME_POSITION = 242
+
+
+class LinkError(GuidanceError, ConnectionError):
+    """The autopilot cannot be reached, or stopped answering; names the connection URL."""
+
+
+# --------------------------------------------------------------------------------------------
+# Events (inbound) and commands (outbound)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PositionSample:
+    """LOCAL_POSITION_NED: the vehicle's own local frame [m], its boot time [ms]."""
+
+    time_boot_ms: int
+    north_m: float
+    east_m: float
+    down_m: float
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    autopilot: Autopilot
+    custom_mode: int
+    armed: bool
+    system_status: int
+
+
+@dataclass(frozen=True)
+class Origin:
+    """GPS_GLOBAL_ORIGIN or HOME_POSITION: the geodetic origin of the vehicle's LOCAL_NED."""
+
+    point: GeoPoint
+    source: str
+
+
+@dataclass(frozen=True)
+class Version:
+    flight_sw_version: int
+
+    @property
+    def triple(self) -> tuple[int, int, int]:
+        v = self.flight_sw_version
+        return (v >> 24) & 0xFF, (v >> 16) & 0xFF, (v >> 8) & 0xFF
+
+
+@dataclass(frozen=True)
+class CommandAck:
+    command: int
+    result: int
+
+
+Event = PositionSample | Heartbeat | Origin | Version | CommandAck
+
+
+@dataclass(frozen=True)
+class LocalSetpoint:
+    """SET_POSITION_TARGET_LOCAL_NED content, in the vehicle's LOCAL_NED [m/s, m/s^2]."""
+
+    vel_ned_mps: tuple[float, float, float]
+    acc_ned_mps2: tuple[float, float, float]
+    type_mask: int = TYPE_MASK_VEL_ACCEL
+
+    def finite(self) -> bool:
+        return all(math.isfinite(x) for x in (*self.vel_ned_mps, *self.acc_ned_mps2))
+
+
+BRAKE = LocalSetpoint((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+
+@dataclass(frozen=True)
+class AutopilotInfo:
+    sysid: int
+    compid: int
+    autopilot: Autopilot
+
+
+class Link(Protocol):
+    """What the service needs of an autopilot link (pymavlink below, ``FakeLink`` in tests)."""
+
+    url: str
+
+    def open(self, timeout_s: float) -> AutopilotInfo:
+        """Wait for the autopilot's heartbeat; raise LinkError naming the URL if none."""
+        ...
+
+    def recv(self, timeout_s: float) -> Event | None:
+        """The next inbound event, or None after timeout_s."""
+        ...
+
+    def send_setpoint(self, sp: LocalSetpoint) -> None: ...
+
+    def send_heartbeat(self) -> None: ...
+
+    def set_mode(self, custom_mode: int) -> None: ...
+
+    def arm(self) -> None: ...
+
+    def takeoff(self, altitude_m: float) -> None: ...
+
+    def request_message(self, msg_id: int) -> None: ...
+
+    def set_message_interval(self, msg_id: int, rate_hz: float) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def autopilot_kind(code: int) -> Autopilot:
+    if code == MAV_AUTOPILOT_PX4:
+        return "px4"
+    if code == MAV_AUTOPILOT_ARDUPILOTMEGA:
+        return "ardupilot"
+    return "other"
+
+
+# --------------------------------------------------------------------------------------------
+# pymavlink implementation
+# --------------------------------------------------------------------------------------------
+
+
+class MavlinkLink:
+    """pymavlink connection (``udpin:0.0.0.0:14540``, ``tcp:127.0.0.1:5760``, serial)."""
+
+    def __init__(self, url: str, target_system: int = 0, source_system: int = 0) -> None:
+        self.url = url
+        self._target_system = target_system
+        self._source_system = source_system
+        self._conn: Any = None
+        self._send_lock = threading.Lock()
+        self._boot = time.monotonic()
+        self.info: AutopilotInfo | None = None
+        self.counters: Counter[str] = Counter()
+        self._pending: list[Event] = []
+        self._dispatch: dict[str, Callable[[Any], Event | None]] = {
+            "HEARTBEAT": self._on_heartbeat,
+            "LOCAL_POSITION_NED": self._on_local_position,
+            "GPS_GLOBAL_ORIGIN": self._on_origin,
+            "HOME_POSITION": self._on_home,
+            "AUTOPILOT_VERSION": self._on_version,
+            "COMMAND_ACK": self._on_ack,
+            "STATUSTEXT": self._on_statustext,
+        }
+        for ignored in (
+            "ATTITUDE",
+            "ATTITUDE_QUATERNION",
+            "SYS_STATUS",
+            "GLOBAL_POSITION_INT",
+            "GPS_RAW_INT",
+            "VFR_HUD",
+            "ALTITUDE",
+            "EXTENDED_SYS_STATE",
+            "POSITION_TARGET_LOCAL_NED",
+            "BATTERY_STATUS",
+            "TIMESYNC",
+            "SYSTEM_TIME",
+            "PARAM_VALUE",
+            "BAD_DATA",
+        ):
+            self._dispatch[ignored] = self._noop
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def open(self, timeout_s: float) -> AutopilotInfo:
+        from pymavlink import mavutil
+
+        try:
+            self._conn = mavutil.mavlink_connection(
+                self.url,
+                source_system=self._source_system or 1,
+                source_component=MAV_COMP_ID_ONBOARD_COMPUTER,
+                autoreconnect=False,
+                retries=0,
+            )
+        except OSError as exc:
+            raise LinkError(f"{self.url}: cannot open MAVLink connection ({exc})") from None
+        except Exception as exc:  # pymavlink raises bare Exception / SerialException for bad URLs
+            raise LinkError(f"{self.url}: cannot open MAVLink connection ({exc})") from None
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            # An udpin link learns its peer from the first packet: say hello so a udpout
+            # autopilot or simulator that waits for us also starts.
+            self._heartbeat_raw()
+            msg = self._raw_recv(min(0.5, max(deadline - time.monotonic(), 0.01)))
+            if msg is None or msg.get_type() != "HEARTBEAT":
+                continue
+            sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+            if msg.autopilot == MAV_AUTOPILOT_INVALID or msg.type in (
+                MAV_TYPE_GCS,
+                MAV_TYPE_ONBOARD_CONTROLLER,
+            ):
+                continue
+            if self._target_system and sysid != self._target_system:
+                continue
+            self.info = AutopilotInfo(sysid, compid, autopilot_kind(msg.autopilot))
+            first = self._on_heartbeat(msg)
+            if first is not None:
+                self._pending.append(first)
+            if not self._source_system:
+                self._conn.mav.srcSystem = sysid  # an onboard computer shares its vehicle's id
+            log.info(
+                "autopilot %s sysid %d compid %d on %s",
+                self.info.autopilot,
+                sysid,
+                compid,
+                self.url,
+            )
+            return self.info
+        self.close()
+        raise LinkError(f"{self.url}: no autopilot heartbeat within {timeout_s:g} s")
+
+    def close(self) -> None:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            try:
+                conn.close()
+            except OSError:
+                pass
+
+    # -- inbound --------------------------------------------------------------------------------
+    def _raw_recv(self, timeout_s: float) -> Any:
+        conn = self._conn
+        if conn is None:
+            return None
+        try:
+            return conn.recv_match(blocking=True, timeout=timeout_s)
+        except (OSError, ValueError) as exc:
+            self.counters["recv_error"] += 1
+            log.debug("recv error on %s: %s", self.url, exc)
+            time.sleep(min(timeout_s, 0.05))
+            return None
+
+    def recv(self, timeout_s: float) -> Event | None:
+        if self._pending:
+            return self._pending.pop(0)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                return None
+            msg = self._raw_recv(left)
+            if msg is None:
+                continue
+            ev = self.dispatch(msg)
+            if ev is not None:
+                return ev
+
+    def dispatch(self, msg: Any) -> Event | None:
+        """Filter by the autopilot's sysid/compid, then one handler per type, one try each."""
+        info = self.info
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self.counters["bad_data"] += 1
+            return None
+        if (
+            info is None
+            or msg.get_srcSystem() != info.sysid
+            or (msg.get_srcComponent() != info.compid)
+        ):
+            self.counters["foreign"] += 1
+            return None
+        handler = self._dispatch.get(mtype)
+        if handler is None:
+            self.counters[f"unhandled:{mtype}"] += 1
+            return None
+        try:
+            return handler(msg)
+        except (AttributeError, TypeError, ValueError, OverflowError) as exc:
+            self.counters[f"handler_error:{mtype}"] += 1
+            log.warning("dropped malformed %s from %s: %s", mtype, self.url, exc)
+            return None
+
+    def _noop(self, msg: Any) -> Event | None:
+        return None
+
+    def _on_heartbeat(self, msg: Any) -> Event | None:
+        return Heartbeat(
+            autopilot_kind(msg.autopilot),
+            int(msg.custom_mode),
+            bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED),
+            int(msg.system_status),
+        )
+
+    def _on_local_position(self, msg: Any) -> Event | None:
+        return PositionSample(int(msg.time_boot_ms), float(msg.x), float(msg.y), float(msg.z))
+
+    def _on_origin(self, msg: Any) -> Event | None:
+        return Origin(
+            GeoPoint(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3),
+            "GPS_GLOBAL_ORIGIN",
+        )
+
+    def _on_home(self, msg: Any) -> Event | None:
+        # HOME_POSITION's x, y, z: home in the local frame; origin = home shifted back by it.
+        from ..geo import geodetic_to_ned, ned_to_geodetic
+
+        home = GeoPoint(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        if msg.x == 0.0 and msg.y == 0.0 and msg.z == 0.0:
+            return Origin(home, "HOME_POSITION")
+        n, e, d = geodetic_to_ned(home, home)
+        return Origin(ned_to_geodetic(n - msg.x, e - msg.y, d - msg.z, home), "HOME_POSITION")
+
+    def _on_version(self, msg: Any) -> Event | None:
+        return Version(int(msg.flight_sw_version))
+
+    def _on_ack(self, msg: Any) -> Event | None:
+        return CommandAck(int(msg.command), int(msg.result))
+
+    def _on_statustext(self, msg: Any) -> Event | None:
+        log.info("autopilot says: %s", msg.text)
+        return None
+
+    # -- outbound -----------------------------------------------------------------------------
+    def _send(self, fn: Callable[[Any], None]) -> None:
+        conn = self._conn
+        if conn is None:
+            raise LinkError(f"{self.url}: link is closed")
+        with self._send_lock:
+            try:
+                fn(conn.mav)
+            except OSError as exc:
+                self.counters["send_error"] += 1
+                raise LinkError(f"{self.url}: send failed ({exc})") from None
+
+    def _heartbeat_raw(self) -> None:
+        try:
+            self._send(
+                lambda mav: mav.heartbeat_send(
+                    MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE
+                )
+            )
+        except LinkError:
+            pass  # udpin before the first packet has nowhere to send
+
+    def send_heartbeat(self) -> None:
+        self._send(
+            lambda mav: mav.heartbeat_send(
+                MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE
+            )
+        )
+
+    def _target(self) -> tuple[int, int]:
+        if self.info is None:
+            raise LinkError(f"{self.url}: not connected")
+        return self.info.sysid, self.info.compid
+
+    def send_setpoint(self, sp: LocalSetpoint) -> None:
+        if not sp.finite():
+            raise ValueError(f"non-finite setpoint {sp} (NaN never leaves)")
+        ts, tc = self._target()
+        t_ms = int((time.monotonic() - self._boot) * 1000.0) & 0xFFFFFFFF
+        vn, ve, vd = sp.vel_ned_mps
+        an, ae, ad = sp.acc_ned_mps2
+        self._send(
+            lambda mav: mav.set_position_target_local_ned_send(
+                t_ms, ts, tc, MAV_FRAME_LOCAL_NED, sp.type_mask,
+                0.0, 0.0, 0.0, vn, ve, vd, an, ae, ad, 0.0, 0.0,
+            )
+        )  # fmt: skip
+
+    def _command(self, command: int, *params: float) -> None:
+        ts, tc = self._target()
+        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+        self._send(lambda mav: mav.command_long_send(ts, tc, command, 0, *p))
+
+    def set_mode(self, custom_mode: int) -> None:
+        assert self.info is not None  # _target() checked it
+        self._command(MAV_CMD_DO_SET_MODE, *do_set_mode_params(self.info.autopilot, custom_mode))
+
+    def arm(self) -> None:
+        self._command(MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+
+    def takeoff(self, altitude_m: float) -> None:
+        self._command(MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, altitude_m)
+
+    def request_message(self, msg_id: int) -> None:
+        self._command(MAV_CMD_REQUEST_MESSAGE, float(msg_id))
+
+    def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
+        self._command(MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / rate_hz)
+
+
+# --------------------------------------------------------------------------------------------
+# In-memory fake
+# --------------------------------------------------------------------------------------------
+
+
+class FakeLink:
+    """An honest in-memory ``Link``: tests push inbound events and read what was sent.
+
+    Failure on demand: ``no_heartbeat`` (open times out), ``fail_sends`` (every send raises
+    LinkError), ``drop_sends`` (sends vanish). Thread-safe like the real link.
+    """
+
+    def __init__(self, autopilot: Autopilot = "px4", url: str = "fake:") -> None:
+        self.url = url
+        self.autopilot: Autopilot = autopilot
+        self.inbound: queue.Queue[Event] = queue.Queue()
+        self.sent: list[tuple[float, str, Any]] = []
+        self.no_heartbeat = False
+        self.fail_sends = False
+        self.drop_sends = False
+        self.closed = False
+        self._lock = threading.Lock()
+        self.on_send: Callable[[str, Any], None] | None = None
+
+    def open(self, timeout_s: float) -> AutopilotInfo:
+        if self.no_heartbeat:
+            time.sleep(min(timeout_s, 0.05))
+            raise LinkError(f"{self.url}: no autopilot heartbeat within {timeout_s:g} s")
+        return AutopilotInfo(1, 1, self.autopilot)
+
+    def recv(self, timeout_s: float) -> Event | None:
+        try:
+            return self.inbound.get(timeout=max(timeout_s, 0.0))
+        except queue.Empty:
+            return None
+
+    def _record(self, kind: str, payload: Any) -> None:
+        if self.fail_sends:
+            raise LinkError(f"{self.url}: send failed (injected)")
+        if self.drop_sends:
+            return
+        with self._lock:
+            self.sent.append((time.monotonic(), kind, payload))
+        if self.on_send is not None:
+            self.on_send(kind, payload)
+
+    def sent_of(self, kind: str) -> list[Any]:
+        with self._lock:
+            return [p for _, k, p in self.sent if k == kind]
+
+    def send_setpoint(self, sp: LocalSetpoint) -> None:
+        if not sp.finite():
+            raise ValueError(f"non-finite setpoint {sp} (NaN never leaves)")
+        self._record("setpoint", sp)
+
+    def send_heartbeat(self) -> None:
+        self._record("heartbeat", None)
+
+    def set_mode(self, custom_mode: int) -> None:
+        self._record("mode", custom_mode)
+
+    def arm(self) -> None:
+        self._record("arm", None)
+
+    def takeoff(self, altitude_m: float) -> None:
+        self._record("takeoff", altitude_m)
+
+    def request_message(self, msg_id: int) -> None:
+        self._record("request", msg_id)
+
+    def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
+        self._record("interval", (msg_id, rate_hz))
+
+    def close(self) -> None:
+        self.closed = True

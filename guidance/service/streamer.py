@@ -1,0 +1,126 @@
+"""The setpoint streamer (cflib's setpoint thread): separate from the compute.
+
+The compute thread ``submit``s each new setpoint, which is sent at once (lowest latency) and
+kept as the latest. The streamer thread re-sends the latest at ``rate_hz`` whenever nothing was
+sent for a period (deadline scheduling, next_t += period), so the autopilot sees a steady stream
+(PX4 OFFBOARD needs > 2 Hz; ArduPilot GUIDED stops after GUID_TIMEOUT). A command older than
+``stale_s`` is replaced by the brake setpoint (zero velocity, all three axes), counted. The
+same thread sends our HEARTBEAT at ``heartbeat_hz``. ``pause`` stops the setpoints (the heartbeat
+goes on): that is how the service stops commanding.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+
+from .link import BRAKE, Link, LinkError, LocalSetpoint
+
+log = logging.getLogger(__name__)
+
+
+class Streamer:
+    def __init__(
+        self,
+        link: Link,
+        rate_hz: float,
+        stale_s: float,
+        heartbeat_hz: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.link = link
+        self.period_s = 1.0 / rate_hz
+        self.stale_s = stale_s
+        self.hb_period_s = 1.0 / heartbeat_hz
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._latest: LocalSetpoint = BRAKE
+        self._latest_t = -1e9
+        self._last_send_t = -1e9
+        self._streaming = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.counters: Counter[str] = Counter()
+        self.streaming_since: float | None = None
+
+    @property
+    def streaming(self) -> bool:
+        return self._streaming
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="setpoint-streamer", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def resume(self) -> None:
+        with self._lock:
+            if not self._streaming:
+                self._streaming = True
+                self.streaming_since = self.clock()
+
+    def pause(self) -> None:
+        with self._lock:
+            self._streaming = False
+            self.streaming_since = None
+
+    def streamed_for_s(self) -> float:
+        since = self.streaming_since
+        return 0.0 if since is None else self.clock() - since
+
+    def submit(self, sp: LocalSetpoint) -> bool:
+        """Store as latest; send now if streaming. Returns True if sent."""
+        now = self.clock()
+        with self._lock:
+            self._latest, self._latest_t = sp, now
+            if not self._streaming:
+                return False
+            self._last_send_t = now
+        return self._send(sp)
+
+    def _send(self, sp: LocalSetpoint) -> bool:
+        try:
+            self.link.send_setpoint(sp)
+        except (LinkError, ValueError) as exc:
+            self.counters["send_error"] += 1
+            log.warning("setpoint not sent: %s", exc)
+            return False
+        self.counters["sent"] += 1
+        return True
+
+    def _run(self) -> None:
+        next_sp = self.clock()
+        next_hb = next_sp
+        while not self._stop.is_set():
+            now = self.clock()
+            if now >= next_hb:
+                next_hb += self.hb_period_s
+                if next_hb < now:
+                    next_hb = now + self.hb_period_s
+                try:
+                    self.link.send_heartbeat()
+                except LinkError as exc:
+                    self.counters["heartbeat_error"] += 1
+                    log.debug("heartbeat not sent: %s", exc)
+            if now >= next_sp:
+                next_sp += self.period_s
+                if next_sp < now:  # overran: skip, never burst
+                    next_sp = now + self.period_s
+                sp: LocalSetpoint | None = None
+                with self._lock:
+                    if self._streaming and now - self._last_send_t >= 0.9 * self.period_s:
+                        sp = self._latest
+                        if now - self._latest_t > self.stale_s:
+                            sp = LocalSetpoint(BRAKE.vel_ned_mps, BRAKE.acc_ned_mps2, sp.type_mask)
+                            self.counters["stale_brake"] += 1
+                        self._last_send_t = now
+                if sp is not None:
+                    self.counters["resent"] += 1
+                    self._send(sp)
+            self._stop.wait(max(min(next_sp, next_hb) - self.clock(), 0.0))
