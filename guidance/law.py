@@ -131,6 +131,46 @@ def constants(p: LawParams, d: Derived | None = None) -> LawConstants:
     )
 
 
+@njit(cache=True)
+def unpack_constants(a: F64) -> LawConstants:
+    """Rebuild the constants inside compiled code from their array form (fast to pass)."""
+    return LawConstants(
+        a[0],
+        a[1],
+        a[2],
+        a[3],
+        a[4],
+        a[5],
+        a[6],
+        a[7],
+        a[8],
+        a[9],
+        a[10],
+        a[11],
+        a[12],
+        a[13],
+        a[14],
+        a[15],
+        a[16],
+        a[17],
+        a[18],
+        a[19],
+        a[20],
+        a[21],
+        a[22],
+        a[23],
+        a[24],
+        a[25],
+        a[26],
+        a[27],
+        a[28],
+        a[29],
+        a[30],
+        a[31],
+        a[32],
+    )
+
+
 # ---------------------------------------------------------------------------------------------
 # Scalar building blocks (compiled; callable from Python too, which the tests do)
 # ---------------------------------------------------------------------------------------------
@@ -455,7 +495,7 @@ def _agent(
 
 @njit(cache=True)
 def _law_kernel(
-    c: LawConstants,
+    carr: F64,
     r_hat: F64,
     u_hat: F64,
     e: F64,
@@ -476,6 +516,7 @@ def _law_kernel(
     out_nearest: F64,
     out_count: NDArray[np.int64],
 ) -> None:
+    c = unpack_constants(carr)
     for i in range(r_hat.shape[0]):
         _agent(
             c,
@@ -575,6 +616,7 @@ class Law:
         self.params = params
         self.derived = derive(params)
         self.c = constants(params, self.derived)
+        self.c_array = np.array(self.c, dtype=np.float64)  # what the kernels take (fast to pass)
 
     def __call__(
         self,
@@ -609,7 +651,7 @@ class Law:
         count = np.empty(n, np.int64)
         dt = float(dt_s) if math.isfinite(dt_s) else 0.0
         _law_kernel(
-            self.c,
+            self.c_array,
             r,
             u,
             e,
@@ -635,6 +677,15 @@ class Law:
         return LawOutput(speed, direction, u_id, udot, acc, flags, nearest, count), new_memory
 
 
+def constants_array(c: Law | LawConstants | F64) -> F64:
+    """The array form of the constants from a Law, a LawConstants or an array (no copy if array)."""
+    if isinstance(c, np.ndarray):
+        return c
+    if isinstance(c, Law):
+        return c.c_array
+    return np.array(c, dtype=np.float64)
+
+
 def make_law(params: LawParams) -> Law:
     """Bind the parameters once (derived quantities computed here) and return the law."""
     return Law(params)
@@ -648,4 +699,4 @@ def warm_up(law: Law) -> None:
     nb = Neighbours(np.ones((1, 1, 2)) * 50.0, np.zeros((1, 1, 2)), np.ones((1, 1), bool))
     _, mem = law(z, z, z, z + 100.0, nb, 0.02, ControlMemory.initial(1))
     law(z, z, z, z + 100.0, nb, 0.02, mem)
-    observer_step(law.c, z, z, z, z, 0.02)
+    observer_step(law.c_array, z, z, z, z, 0.02)
