@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 import time
@@ -13,6 +14,7 @@ import pytest
 from guidance.errors import ConfigError
 from guidance.law import FLAG_BRAKE, Neighbours, make_law
 from guidance.params import LawParams
+from guidance.sensing import SensingError
 from guidance.service import modes
 from guidance.service.bus import MemoryBus, MemoryHub
 from guidance.service.config import eps_s_warnings, load_service_config
@@ -21,7 +23,6 @@ from guidance.service.link import TYPE_MASK_VEL_ACCEL, FakeLink, LocalSetpoint, 
 from guidance.service.neighbours import NeighbourTable, StaleRule
 from guidance.service.service import Service
 from guidance.service.streamer import Streamer
-from guidance.sensing import SensingError
 from guidance.wire import NeighbourState
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml"
@@ -178,7 +179,9 @@ def test_brake_ramps_down_through_the_law() -> None:
         speeds.append(r.setpoint.vel_ned_mps[0])
         pos += 0.02 * speeds[-1]
     assert speeds[0] > 1.0 and abs(speeds[-1]) < 0.1
-    assert all(abs(b - a) <= LAW.params.accel_max * 0.02 + 1e-6 for a, b in zip(speeds, speeds[1:]))
+    assert all(
+        abs(b - a) <= LAW.params.accel_max * 0.02 + 1e-6 for a, b in itertools.pairwise(speeds)
+    )
 
 
 # --- neighbour table -----------------------------------------------------------------------
