@@ -52,7 +52,8 @@ class MiniAutopilot:
         self.sp: Any = None
         self.sp_t = -1e9
         self.setpoints: list[tuple[float, Any]] = []
-        self.commands: list[tuple[int, tuple[float, ...]]] = []
+        self.commands: list[tuple[float, int, tuple[float, ...]]] = []
+        self.send_positions = True
         self.t_ms = 1000
         self.lock = threading.Lock()
         self._stop = threading.Event()
@@ -113,7 +114,7 @@ class MiniAutopilot:
         elif t == "COMMAND_LONG":
             params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
                       msg.param7)  # fmt: skip
-            self.commands.append((msg.command, params))
+            self.commands.append((time.monotonic(), msg.command, params))
             result = 0
             if msg.command == 176:
                 if self.refuse_modes:
@@ -160,7 +161,8 @@ class MiniAutopilot:
                 next_hb += 1.0
             if now >= next_t:
                 self.step_once(period)
-                self.send_position()
+                if self.send_positions:
+                    self.send_position()
                 next_t += period
             self.poll(max(0.0, min(next_t, next_hb) - time.monotonic()))
 
