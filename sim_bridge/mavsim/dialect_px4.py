@@ -1,0 +1,310 @@
+"""PX4 (multicopter) behaviour of a simulated vehicle.
+
+References (PX4-Autopilot, v1.14/1.15): ``src/modules/commander/px4_custom_mode.h`` (custom_mode =
+main_mode << 16 | sub_mode << 24), ``src/modules/mavlink/mavlink_main.cpp``
+``configure_streams_to_default`` (stream rates: the offboard link runs the ``onboard`` profile,
+the GCS link the ``normal`` one), ``mavlink_receiver.cpp``
+``handle_message_set_position_target_local_ned`` (frames LOCAL_NED and BODY_NED only; ignored bit
+or NaN = not set; force with acceleration refused; an all-NaN setpoint is not published),
+``PositionControl::_inputValid`` (every axis needs a setpoint, x/y in pairs, else the controller
+holds: no message, OFFBOARD stays), Commander (OFFBOARD needs the offboard signal, loss after
+COM_OF_LOSS_T -> COM_OBL_RC_ACT, with no RC: RTL; arming denied in OFFBOARD without signal;
+refusals answer MAV_RESULT_TEMPORARILY_REJECTED), ROMFS ``px4-rc.mavlink`` (ports).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from .config import parse_version
+from .vehicle import (
+    ACCEPTED,
+    GROUND,
+    HOLD,
+    LAND,
+    RTL,
+    TAKEOFF,
+    TEMP_REJECTED,
+    TM_FORCE,
+    TM_VX,
+    TM_VY,
+    TM_VZ,
+    TM_X,
+    TM_Y,
+    TM_YAW,
+    TM_YAW_RATE,
+    TM_Z,
+    TRACK,
+    Command,
+    Setpoint,
+    VehicleBase,
+    sw_version,
+)
+
+# px4_custom_mode.h
+MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = (
+    1,
+    2,
+    3,
+    4,
+    5,
+    6,
+    7,
+)
+SUB_TAKEOFF, SUB_LOITER, SUB_MISSION, SUB_RTL, SUB_LAND = 2, 3, 4, 5, 6
+
+# Names are pymavlink mavutil's (interpret_px4_mode): AUTO.LOITER is "LOITER".
+MODES: dict[str, tuple[int, int]] = {
+    "MANUAL": (MAIN_MANUAL, 0),
+    "ALTCTL": (MAIN_ALTCTL, 0),
+    "POSCTL": (MAIN_POSCTL, 0),
+    "TAKEOFF": (MAIN_AUTO, SUB_TAKEOFF),
+    "LOITER": (MAIN_AUTO, SUB_LOITER),
+    "MISSION": (MAIN_AUTO, SUB_MISSION),
+    "RTL": (MAIN_AUTO, SUB_RTL),
+    "LAND": (MAIN_AUTO, SUB_LAND),
+    "ACRO": (MAIN_ACRO, 0),
+    "OFFBOARD": (MAIN_OFFBOARD, 0),
+    "STABILIZED": (MAIN_STABILIZED, 0),
+}
+_BY_CODE = {v: k for k, v in MODES.items()}
+
+# mavlink_main.cpp configure_streams_to_default, restricted to the messages simulated.
+# "unlimited" (GPS_RAW_INT on onboard) is the SITL GPS rate, 10 Hz here.
+STREAMS_ONBOARD = {
+    "HEARTBEAT": 1.0,
+    "TIMESYNC": 10.0,
+    "LOCAL_POSITION_NED": 30.0,
+    "ATTITUDE": 100.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "GLOBAL_POSITION_INT": 50.0,
+    "GPS_GLOBAL_ORIGIN": 1.0,
+    "GPS_RAW_INT": 10.0,
+    "HOME_POSITION": 0.5,
+    "POSITION_TARGET_LOCAL_NED": 10.0,
+    "SYS_STATUS": 5.0,
+}
+STREAMS_NORMAL = {
+    "HEARTBEAT": 1.0,
+    "ATTITUDE": 15.0,
+    "EXTENDED_SYS_STATE": 1.0,
+    "GLOBAL_POSITION_INT": 5.0,
+    "GPS_GLOBAL_ORIGIN": 0.1,
+    "GPS_RAW_INT": 1.0,
+    "HOME_POSITION": 0.5,
+    "LOCAL_POSITION_NED": 1.0,
+    "POSITION_TARGET_LOCAL_NED": 1.5,
+    "SYS_STATUS": 1.0,
+}
+
+# Modes that hold position here (no RC in the simulator: sticks centred).
+_HOLD_LIKE = ("LOITER", "POSCTL", "ALTCTL")
+_NEEDS_RC = ("MANUAL", "STABILIZED", "ACRO")
+
+
+def encode_custom_mode(mode: str) -> int:
+    main, sub = MODES[mode]
+    return (main << 16) | (sub << 24)
+
+
+class Px4Vehicle(VehicleBase):
+    autopilot = mavlink.MAV_AUTOPILOT_PX4
+    boot_mode = "LOITER"
+
+    def custom_mode(self) -> int:
+        return encode_custom_mode(self.mode)
+
+    def base_mode_extra(self) -> int:
+        # PX4 commander: STABILIZE | GUIDED | AUTO flags for auto/offboard modes, MANUAL_INPUT off.
+        flags: int = mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self.mode in ("OFFBOARD", "TAKEOFF", "LOITER", "MISSION", "RTL", "LAND"):
+            flags |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+        return flags
+
+    def flight_sw_version(self) -> int:
+        return sw_version(*parse_version(self.cfg.px4_version))
+
+    def default_streams(self, link_kind: str) -> dict[str, float]:
+        return dict(STREAMS_ONBOARD if link_kind == "offboard" else STREAMS_NORMAL)
+
+    def custom_from_command(self, cmd: Command) -> int:
+        return (int(cmd.params[1]) << 16) | (int(cmd.params[2]) << 24)
+
+    def mode_from_custom(self, base_mode: int, custom_mode: int) -> str | None:
+        if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return None
+        main = (custom_mode >> 16) & 0xFF
+        sub = (custom_mode >> 24) & 0xFF
+        if main != MAIN_AUTO:
+            sub = 0
+        return _BY_CODE.get((main, sub))
+
+    # --- offboard signal (Commander: offboard_control_mode within COM_OF_LOSS_T, > 2 Hz) ---
+    def offboard_signal(self, t_s: float) -> bool:
+        c = self.cfg
+        if t_s - self.sp_time_s > c.px4_offboard_loss_s:
+            return False
+        recent = sum(1 for r in self.sp_stream if t_s - r <= 1.0)
+        return recent > c.px4_offboard_min_rate_hz
+
+    def set_mode(self, mode: str, t_s: float) -> int:
+        if mode in _NEEDS_RC or mode == "MISSION":
+            return TEMP_REJECTED  # no manual control / no mission in the simulator
+        if not self.ekf_ready(t_s):
+            return TEMP_REJECTED
+        if mode == "OFFBOARD":
+            if not self.offboard_signal(t_s):
+                self.stats["offboard_refused"] += 1
+                return TEMP_REJECTED
+            self.mode = mode
+            self.enter_hold(t_s)
+            if self.sp is not None and self.armed:
+                self.behaviour = TRACK
+            return ACCEPTED
+        self.mode = mode
+        if mode in _HOLD_LIKE:
+            self.enter_hold(t_s)
+        elif mode == "TAKEOFF":
+            self._start_takeoff(t_s)
+        elif mode == "LAND":
+            self.enter_hold(t_s)
+            self.behaviour = GROUND if self.landed else LAND
+        elif mode == "RTL":
+            self.enter_hold(t_s)
+            if not self.landed:
+                self.behaviour = RTL
+                self.rtl_phase = 0
+        return ACCEPTED
+
+    def _start_takeoff(self, t_s: float) -> None:
+        self.enter_hold(t_s)
+        if self.armed:
+            self.behaviour = TAKEOFF
+
+    def takeoff(self, cmd: Command, t_s: float) -> int:
+        if not self.ekf_ready(t_s):
+            return TEMP_REJECTED
+        alt_amsl = cmd.params[6]
+        rel = self.cfg.px4_takeoff_alt_m
+        if math.isfinite(alt_amsl):
+            rel = max(1.0, alt_amsl - self.home.alt_m)  # param7 is AMSL on PX4
+        self.takeoff_z_m = -rel
+        self.mode = "TAKEOFF"
+        self._start_takeoff(t_s)
+        return ACCEPTED
+
+    def on_takeoff_done(self, t_s: float) -> None:
+        self.mode = "LOITER"
+        self.enter_hold(t_s)
+        self.hold_z_m = self.takeoff_z_m
+
+    def arm_refusal(self, t_s: float) -> int | None:
+        if not self.ekf_ready(t_s):
+            return TEMP_REJECTED
+        if self.mode == "OFFBOARD" and not self.offboard_signal(t_s):
+            return TEMP_REJECTED
+        return None
+
+    def airborne_allowed(self) -> bool:
+        return self.armed
+
+    def failsafes(self, t_s: float) -> None:
+        if self.mode == "TAKEOFF" and self.armed and self.behaviour == GROUND:
+            self.behaviour = TAKEOFF
+        if self.mode == "OFFBOARD" and self.armed and self.behaviour in (GROUND, HOLD, TRACK):
+            if t_s - self.sp_time_s > self.cfg.px4_offboard_loss_s:
+                self.stats["offboard_lost"] += 1
+                action = self.cfg.px4_offboard_loss_action
+                mode = {"rtl": "RTL", "hold": "LOITER", "land": "LAND"}[action]
+                self.mode = "OFFBOARD"  # set_mode from OFFBOARD to the failsafe mode
+                self.set_mode(mode, t_s)
+
+    # --- SET_POSITION_TARGET_LOCAL_NED (mavlink_receiver.cpp) ---
+    def accept_setpoint(self, msg: Any, t_s: float) -> None:
+        frame = int(msg.coordinate_frame)
+        tm = int(msg.type_mask)
+        if frame not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_NED):
+            self.stats["sp_rejected_frame"] += 1
+            return
+
+        def val(bit: int, x: float) -> float | None:
+            return None if (tm & bit) or not math.isfinite(x) else float(x)
+
+        px, py, pz = val(TM_X, msg.x), val(TM_Y, msg.y), val(TM_Z, msg.z)
+        vx, vy, vz = val(TM_VX, msg.vx), val(TM_VY, msg.vy), val(TM_VZ, msg.vz)
+        ax = val(64, msg.afx)
+        ay = val(128, msg.afy)
+        az = val(256, msg.afz)
+        if frame == mavlink.MAV_FRAME_BODY_NED:
+            # Body frame: velocity and acceleration rotated by the heading; no position.
+            px = py = pz = None
+            c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
+            if vx is not None and vy is not None:
+                vx, vy = c * vx - s * vy, s * vx + c * vy
+            if ax is not None and ay is not None:
+                ax, ay = c * ax - s * ay, s * ax + c * ay
+        has_pos = any(v is not None for v in (px, py, pz))
+        has_vel = any(v is not None for v in (vx, vy, vz))
+        has_acc = any(v is not None for v in (ax, ay, az))
+        if has_acc and tm & TM_FORCE:
+            self.stats["sp_rejected_force"] += 1
+            self.statustext("SET_POSITION_TARGET_LOCAL_NED force not supported", t_s)
+            return
+        if not (has_pos or has_vel or has_acc):
+            self.stats["sp_rejected_empty"] += 1
+            return
+        # Published as offboard_control_mode: keeps the offboard signal alive.
+        self.sp_time_s = t_s
+        self.sp_stream.append(t_s)
+        valid = (
+            all(
+                p is not None or v is not None or a is not None
+                for p, v, a in ((px, vx, ax), (py, vy, ay), (pz, vz, az))
+            )
+            and (px is None) == (py is None)
+            and (vx is None) == (vy is None)
+            and (ax is None) == (ay is None)
+        )
+        if not valid:
+            # PositionControl::_inputValid fails: the vehicle holds, OFFBOARD stays, no message.
+            self.stats["sp_ignored_invalid"] += 1
+            if self.mode == "OFFBOARD" and self.behaviour == TRACK:
+                self.sp = None
+                self.enter_hold(t_s)
+                self.behaviour = HOLD if not self.landed else GROUND
+            return
+        sp = Setpoint(
+            pos_ne=(px, py) if px is not None and py is not None else None,
+            vel_ne=(vx, vy) if vx is not None and vy is not None else None,
+            acc_ne=(ax, ay) if ax is not None and ay is not None else None,
+            z_m=pz,
+            vz_mps=vz,
+            yaw_rad=val(TM_YAW, msg.yaw),
+            yaw_rate_rad_s=val(TM_YAW_RATE, msg.yaw_rate),
+            type_mask=tm,
+            frame=frame,
+        )
+        self.stats["sp_accepted"] += 1
+        if self.mode == "OFFBOARD":
+            self.sp = sp
+            self.behaviour = (
+                TRACK if self.armed and (not self.landed or self._lifts(sp)) else GROUND
+            )
+        else:
+            self.sp = sp  # remembered: used once OFFBOARD is engaged
+
+    def _lifts(self, sp: Setpoint) -> bool:
+        if sp.z_m is not None:
+            return sp.z_m < self.z_m - 0.1
+        return (sp.vz_mps is not None and sp.vz_mps < -0.05) or sp.acc_ne is not None
+
+    def on_touchdown(self, t_s: float) -> None:
+        self.behaviour = GROUND
+
+    def statustext(self, text: str, t_s: float) -> None:
+        msg = mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_CRITICAL, text.encode()[:50])
+        for link in self.links:
+            link.send_msg(msg, t_s)

@@ -1,0 +1,511 @@
+"""One process hosting N simulated vehicles: a fixed-rate physics loop and one select loop.
+
+Per tick (``physics_rate_hz``): every vehicle's firmware computes its command from the same
+snapshot (two-phase tick), then the one ``sim_bridge.plant.Plant`` (all vehicles, (N, 2), the
+batch simulator's code) advances with ``sim_bridge.wind.WindField``; then streams go out and the
+truth is recorded at the control rate. Sockets are served between ticks by ``selectors``.
+
+Fleet frame: (north, east) [m] in the tangent plane at the fleet origin (``guidance.geo``). Vehicle
+i's home is its start position, so its LOCAL_NED = fleet - start_i (each SITL instance has its own
+origin); GPS_GLOBAL_ORIGIN / HOME_POSITION carry the home's lat/lon.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import random
+import selectors
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from guidance.geo import GeoPoint, ned_to_geodetic, origin_offset_ned
+from guidance.params import LawParams
+from guidance.wire import KIND_OBSTACLE, NeighbourState, state_key
+from sim_bridge.plant import Plant
+from sim_bridge.wind import WindField
+
+from .config import SimConfig, stream_rates
+from .dialect_ardupilot import ArduCopterVehicle
+from .dialect_px4 import Px4Vehicle
+from .link import LinkBase, MemoryLink, StreamSchedule, TcpServerLink, UdpLink
+from .vehicle import VehicleBase
+
+log = logging.getLogger(__name__)
+
+F64 = NDArray[np.float64]
+Transport = Literal["socket", "memory"]
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    id: str
+    start_m: tuple[float, float]  # fleet frame (north, east)
+    goal_m: tuple[float, float]
+    altitude_m: float = 10.0
+
+
+@dataclass(frozen=True)
+class ObstacleSpec:
+    """A class-B body: constant velocity from start (fleet frame)."""
+
+    id: str
+    start_m: tuple[float, float]
+    vel_mps: tuple[float, float] = (0.0, 0.0)
+    altitude_m: float = 10.0
+
+
+@dataclass(frozen=True)
+class World:
+    """What fts-sim simulates besides firmware: bodies, wind, the law's parameters (for metrics)."""
+
+    name: str
+    agents: tuple[AgentSpec, ...]
+    obstacles: tuple[ObstacleSpec, ...] = ()
+    wind: WindField | None = None
+    law: LawParams = field(default_factory=LawParams)
+    duration_s: float | None = None
+    control_rate_hz: float = 50.0
+    goal_tol_m: float | None = None
+
+
+def builtin_world(n: int, radius_m: float = 100.0, calm: bool = False) -> World:
+    """n agents on a circle swapping to the antipodes (the paper's crossing), ids v0..v{n-1}."""
+    if not 1 <= n <= 250:
+        raise ValueError(f"--vehicles must be in 1..250, got {n}")
+    agents = []
+    for i in range(n):
+        a = 2.0 * math.pi * i / n
+        s = (radius_m * math.cos(a), radius_m * math.sin(a))
+        agents.append(AgentSpec(f"v{i}", s, (-s[0], -s[1]), 10.0))
+    law = LawParams(w_av=(0.0, 0.0)) if calm else LawParams()
+    wind = WindField("constant", law.w_av_vec, law.delta_w)
+    return World(f"builtin-{n}", tuple(agents), (), wind, law)
+
+
+class SimServer:
+    """Context manager: ``with SimServer(world, cfg) as s: s.run(stop)`` (or ``step`` by hand)."""
+
+    def __init__(
+        self,
+        world: World,
+        cfg: SimConfig,
+        record_dir: str | Path | None = None,
+        transport: Transport = "socket",
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.world = world
+        self.cfg = cfg
+        self.record_dir = None if record_dir is None else Path(record_dir)
+        self.transport = transport
+        self.clock = clock
+        self.dt_s = 1.0 / cfg.physics_rate_hz
+        self.t_s = 0.0
+        self.tick = 0
+        self.stats: Counter[str] = Counter()
+        self.origin = GeoPoint(cfg.origin_lat_deg, cfg.origin_lon_deg, cfg.origin_alt_m)
+        self.wind = world.wind or WindField("constant", (0.0, 0.0), 0.0)
+        self.vehicles: list[VehicleBase] = []
+        self.links: list[LinkBase] = []
+        self._sel: selectors.BaseSelector | None = None
+        self._zenoh: Any = None
+        self._zpubs: list[Any] = []
+        self._rng = random.Random(cfg.seed)
+        self._stream_overrides = stream_rates(cfg.streams)
+        n = len(world.agents)
+        self.starts = np.array([a.start_m for a in world.agents], dtype=np.float64).reshape(n, 2)
+        self.goals = np.array([a.goal_m for a in world.agents], dtype=np.float64).reshape(n, 2)
+        self.plant = Plant(
+            cfg.plant,
+            self.starts.copy(),
+            np.zeros((n, 2)),
+            w_av_mps=world.law.w_av_vec,
+            delta_w_mps=world.law.delta_w,
+        )
+        m = len(world.obstacles)
+        self.obs_pos = np.array([o.start_m for o in world.obstacles], dtype=np.float64).reshape(
+            m, 2
+        )
+        self.obs_vel = np.array([o.vel_mps for o in world.obstacles], dtype=np.float64).reshape(
+            m, 2
+        )
+        self.control_every = max(1, round(cfg.physics_rate_hz / world.control_rate_hz))
+        self._rec: dict[str, list[Any]] = {
+            k: [] for k in ("t", "pos", "down", "vel", "armed", "mode", "obs")
+        }
+        self._wall0 = 0.0
+        self._opened = False
+
+    # ------------------------------------------------------------------ lifetime
+    def __enter__(self) -> SimServer:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def open(self) -> None:
+        cfg = self.cfg
+        cls = Px4Vehicle if cfg.dialect == "px4" else ArduCopterVehicle
+        if self.transport == "socket":
+            self._sel = selectors.DefaultSelector()
+        try:
+            for i, a in enumerate(self.world.agents):
+                home = ned_to_geodetic(a.start_m[0], a.start_m[1], 0.0, self.origin)
+                off = origin_offset_ned(home, self.origin)
+                v = cls(i, a.id, cfg, home, (off[0], off[1]), cfg.faults_for(i))
+                # Heading 0, state at home: local position ~ (0, 0).
+                v.pos_ne = (a.start_m[0] - off[0], a.start_m[1] - off[1])
+                self.vehicles.append(v)
+                for kind in ("offboard", "gcs"):
+                    link = self._make_link(v, kind)
+                    v.links.append(link)
+                    self.links.append(link)
+            if cfg.zenoh:
+                self._open_zenoh()
+        except BaseException:
+            self.close()
+            raise
+        self._wall0 = time.perf_counter()
+        self._opened = True
+
+    def _make_link(self, v: VehicleBase, kind: str) -> LinkBase:
+        cfg = self.cfg
+        i = v.index
+        rates = v.default_streams(kind)
+        rates.update(self._stream_overrides)
+        streams = StreamSchedule(rates)
+        faults = v.faults.link if kind == "offboard" else v.faults.gcs
+        name = f"{v.id}/{kind}"
+        rng = random.Random(self._rng.random())
+        link: LinkBase
+        if self.transport == "memory":
+            link = MemoryLink(name, kind, v.sysid, streams, faults, rng)
+        elif cfg.dialect == "px4":
+            if kind == "offboard":
+                lp = cfg.px4_offboard_local_base + i if cfg.px4_offboard_local_base else 0
+                rp = cfg.px4_offboard_remote_base + i
+            else:
+                lp = cfg.px4_gcs_local_base + i if cfg.px4_gcs_local_base else 0
+                rp = cfg.px4_gcs_remote_port
+            udp = UdpLink(
+                name,
+                kind,
+                v.sysid,
+                streams,
+                faults,
+                rng,
+                bind=(cfg.bind_host, lp),
+                remote=(cfg.remote_host, rp),
+            )
+            assert self._sel is not None
+            self._sel.register(
+                udp.sock, selectors.EVENT_READ, lambda u=udp: u.on_readable(self.t_s)
+            )
+            link = udp
+        else:
+            base = cfg.ap_tcp_base
+            port = (
+                0
+                if base == 0
+                else base
+                + cfg.ap_instance_stride * i
+                + (0 if kind == "offboard" else cfg.ap_gcs_offset)
+            )
+            tcp = TcpServerLink(
+                name, kind, v.sysid, streams, faults, rng, bind=(cfg.bind_host, port)
+            )
+            assert self._sel is not None
+            self._sel.register(tcp.sock, selectors.EVENT_READ, lambda s=tcp: self._accept(s))
+            tcp.on_client_closed = self._unregister_fd
+            link = tcp
+        link.on_message = v.handle
+        return link
+
+    def _accept(self, link: TcpServerLink) -> None:
+        c = link.accept()
+        if c is not None and self._sel is not None:
+            fd = c.fileno()
+            self._sel.register(
+                c, selectors.EVENT_READ, lambda f=fd, s=link: s.on_client_readable(f, self.t_s)
+            )
+
+    def _unregister_fd(self, fd: int) -> None:
+        if self._sel is not None:
+            try:
+                self._sel.unregister(fd)
+            except (KeyError, ValueError):
+                pass
+
+    def _open_zenoh(self) -> None:
+        import zenoh
+
+        zc = zenoh.Config()
+        zc.insert_json5("mode", '"peer"')
+        zc.insert_json5("scouting/multicast/enabled", "false")
+        if self.cfg.zenoh_listen:
+            zc.insert_json5("listen/endpoints", json.dumps(list(self.cfg.zenoh_listen)))
+        if self.cfg.zenoh_connect:
+            zc.insert_json5("connect/endpoints", json.dumps(list(self.cfg.zenoh_connect)))
+        self._zenoh = zenoh.open(zc)
+        self._zpubs = [
+            self._zenoh.declare_publisher(state_key(self.cfg.fleet, o.id))
+            for o in self.world.obstacles
+        ]
+
+    def close(self) -> None:
+        if self._opened:
+            self._opened = False
+            self.write_records()
+        for link in self.links:
+            close = getattr(link, "close", None)
+            if close is not None:
+                close()
+        self.links.clear()
+        if self._sel is not None:
+            self._sel.close()
+            self._sel = None
+        for p in self._zpubs:
+            p.undeclare()
+        self._zpubs = []
+        if self._zenoh is not None:
+            self._zenoh.close()
+            self._zenoh = None
+
+    # ------------------------------------------------------------------ endpoints
+    def endpoints(self) -> list[dict[str, Any]]:
+        """Per vehicle: id, sysid and the client connection strings (pymavlink / MAVSDK)."""
+        out = []
+        for v in self.vehicles:
+            e: dict[str, Any] = {"id": v.id, "sysid": v.sysid, "dialect": self.cfg.dialect}
+            for link in v.links:
+                if isinstance(link, UdpLink):
+                    host, port = link.remote
+                    e[link.kind] = f"udpin:{host}:{port}"
+                    e[f"{link.kind}_mavsdk"] = f"udpin://{host}:{port}"
+                    e[f"{link.kind}_local_port"] = link.local[1]
+                elif isinstance(link, TcpServerLink):
+                    host, port = link.local
+                    e[link.kind] = f"tcp:{host}:{port}"
+                    e[f"{link.kind}_mavsdk"] = f"tcpout://{host}:{port}"
+            e["home"] = [v.home.lat_deg, v.home.lon_deg, v.home.alt_m]
+            out.append(e)
+        return out
+
+    # ------------------------------------------------------------------ physics
+    def step(self) -> None:
+        """One physics tick at sim time ``self.t_s``, then streams; advances ``t_s`` by dt."""
+        t = self.t_s
+        dt = self.dt_s
+        cfg = self.cfg
+        vs = self.vehicles
+        n = len(vs)
+        for v in vs:
+            v.control(t, dt)
+        if n:
+            vcmd = np.array([v.cmd_vel_ne for v in vs], dtype=np.float64)
+            acmd = np.array([v.cmd_acc_ne for v in vs], dtype=np.float64)
+            direct = np.array([v.cmd_direct for v in vs], dtype=bool)
+            grounded = np.array([v.landed for v in vs], dtype=bool)
+            wind = self.wind(self.plant.pos_m, t)
+            vg = self.plant.ground_velocity() if self.tick else np.zeros((n, 2))
+            if cfg.plant == "paper":
+                # eq. (1) integrates a; without an acceleration setpoint the firmware's velocity
+                # loop supplies one: a = (v_sp - v_ground) / tau + a_ff.
+                track = (vcmd - vg) / cfg.track_tau_s + acmd
+                acc = np.where(direct[:, None], acmd, track)
+                vel_sp = vcmd
+            else:
+                acc = acmd
+                vel_sp = np.where(direct[:, None] & ~np.isfinite(vcmd), vg, vcmd)
+            norm = np.hypot(acc[:, 0], acc[:, 1])
+            scale = np.minimum(1.0, cfg.accel_max_mps2 / np.maximum(norm, 1e-12))
+            acc = acc * scale[:, None]
+            prev = self.plant.pos_m
+            self.plant.step(vel_sp, acc, wind, dt)
+            if grounded.any():
+                # On the ground: no horizontal motion; the paper plant's air-relative u = -w.
+                pos = self.plant.pos_m
+                pos[grounded] = prev[grounded]
+                vel = self.plant.vel_mps
+                vel[grounded] = -wind[grounded] if cfg.plant == "paper" else 0.0
+                self.plant._last_wind = wind
+            gv = self.plant.ground_velocity()
+            if grounded.any():
+                gv[grounded] = 0.0
+            pos = self.plant.pos_m
+            for i, v in enumerate(vs):
+                hn, he = v.home_ne_m
+                v.pos_ne = (float(pos[i, 0]) - hn, float(pos[i, 1]) - he)
+                v.vel_ne = (float(gv[i, 0]), float(gv[i, 1]))
+            self._gv = gv
+        if len(self.obs_pos):
+            self.obs_pos = self.obs_pos + dt * self.obs_vel
+        if self.tick % self.control_every == 0:
+            self._record(t)
+            self._publish_obstacles()
+        for v in vs:
+            v.emit_streams(t)
+        for link in self.links:
+            if link._delayed:
+                link.flush_delayed(t)
+        self.tick += 1
+        self.t_s = self.tick * dt
+
+    def _record(self, t: float) -> None:
+        r = self._rec
+        r["t"].append(t)
+        r["pos"].append(self.plant.pos_m.copy())
+        r["down"].append([v.z_m for v in self.vehicles])
+        r["vel"].append(getattr(self, "_gv", np.zeros_like(self.plant.pos_m)).copy())
+        r["armed"].append([v.armed for v in self.vehicles])
+        r["mode"].append([v.custom_mode() for v in self.vehicles])
+        r["obs"].append(self.obs_pos.copy())
+
+    def _publish_obstacles(self) -> None:
+        if not self._zpubs:
+            return
+        stamp = time.time()
+        for k, (o, pub) in enumerate(zip(self.world.obstacles, self._zpubs, strict=True)):
+            st = NeighbourState(
+                o.id,
+                KIND_OBSTACLE,
+                self.tick,
+                stamp,
+                float(self.obs_pos[k, 0]),
+                float(self.obs_pos[k, 1]),
+                -o.altitude_m,
+                float(self.obs_vel[k, 0]),
+                float(self.obs_vel[k, 1]),
+            )
+            pub.put(st.encode())
+            self.stats["zenoh_put"] += 1
+
+    # ------------------------------------------------------------------ loop
+    def poll(self, timeout_s: float) -> None:
+        """Serve readable sockets for up to ``timeout_s`` (one select)."""
+        if self._sel is None:
+            return
+        for key, _ in self._sel.select(max(0.0, timeout_s)):
+            key.data()
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """Real time: tick at ``physics_rate_hz`` (deadline scheduling) until stop or duration."""
+        dt = self.dt_s
+        next_t = self.clock()
+        while not stop.is_set():
+            if duration_s is not None and self.t_s >= duration_s:
+                break
+            now = self.clock()
+            if now >= next_t:
+                self.step()
+                next_t += dt
+                late = self.clock() - next_t
+                if late > 0.25:  # the machine stalled: keep real time, do not burst
+                    self.stats["overruns"] += 1
+                    next_t = self.clock()
+                continue
+            self.poll(next_t - now)
+
+    def start_thread(self) -> tuple[threading.Thread, threading.Event]:
+        """Run in a background thread (tests); set the event and join to stop."""
+        stop = threading.Event()
+        th = threading.Thread(target=self.run, args=(stop,), name="fts-sim", daemon=True)
+        th.start()
+        return th, stop
+
+    # ------------------------------------------------------------------ records
+    def write_records(self) -> dict[str, Any] | None:
+        if self.record_dir is None:
+            return None
+        d = self.record_dir
+        d.mkdir(parents=True, exist_ok=True)
+        r = self._rec
+        n = len(self.vehicles)
+        m = len(self.obs_pos)
+        t = np.asarray(r["t"], dtype=np.float64)
+        pos = np.asarray(r["pos"], dtype=np.float64).reshape(len(t), n, 2)
+        obs = np.asarray(r["obs"], dtype=np.float64).reshape(len(t), m, 2)
+        np.savez_compressed(
+            d / "truth.npz",
+            t_s=t,
+            pos_m=pos,
+            down_m=np.asarray(r["down"], dtype=np.float64).reshape(len(t), n),
+            vel_mps=np.asarray(r["vel"], dtype=np.float64).reshape(len(t), n, 2),
+            armed=np.asarray(r["armed"], dtype=bool).reshape(len(t), n),
+            custom_mode=np.asarray(r["mode"], dtype=np.int64).reshape(len(t), n),
+            obstacles_pos_m=obs,
+            goals_m=self.goals,
+            starts_m=self.starts,
+            ids=np.array([a.id for a in self.world.agents]),
+            obstacle_ids=np.array([o.id for o in self.world.obstacles]),
+        )
+        metrics = compute_metrics(self.world, t, pos, obs, time.perf_counter() - self._wall0)
+        (d / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+        counters = {v.id: dict(v.stats) for v in self.vehicles}
+        links = {link.name: dict(link.stats) for link in self.links}
+        (d / "counters.json").write_text(
+            json.dumps({"server": dict(self.stats), "vehicles": counters, "links": links}, indent=2)
+            + "\n",
+            encoding="utf-8",
+        )
+        return metrics
+
+
+def _min_pair(a: F64, b: F64 | None = None) -> float:
+    """Smallest horizontal distance over time: pairs within ``a`` (T, N, 2) or between a and b."""
+    if b is None:
+        if a.shape[1] < 2:
+            return math.inf
+        d = np.linalg.norm(a[:, :, None, :] - a[:, None, :, :], axis=-1)
+        iu = np.triu_indices(a.shape[1], 1)
+        return float(d[:, iu[0], iu[1]].min()) if d.size else math.inf
+    if a.shape[1] == 0 or b.shape[1] == 0:
+        return math.inf
+    d = np.linalg.norm(a[:, :, None, :] - b[:, None, :, :], axis=-1)
+    return float(d.min())
+
+
+def compute_metrics(world: World, t: F64, pos: F64, obs: F64, wall_s: float) -> dict[str, Any]:
+    """metrics.json with the keys of ``fts-scenario`` (inf distances are written as null)."""
+    n = pos.shape[1]
+    tol = world.goal_tol_m if world.goal_tol_m is not None else max(world.law.Delta_e, 1.0)
+    goals = np.array([a.goal_m for a in world.agents], dtype=np.float64).reshape(n, 2)
+    if len(t):
+        err = np.linalg.norm(pos - goals[None], axis=-1)  # (T, N)
+        final = float(err[-1].max()) if n else 0.0
+        ok = (err <= tol).all(axis=1)
+        idx = int(np.argmax(ok)) if ok.any() else -1
+    else:
+        final, idx = math.inf, -1
+    aa = _min_pair(pos)
+    ab = _min_pair(pos, obs)
+    allpos = np.concatenate([pos, obs], axis=1) if len(t) else pos
+
+    def fin(x: float) -> float | None:
+        return x if math.isfinite(x) else None
+
+    return {
+        "scenario": world.name,
+        "n_class_a": n,
+        "n_class_b": int(obs.shape[1]) if obs.ndim == 3 else 0,
+        "d_m": world.law.d_m,
+        "min_separation_m": fin(_min_pair(allpos)),
+        "min_separation_aa_m": fin(aa),
+        "min_separation_ab_m": fin(ab),
+        "final_goal_error_m": fin(final),
+        "reached": bool(idx >= 0),
+        "time_to_goal_s": float(t[idx]) if idx >= 0 else None,
+        "sim_time_s": float(t[-1]) if len(t) else 0.0,
+        "wall_time_s": wall_s,
+        "agent_steps": int(n * len(t)),
+    }
