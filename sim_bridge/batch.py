@@ -1,0 +1,278 @@
+"""The batch simulator: a scenario run end to end with the core law (no second copy of any
+equation), the paper plant (eq. 1) or the autopilot plant, wind, class-B bodies and bounded
+sensing error. Deterministic for a given seed.
+
+Time (issue 3 item 3): the plant is integrated at ``plant_rate_hz`` with fixed steps; the
+controller runs at ``law.control_rate_hz`` and its command is held between ticks (zero-order
+hold), like a real loop. Each tick is two-phase: every agent computes from the same snapshot,
+then all states advance.
+
+Ground truth is the referee: separations are measured on the true positions at every plant step
+(for every pair that was within R_c at the tick), never on estimates.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from guidance.law import FLAG_NAMES, ControlMemory, make_law, warm_up
+from guidance.mapping import setpoint_from_state
+from guidance.neighbours import find_neighbours, gather
+from guidance.observer import ObserverState
+from guidance.sensing import SensingError
+
+from .metrics import metrics_dict, write_json_atomic, write_npz_atomic
+from .plant import Plant
+from .scenario import Scenario, Violation, check_assumptions
+
+F64 = NDArray[np.float64]
+
+
+@dataclass
+class RunResult:
+    """Recorded run. Arrays at the record rate: t_s (T,), pos_a_m (T, N, 2), pos_b_m (T, M, 2),
+    r_hat_m, u_hat_mps, u_true_mps, u_id_mps, accel_mps2 (T, N, 2), speed_mps (T, N),
+    wind_goal_dev_mps (T, N) = |w(r_g, t) - w_av|, min_sep_m (T,) (smallest true distance
+    involving a class-A agent since the previous record)."""
+
+    scenario: Scenario
+    t_s: F64
+    pos_a_m: F64
+    pos_b_m: F64
+    r_hat_m: F64
+    u_hat_mps: F64
+    u_true_mps: F64
+    u_id_mps: F64
+    accel_mps2: F64
+    speed_mps: F64
+    wind_goal_dev_mps: F64
+    min_sep_m: F64
+    min_sep_aa_m: float
+    min_sep_ab_m: float
+    final_goal_error_m: F64
+    reached: NDArray[np.bool_]
+    time_to_goal_s: list[float | None]
+    sim_time_s: float
+    wall_time_s: float
+    agent_steps: int
+    guard_ticks: dict[str, int]
+    violations: list[Violation] = field(default_factory=list)
+    obstacle_ids: tuple[str, ...] = ()
+
+
+def run_scenario(
+    sc: Scenario,
+    seed: int | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> RunResult:
+    """Run ``sc``; ``progress(sim_time_s)`` is called about once per simulated second."""
+    p = sc.law
+    law = make_law(p)
+    warm_up(law)
+    n = len(sc.agents)
+    obst = sc.obstacle_set()
+    m = obst.count
+    goals = sc.goals()
+    wind = sc.wind_field()
+    w_av = np.asarray(p.w_av, dtype=np.float64)
+    rng_seed = sc.seed if seed is None else seed
+    sens = SensingError(
+        sc.sensing.model,
+        p.eps_s if sc.sensing.pos_bound_m is None else sc.sensing.pos_bound_m,
+        p.eps_s if sc.sensing.vel_bound_mps is None else sc.sensing.vel_bound_mps,
+        n_observers=n,
+        n_targets=n + m,
+        seed=rng_seed,
+        walk_step=sc.sensing.walk_step,
+    )
+    plant = Plant(
+        sc.plant, sc.starts(), np.zeros((n, 2)), w_av_mps=p.w_av_vec, delta_w_mps=p.delta_w
+    )
+    obs = ObserverState.start(plant.pos_m)  # r_hat(0) = y(0), Thm 4
+    mem = ControlMemory.initial(n)
+    dt = 1.0 / p.control_rate_hz
+    sub = round(sc.plant_rate_hz / p.control_rate_hz)
+    h = dt / sub
+    ticks = math.ceil(sc.duration_s / dt - 1e-9)
+    rec_every = max(1, round(p.control_rate_hz / sc.record_rate_hz))
+    everyone = np.arange(n)
+    tol = sc.tolerance_m
+    last_out = np.zeros(n)  # last time each agent was outside the tolerance
+    min_aa = math.inf
+    min_ab = math.inf
+    interval_min = math.inf
+    rec: dict[str, list[F64]] = {
+        k: [] for k in ("t", "pa", "pb", "rh", "uh", "ut", "uid", "acc", "spd", "wg", "ms")
+    }
+    guard = dict.fromkeys(FLAG_NAMES.values(), 0)
+    wall0 = time.perf_counter()
+    next_progress = 1.0
+    t = 0.0
+    k = 0
+    for k in range(ticks + 1):
+        t = k * dt
+        y = plant.pos_m
+        if k > 0:
+            obs = obs.advance(law, y, dt)
+        pos_b, vel_b = obst.state(t)
+        pos_all = np.vstack([plant.pos_m, pos_b]) if m else plant.pos_m
+        vel_all = np.vstack([plant.ground_velocity(), vel_b]) if m else plant.ground_velocity()
+        idx = find_neighbours(pos_all, everyone, p.R_c)  # what each agent's sensor can see
+        nb = gather(pos_all, vel_all, idx)
+        dpos, dvel = sens.draw(everyone, np.where(idx >= 0, idx, 0))
+        nb.pos_m[...] += dpos
+        nb.vel_mps[...] += dvel
+        out, mem = law(obs.r_hat_m, obs.u_hat_mps, obs.e_m, goals, nb, dt, mem)
+        for bit, name in FLAG_NAMES.items():
+            guard[name] += int(np.count_nonzero(out.flags & bit))
+        obs = obs.with_command(out.accel_mps2)
+        vel_sp, acc_sp = setpoint_from_state(obs.u_hat_mps, out.accel_mps2, p.w_av_vec)
+
+        # --- ground truth: separations and goal errors at this tick ---
+        ii, kk = np.nonzero(idx >= 0)
+        jj = idx[ii, kk]
+        is_aa = jj < n
+
+        def separations(pa: F64, pb_now: F64) -> None:
+            nonlocal min_aa, min_ab, interval_min
+            if ii.size == 0:
+                return
+            other = np.where(
+                is_aa[:, None],
+                pa[np.minimum(jj, n - 1)],
+                pb_now[np.maximum(jj - n, 0)] if m else 0.0,
+            )
+            d = np.hypot(*(pa[ii] - other).T)
+            if np.any(is_aa):
+                min_aa = min(min_aa, float(d[is_aa].min()))
+            if np.any(~is_aa):
+                min_ab = min(min_ab, float(d[~is_aa].min()))
+            interval_min = min(interval_min, float(d.min()))
+
+        separations(plant.pos_m, pos_b)
+        err = np.hypot(*(plant.pos_m - goals).T)
+        last_out[err > tol] = t
+
+        if k % rec_every == 0:
+            rec["t"].append(np.array(t))
+            rec["pa"].append(plant.pos_m.copy())
+            rec["pb"].append(pos_b.copy())
+            rec["rh"].append(obs.r_hat_m.copy())
+            rec["uh"].append(obs.u_hat_mps.copy())
+            rec["ut"].append(plant.vel_mps.copy())
+            rec["uid"].append(out.u_id_mps.copy())
+            rec["acc"].append(out.accel_mps2.copy())
+            rec["spd"].append(out.speed_mps.copy())
+            rec["wg"].append(np.hypot(*(wind(goals, t) - w_av).T))
+            rec["ms"].append(np.array(interval_min))
+            interval_min = math.inf
+
+        if progress is not None and t >= next_progress:
+            progress(t)
+            next_progress += 1.0
+        if sc.stop_when_reached and t - float(last_out.max()) >= sc.hold_s and t > 0:
+            break
+        if k == ticks:
+            break
+        # --- advance the world over one control period, command held ---
+        for s in range(sub):
+            ts = t + s * h
+            plant.step(vel_sp, acc_sp, wind(plant.pos_m, ts), h)
+            if m:
+                # class-B bodies between ticks: their exact state (cheap for these motions)
+                pos_b, _ = obst.state(ts + h)
+            separations(plant.pos_m, pos_b)
+
+    wall = time.perf_counter() - wall0
+    final_err = np.hypot(*(plant.pos_m - goals).T)
+    reached = (final_err <= tol) & (t - last_out >= min(sc.hold_s, t))
+    ttg: list[float | None] = [float(last_out[i] + dt) if reached[i] else None for i in range(n)]
+
+    def stack(key: str) -> F64:
+        return np.asarray(np.stack(rec[key]), dtype=np.float64)
+
+    return RunResult(
+        scenario=sc,
+        t_s=stack("t"),
+        pos_a_m=stack("pa"),
+        pos_b_m=stack("pb") if m else np.zeros((len(rec["t"]), 0, 2)),
+        r_hat_m=stack("rh"),
+        u_hat_mps=stack("uh"),
+        u_true_mps=stack("ut"),
+        u_id_mps=stack("uid"),
+        accel_mps2=stack("acc"),
+        speed_mps=stack("spd"),
+        wind_goal_dev_mps=stack("wg"),
+        min_sep_m=stack("ms"),
+        min_sep_aa_m=min_aa,
+        min_sep_ab_m=min_ab,
+        final_goal_error_m=final_err,
+        reached=reached,
+        time_to_goal_s=ttg,
+        sim_time_s=t,
+        wall_time_s=wall,
+        agent_steps=(k + 1) * n,
+        guard_ticks=guard,
+        violations=check_assumptions(sc),
+        obstacle_ids=obst.ids,
+    )
+
+
+def result_metrics(res: RunResult) -> dict[str, Any]:
+    sc = res.scenario
+    return metrics_dict(
+        scenario=sc.name,
+        n_class_a=len(sc.agents),
+        n_class_b=len(res.obstacle_ids),
+        d_m=sc.law.d_m,
+        Delta_e=sc.law.Delta_e,
+        tolerance_m=sc.tolerance_m,
+        min_aa_m=res.min_sep_aa_m,
+        min_ab_m=res.min_sep_ab_m,
+        final_goal_error_m=res.final_goal_error_m,
+        reached=res.reached,
+        time_to_goal_s=res.time_to_goal_s,
+        sim_time_s=res.sim_time_s,
+        wall_time_s=res.wall_time_s,
+        agent_steps=res.agent_steps,
+        violations=[str(v) for v in res.violations],
+        extra={"guard_ticks": res.guard_ticks, "plant": sc.plant, "seed": sc.seed},
+    )
+
+
+def save_run(res: RunResult, out_dir: str | Path) -> Path:
+    """Write DIR/metrics.json and DIR/trajectories.npz; returns DIR."""
+    d = Path(out_dir)
+    sc = res.scenario
+    write_npz_atomic(
+        d / "trajectories.npz",
+        t_s=res.t_s,
+        pos_a_m=res.pos_a_m,
+        pos_b_m=res.pos_b_m,
+        r_hat_m=res.r_hat_m,
+        u_hat_mps=res.u_hat_mps,
+        u_true_mps=res.u_true_mps,
+        u_id_mps=res.u_id_mps,
+        accel_mps2=res.accel_mps2,
+        speed_mps=res.speed_mps,
+        wind_goal_dev_mps=res.wind_goal_dev_mps,
+        min_sep_m=res.min_sep_m,
+        goals_m=sc.goals(),
+        agent_ids=np.array([a.id for a in sc.agents]),
+        obstacle_ids=np.array(res.obstacle_ids, dtype=str),
+        d_m=sc.law.d_m,
+        d_s=sc.law.d_s,
+        R_c=sc.law.R_c,
+        Delta_e=sc.law.Delta_e,
+        w_av=np.array(sc.law.w_av),
+    )
+    write_json_atomic(d / "metrics.json", result_metrics(res))
+    return d

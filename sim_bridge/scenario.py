@@ -1,0 +1,227 @@
+"""Scenario files (``config/scenarios/*.yaml``): agents, obstacles, wind, sensing, law parameters.
+
+Loaded strictly by ``guidance.config`` (unknown keys, wrong types: an error naming key and line).
+``check_assumptions`` reports which of the paper's assumptions (SPEC section 10) a scenario
+violates; violations are reported, not crashes (the paper's scenarios 3 and 4 violate them on
+purpose), and refused only when the caller asks for strictness.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from guidance.config import apply_overrides, build, check_schema_version, load_yaml, validated_law
+from guidance.errors import ConfigError
+from guidance.params import LawParams
+
+from .obstacles import ObstacleSet, ObstacleSpec
+from .wind import WindField
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """A class-A agent: start and goal in the fleet frame (north, east) [m], altitude band [m]."""
+
+    id: str
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    altitude_m: float = 30.0
+
+
+@dataclass(frozen=True)
+class WindSpec:
+    """Wind around the law's w_av with deviation <= delta_w (``sim_bridge.wind``)."""
+
+    kind: Literal["constant", "spatial", "spatiotemporal"] = "constant"
+    amplitude: float = 1.0
+    offset: tuple[float, float] = (0.0, 0.0)
+    omega_rad_s: float = 0.05
+    drift_mps: float = 2.0
+
+
+@dataclass(frozen=True)
+class SensingSpec:
+    """Neighbour sensing error (``guidance.sensing``); bounds default to the law's eps_s."""
+
+    model: Literal["none", "uniform", "bias", "walk"] = "uniform"
+    pos_bound_m: float | None = None
+    vel_bound_mps: float | None = None
+    walk_step: float = 0.05
+
+
+@dataclass(frozen=True)
+class Expectation:
+    """What the paper reports for this scenario (for the README table and the tests)."""
+
+    min_separation_at_least_d_m: bool = True
+    all_reach_within_Delta_e: bool = True
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    duration_s: float
+    agents: tuple[AgentSpec, ...]
+    schema_version: int = 1
+    description: str = ""
+    plant: Literal["paper", "autopilot"] = "paper"
+    plant_rate_hz: float = 100.0
+    record_rate_hz: float = 10.0
+    seed: int = 0
+    law: LawParams = field(default_factory=LawParams)
+    wind: WindSpec = field(default_factory=WindSpec)
+    sensing: SensingSpec = field(default_factory=SensingSpec)
+    obstacles: tuple[ObstacleSpec, ...] = ()
+    reach_tolerance_m: float | None = None  # default: the law's Delta_e
+    stop_when_reached: bool = True
+    hold_s: float = 10.0  # "reached" means: within tolerance from some time on, and for >= hold_s
+    expect: Expectation = field(default_factory=Expectation)
+
+    def __post_init__(self) -> None:
+        if not self.agents:
+            raise ConfigError("agents", [], "a scenario needs at least one class-A agent")
+        ids = [a.id for a in self.agents] + list(ObstacleSet(self.obstacles).ids)
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        if dup:
+            raise ConfigError("agents/obstacles", dup, "ids must be unique")
+        for name in ("duration_s", "plant_rate_hz", "record_rate_hz"):
+            if not getattr(self, name) > 0.0:
+                raise ConfigError(name, getattr(self, name), "must be > 0")
+        for a in self.agents:
+            for v in (*a.start, *a.goal, a.altitude_m):
+                if not math.isfinite(v):
+                    raise ConfigError(
+                        f"agents[{a.id}]", a, "start, goal and altitude_m must be finite"
+                    )
+        ratio = self.plant_rate_hz / self.law.control_rate_hz
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ConfigError(
+                "plant_rate_hz",
+                self.plant_rate_hz,
+                f"must be a whole multiple of law.control_rate_hz = {self.law.control_rate_hz}",
+            )
+
+    @property
+    def tolerance_m(self) -> float:
+        return self.law.Delta_e if self.reach_tolerance_m is None else self.reach_tolerance_m
+
+    def wind_field(self) -> WindField:
+        w = self.wind
+        return WindField(
+            w.kind,
+            self.law.w_av,
+            self.law.delta_w,
+            w.amplitude,
+            w.offset,
+            w.omega_rad_s,
+            w.drift_mps,
+        )
+
+    def obstacle_set(self) -> ObstacleSet:
+        return ObstacleSet(self.obstacles)
+
+    def starts(self) -> np.ndarray:
+        return np.array([a.start for a in self.agents], dtype=np.float64)
+
+    def goals(self) -> np.ndarray:
+        return np.array([a.goal for a in self.agents], dtype=np.float64)
+
+
+def load_scenario(path: str | Path, overrides: Sequence[str] = ()) -> tuple[Scenario, list[str]]:
+    """Load a scenario YAML with ``--set`` overrides; returns (scenario, warnings)."""
+    data, marks = load_yaml(path)
+    apply_overrides(data, overrides, marks)
+    check_schema_version(data, marks)
+    sc = build(Scenario, data, "", marks)
+    _, warnings = validated_law(sc.law, marks)
+    sc.wind_field()  # refuses a wind that breaks its bound, naming the point
+    return sc, warnings
+
+
+@dataclass(frozen=True)
+class Violation:
+    assumption: str
+    detail: str
+
+    def __str__(self) -> str:
+        return f"{self.assumption}: {self.detail}"
+
+
+def _min_pair(points: np.ndarray) -> tuple[float, int, int]:
+    best = (math.inf, -1, -1)
+    for i, j in itertools.combinations(range(len(points)), 2):
+        d = float(np.hypot(*(points[i] - points[j])))
+        if d < best[0]:
+            best = (d, i, j)
+    return best
+
+
+def check_assumptions(sc: Scenario, sample_hz: float = 1.0) -> list[Violation]:
+    """Which of Assumptions 3 and 5 (SPEC section 10) the scenario violates, with figures."""
+    p = sc.law
+    out: list[Violation] = []
+    ids = [a.id for a in sc.agents]
+    obst = sc.obstacle_set()
+    pos_b0, _ = obst.state(0.0)
+    starts = np.vstack([sc.starts(), pos_b0])
+    all_ids = ids + list(obst.ids)
+    d, i, j = _min_pair(starts)
+    if d <= p.d_s:
+        out.append(
+            Violation(
+                "Assumption 3 (starts)",
+                f"{all_ids[i]} and {all_ids[j]} start {d:.1f} m apart <= d_s = {p.d_s}",
+            )
+        )
+    d, i, j = _min_pair(sc.goals())
+    if d < 2 * p.R_c:
+        where = "; Sec. V's own rule (> R_c) holds" if d > p.R_c else f"; also <= R_c = {p.R_c}"
+        out.append(
+            Violation(
+                "Assumption 3 (goals)",
+                f"goals of {ids[i]} and {ids[j]} are {d:.1f} m apart < 2 R_c = {2 * p.R_c}{where}",
+            )
+        )
+    if obst.count:
+        times = np.arange(0.0, sc.duration_s + 1e-9, 1.0 / sample_hz)
+        close_pairs = 0
+        near_goal = 0
+        worst_bb = math.inf
+        worst_goal = math.inf
+        goals = sc.goals()
+        for t in times:
+            pb, _ = obst.state(float(t))
+            if obst.count > 1:
+                dd = np.linalg.norm(pb[:, None] - pb[None], axis=-1)
+                np.fill_diagonal(dd, np.inf)
+                m = float(dd.min())
+                worst_bb = min(worst_bb, m)
+                close_pairs += m <= 2 * p.d_s
+            dg = float(np.linalg.norm(pb[:, None] - goals[None], axis=-1).min())
+            worst_goal = min(worst_goal, dg)
+            near_goal += dg < p.R_c + p.delta_e
+        frac_bb = close_pairs / len(times)
+        frac_g = near_goal / len(times)
+        if frac_bb > 0.05:
+            out.append(
+                Violation(
+                    "Assumption 5 (obstacle spacing)",
+                    f"class-B bodies within 2 d_s = {2 * p.d_s} m of each other {100 * frac_bb:.0f}% of the time (closest {worst_bb:.1f} m)",
+                )
+            )
+        if frac_g > 0.05:
+            out.append(
+                Violation(
+                    "Assumption 5 (goals clear)",
+                    f"a class-B body within R_c + delta_e = {p.R_c + p.delta_e} m of a goal {100 * frac_g:.0f}% of the time (closest {worst_goal:.1f} m)",
+                )
+            )
+    return out
