@@ -68,6 +68,44 @@ class RunResult:
     obstacle_ids: tuple[str, ...] = ()
 
 
+class SeparationTracker:
+    """Smallest true distance over the pairs (agent ii, body jj) listed at the tick; bodies
+    0..n-1 are class-A agents, n.. class-B."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.min_aa = math.inf
+        self.min_ab = math.inf
+        self._interval = math.inf
+        self._ii = np.zeros(0, np.int64)
+        self._jj = np.zeros(0, np.int64)
+        self._aa = np.zeros(0, bool)
+
+    def pairs(self, ii: NDArray[np.int64], jj: NDArray[np.int64]) -> None:
+        self._ii, self._jj, self._aa = ii, jj, jj < self.n
+
+    def update(self, pos_a: F64, pos_b: F64) -> None:
+        if self._ii.size == 0:
+            return
+        n = self.n
+        a = pos_a[self._ii]
+        other = pos_a[np.minimum(self._jj, n - 1)]
+        if pos_b.shape[0]:
+            other = np.where(
+                self._aa[:, None], other, pos_b[np.clip(self._jj - n, 0, pos_b.shape[0] - 1)]
+            )
+        d = np.hypot(*(a - other).T)
+        if self._aa.any():
+            self.min_aa = min(self.min_aa, float(d[self._aa].min()))
+        if not self._aa.all():
+            self.min_ab = min(self.min_ab, float(d[~self._aa].min()))
+        self._interval = min(self._interval, float(d.min()))
+
+    def take_interval(self) -> float:
+        v, self._interval = self._interval, math.inf
+        return v
+
+
 def run_scenario(
     sc: Scenario,
     seed: int | None = None,
@@ -106,9 +144,7 @@ def run_scenario(
     everyone = np.arange(n)
     tol = sc.tolerance_m
     last_out = np.zeros(n)  # last time each agent was outside the tolerance
-    min_aa = math.inf
-    min_ab = math.inf
-    interval_min = math.inf
+    seps = SeparationTracker(n)
     rec: dict[str, list[F64]] = {
         k: [] for k in ("t", "pa", "pb", "rh", "uh", "ut", "uid", "acc", "spd", "wg", "ms")
     }
@@ -139,25 +175,9 @@ def run_scenario(
         # --- ground truth: separations and goal errors at this tick ---
         ii, kk = np.nonzero(idx >= 0)
         jj = idx[ii, kk]
-        is_aa = jj < n
 
-        def separations(pa: F64, pb_now: F64) -> None:
-            nonlocal min_aa, min_ab, interval_min
-            if ii.size == 0:
-                return
-            other = np.where(
-                is_aa[:, None],
-                pa[np.minimum(jj, n - 1)],
-                pb_now[np.maximum(jj - n, 0)] if m else 0.0,
-            )
-            d = np.hypot(*(pa[ii] - other).T)
-            if np.any(is_aa):
-                min_aa = min(min_aa, float(d[is_aa].min()))
-            if np.any(~is_aa):
-                min_ab = min(min_ab, float(d[~is_aa].min()))
-            interval_min = min(interval_min, float(d.min()))
-
-        separations(plant.pos_m, pos_b)
+        seps.pairs(ii, jj)
+        seps.update(plant.pos_m, pos_b)
         err = np.hypot(*(plant.pos_m - goals).T)
         last_out[err > tol] = t
 
@@ -172,8 +192,7 @@ def run_scenario(
             rec["acc"].append(out.accel_mps2.copy())
             rec["spd"].append(out.speed_mps.copy())
             rec["wg"].append(np.hypot(*(wind(goals, t) - w_av).T))
-            rec["ms"].append(np.array(interval_min))
-            interval_min = math.inf
+            rec["ms"].append(np.array(seps.take_interval()))
 
         if progress is not None and t >= next_progress:
             progress(t)
@@ -189,7 +208,7 @@ def run_scenario(
             if m:
                 # class-B bodies between ticks: their exact state (cheap for these motions)
                 pos_b, _ = obst.state(ts + h)
-            separations(plant.pos_m, pos_b)
+            seps.update(plant.pos_m, pos_b)
 
     wall = time.perf_counter() - wall0
     final_err = np.hypot(*(plant.pos_m - goals).T)
@@ -212,8 +231,8 @@ def run_scenario(
         speed_mps=stack("spd"),
         wind_goal_dev_mps=stack("wg"),
         min_sep_m=stack("ms"),
-        min_sep_aa_m=min_aa,
-        min_sep_ab_m=min_ab,
+        min_sep_aa_m=seps.min_aa,
+        min_sep_ab_m=seps.min_ab,
         final_goal_error_m=final_err,
         reached=reached,
         time_to_goal_s=ttg,
