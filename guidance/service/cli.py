@@ -18,6 +18,7 @@ import argparse
 import logging
 import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -65,6 +66,14 @@ def _split(text: str | None) -> tuple[str, ...] | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        log.info("signal %d: shutting down", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
     args = _parser().parse_args(argv)
     logging.basicConfig(
         level=getattr(logging, str(args.log_level).upper(), logging.INFO),
@@ -110,17 +119,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         arm_takeoff=args.arm_takeoff,
         engage=not args.no_engage,
         record_path=record,
+        stop_event=stop,
     )
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        log.info("signal %d: shutting down", signum)
-        svc.stop_event.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
     try:
         return svc.run()
     except LinkError as exc:
+        if stop.is_set():
+            return EXIT_OK
         log.error("autopilot unreachable: %s", exc)
         return EXIT_LINK
     except SetupError as exc:

@@ -136,8 +136,9 @@ class Link(Protocol):
 
     url: str
 
-    def open(self, timeout_s: float) -> AutopilotInfo:
-        """Wait for the autopilot's heartbeat; raise LinkError naming the URL if none."""
+    def open(self, timeout_s: float, cancel: threading.Event | None = None) -> AutopilotInfo:
+        """Wait for the autopilot's heartbeat; raise LinkError naming the URL if none (or if
+        ``cancel`` is set meanwhile)."""
         ...
 
     def recv(self, timeout_s: float) -> Event | None:
@@ -215,7 +216,7 @@ class MavlinkLink:
             self._dispatch[ignored] = self._noop
 
     # -- lifecycle ----------------------------------------------------------------------------
-    def open(self, timeout_s: float) -> AutopilotInfo:
+    def open(self, timeout_s: float, cancel: threading.Event | None = None) -> AutopilotInfo:
         from pymavlink import mavutil
 
         try:
@@ -232,10 +233,13 @@ class MavlinkLink:
             raise LinkError(f"{self.url}: cannot open MAVLink connection ({exc})") from None
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
+            if cancel is not None and cancel.is_set():
+                self.close()
+                raise LinkError(f"{self.url}: cancelled while waiting for the heartbeat")
             # An udpin link learns its peer from the first packet: say hello so a udpout
             # autopilot or simulator that waits for us also starts.
             self._heartbeat_raw()
-            msg = self._raw_recv(min(0.5, max(deadline - time.monotonic(), 0.01)))
+            msg = self._raw_recv(min(0.2, max(deadline - time.monotonic(), 0.01)))
             if msg is None or msg.get_type() != "HEARTBEAT":
                 continue
             sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
@@ -458,7 +462,7 @@ class FakeLink:
         self._lock = threading.Lock()
         self.on_send: Callable[[str, Any], None] | None = None
 
-    def open(self, timeout_s: float) -> AutopilotInfo:
+    def open(self, timeout_s: float, cancel: threading.Event | None = None) -> AutopilotInfo:
         if self.no_heartbeat:
             time.sleep(min(timeout_s, 0.05))
             raise LinkError(f"{self.url}: no autopilot heartbeat within {timeout_s:g} s")

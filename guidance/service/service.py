@@ -91,6 +91,7 @@ class Service:
         law: Law | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
+        stop_event: threading.Event | None = None,
     ) -> None:
         self.cfg = cfg
         self.vcfg = cfg.vehicle(vehicle_id)
@@ -102,7 +103,7 @@ class Service:
         self.clock = clock
         self.wall = wall
         self.law = law if law is not None else make_law(cfg.law)
-        self.stop_event = threading.Event()
+        self.stop_event = stop_event if stop_event is not None else threading.Event()
         self.counters: Counter[str] = Counter()
         self.flags: set[str] = set()
         self.health = _Health()
@@ -414,7 +415,7 @@ class Service:
         """Connect, learn the vehicle, request streams, build the controller, join the bus."""
         t = self.cfg.timeouts
         warm_up(self.law)  # compile before the first sample arrives (cached on disk)
-        info = self.link.open(t.heartbeat_s)
+        info = self.link.open(t.heartbeat_s, self.stop_event)
         self.autopilot = info.autopilot
         self.health.last_heartbeat_s = self.clock()
         self._rx_thread = threading.Thread(target=self._rx_loop, name="mavlink-rx", daemon=True)
@@ -600,6 +601,8 @@ class Service:
         """Set up, engage (if asked), serve until stop_event, then shut down. Returns 0."""
         try:
             self.setup()
+            if self.stop_event.is_set():
+                return EXIT_OK
             if self.arm_takeoff_requested and not self.stop_event.is_set():
                 self.arm_takeoff()
             if self.auto_engage and not self.stop_event.is_set():

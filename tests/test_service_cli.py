@@ -1,0 +1,218 @@
+"""fts-guidance as a real process: exit codes for bad input, and a full run over real UDP and Zenoh
+(goals and status queried over Zenoh, malformed payloads counted, SIGTERM -> hold, exit 0)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from guidance.service.fakeap import MiniAutopilot
+from guidance.wire import goal_key, state_key, status_key
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "config" / "fleet-example.yaml"
+SMALL = [
+    "law.w_av=[0, 0]", "law.delta_w=0.3", "law.d_m=1.0", "law.eps_s=0.5", "law.delta_e=0.5",
+    "law.d_s=3.0", "law.R_c=10.0", "law.d_r=3.5", "law.k_1=3.0", "neighbours.max_speed_mps=5",
+    "neighbours.latency_s=0.02", "sensing.model=none", "sensing.pos_bound_m=0",
+    "sensing.vel_bound_mps=0", "fleet.geofence.north_max_m=100", "fleet.geofence.north_min_m=-100",
+    "fleet.geofence.east_max_m=100", "fleet.geofence.east_min_m=-100",
+    "vehicles=[{id: a, altitude_m: 20, goal_m: [8, 0]}, {id: b, altitude_m: 25, goal_m: [-40, 0]}]",
+]  # fmt: skip
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "guidance.service.cli", *args]
+
+
+def run_cli(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        cli(*args), capture_output=True, text=True, timeout=timeout_s, cwd=ROOT, check=False
+    )
+
+
+def test_help() -> None:
+    r = run_cli("--help")
+    assert r.returncode == 0 and "--mavlink" in r.stdout and "Exit codes" in r.stdout
+
+
+def test_malformed_yaml_exit_2_with_file_and_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("schema_version: 1\nfleet:\n  name: [unclosed\n")
+    r = run_cli("--config", str(bad), "--vehicle", "v0", "--mavlink", "udpin:127.0.0.1:9")
+    assert r.returncode == 2 and f"{bad}:" in r.stderr and "not valid YAML" in r.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "text"),
+    [
+        (["--vehicle", "nope"], "--vehicle = 'nope'"),
+        (["--vehicle", "v0", "--set", "law.mu=-1"], "law.mu"),
+        (["--vehicle", "v0", "--set", "neighbours.stale_sec=1"], "unknown key"),
+        (["--vehicle", "v0", "--set", "oops"], "must be key=value"),
+    ],
+)
+def test_config_errors_exit_2(args: list[str], text: str) -> None:
+    r = run_cli("--config", str(EXAMPLE), "--mavlink", "udpin:127.0.0.1:9", "--no-zenoh", *args)
+    assert r.returncode == 2 and text in r.stderr, r.stderr
+
+
+def test_unreachable_autopilot_exit_3_fast() -> None:
+    url = f"tcp:127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    t0 = time.monotonic()
+    r = run_cli("--config", str(EXAMPLE), "--vehicle", "v0", "--mavlink", url, "--no-zenoh",
+                "--set", "records.dir=''")  # fmt: skip
+    assert r.returncode == 3 and url in r.stderr
+    assert time.monotonic() - t0 < 30.0
+
+
+def test_silent_autopilot_exit_3_after_timeout() -> None:
+    url = f"udpin:127.0.0.1:{free_port()}"
+    r = run_cli("--config", str(EXAMPLE), "--vehicle", "v0", "--mavlink", url, "--no-zenoh",
+                "--set", "timeouts.heartbeat_s=1", "--set", "records.dir=''")  # fmt: skip
+    assert r.returncode == 3 and "no autopilot heartbeat within 1 s" in r.stderr
+
+
+def test_malformed_zenoh_endpoint_exit_5() -> None:
+    r = run_cli("--config", str(EXAMPLE), "--vehicle", "v0", "--mavlink", "udpin:127.0.0.1:9",
+                "--zenoh", "nonsense", "--set", "records.dir=''")  # fmt: skip
+    assert r.returncode == 5 and "nonsense" in r.stderr
+
+
+@pytest.fixture
+def zsession() -> Iterator[tuple[zenoh.Session, str]]:
+    port = free_port(socket.SOCK_STREAM)
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    s = zenoh.open(conf)
+    try:
+        yield s, f"tcp/127.0.0.1:{port}"
+    finally:
+        s.close()
+
+
+def zquery(s: zenoh.Session, key: str, req: object, timeout_s: float = 2.0) -> dict[str, object]:
+    for reply in s.get(key, payload=json.dumps(req), timeout=timeout_s):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())  # type: ignore[no-any-return]
+    return {}
+
+
+def wait_for(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def test_full_run_goals_status_bad_payloads_and_sigterm(
+    zsession: tuple[zenoh.Session, str], tmp_path: Path
+) -> None:
+    s, endpoint = zsession
+    port = free_port()
+    ap = MiniAutopilot(f"udpout:127.0.0.1:{port}").start()
+    record = tmp_path / "a.csv"
+    args = ["--config", str(EXAMPLE), "--vehicle", "a", "--mavlink", f"udpin:127.0.0.1:{port}",
+            "--zenoh", endpoint, "--record", str(record)]  # fmt: skip
+    for x in SMALL:
+        args += ["--set", x]
+    proc = subprocess.Popen(cli(*args), cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: zquery(s, status_key("demo", "a"), {}, 0.5).get("active") is True,
+                 30.0, "engaged")  # fmt: skip
+        for bad, reason in (
+            ({"north_m": float("nan"), "east_m": 0.0}, "not finite"),
+            ({"north_m": 500.0, "east_m": 0.0}, "outside the geofence"),
+            ({"east_m": 0.0}, "bad request"),
+        ):
+            ack = zquery(s, goal_key("demo", "a"), bad)
+            assert ack["accepted"] is False and reason in str(ack["reason"])
+        pub = s.declare_publisher(state_key("demo", "junk"))
+        for junk in (b"", b"\x01\x00", b"\x07" * 40):
+            pub.put(junk)
+        ack = zquery(s, goal_key("demo", "a"), {"north_m": -3.0, "east_m": 2.0})
+        assert ack["accepted"] is True
+        wait_for(
+            lambda: float(zquery(s, status_key("demo", "a"), {}, 0.5)["distance_to_goal_m"]) < 0.5,  # type: ignore[arg-type]
+            20.0,
+            "goal",
+        )
+        assert abs(ap.pos[0] + 3.0) < 0.7 and abs(ap.pos[1] - 2.0) < 0.7
+        st = zquery(s, status_key("demo", "a"), {})
+        assert st["autopilot"] == "px4" and st["mode"] == "OFFBOARD" and st["armed"] is True
+        assert st["counters"]["neighbours.rejected"] == 3  # type: ignore[index]
+        assert st["counters"]["goal_refused"] == 3  # type: ignore[index]
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(20.0)
+        assert rc == 0
+        assert ap.mode == (4 << 16) | (3 << 24)  # AUTO.LOITER
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5.0)
+        ap.close()
+    assert record.exists() and record.read_text().count("\n") > 50
+    assert proc.stderr is not None
+    err = proc.stderr.read()
+    assert "Traceback" not in err and "vehicle handed to AUTO.LOITER" in err
+
+
+def port_taken(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return True
+        return False
+
+
+def test_sigint_while_waiting_for_heartbeat_exits_promptly() -> None:
+    port = free_port()
+    url = f"udpin:127.0.0.1:{port}"
+    proc = subprocess.Popen(
+        cli(
+            "--config",
+            str(EXAMPLE),
+            "--vehicle",
+            "v0",
+            "--mavlink",
+            url,
+            "--no-zenoh",
+            "--set",
+            "records.dir=''",
+        ),
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ},
+    )
+    try:
+        wait_for(lambda: port_taken(port), 30.0, "the link to be open")
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(20.0)
+        assert time.monotonic() - t0 < 3.0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5.0)
+    assert rc == 0
