@@ -221,6 +221,7 @@ class VehicleBase:
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_capabilities,
         }
         self._tick_cache: dict[str, Any] = {}
+        self._after_ack: list[Any] = []
 
     # ------------------------------------------------------------------ dialect hooks
     def custom_mode(self) -> int:
@@ -282,7 +283,9 @@ class VehicleBase:
         return not self.armed and self.arm_refusal(t_s) is None
 
     def enter_hold(self, t_s: float) -> None:
-        self.hold_ne = self.pos_ne
+        # Hold at the stopping point p + v / k: v = k (p_hold - p) starts at the current velocity.
+        k = self.cfg.hold_gain_per_s
+        self.hold_ne = (self.pos_ne[0] + self.vel_ne[0] / k, self.pos_ne[1] + self.vel_ne[1] / k)
         self.hold_z_m = self.z_m
         self.behaviour = GROUND if self.landed else HOLD
 
@@ -339,8 +342,11 @@ class VehicleBase:
     def _run_command(self, cmd: Command, link: LinkBase, t_s: float) -> None:
         self.stats["commands"] += 1
         fn = self._commands.get(cmd.command)
+        self._after_ack = []
         result = UNSUPPORTED if fn is None else fn(cmd, link, t_s)
         self.ack(link, cmd.command, result, cmd.src_system, cmd.src_component, t_s)
+        for msg in self._after_ack:  # the requested message follows its COMMAND_ACK
+            link.send_msg(msg, t_s)
 
     def ack(
         self, link: LinkBase, command: int, result: int, sysid: int, compid: int, t: float
@@ -429,8 +435,8 @@ class VehicleBase:
         if name is None or name not in self._builders:
             return DENIED
         hz = link.streams.rate_hz(name)
-        link.send_msg(
-            mavlink.MAVLink_message_interval_message(mid, int(1e6 / hz) if hz > 0 else -1), t_s
+        self._after_ack.append(
+            mavlink.MAVLink_message_interval_message(mid, int(1e6 / hz) if hz > 0 else -1)
         )
         return ACCEPTED
 
@@ -442,11 +448,11 @@ class VehicleBase:
         msg = builder(t_s)
         if msg is None:
             return TEMP_REJECTED
-        link.send_msg(msg, t_s)
+        self._after_ack.append(msg)
         return ACCEPTED
 
     def _cmd_request_capabilities(self, cmd: Command, link: LinkBase, t_s: float) -> int:
-        link.send_msg(self._autopilot_version(t_s), t_s)
+        self._after_ack.append(self._autopilot_version(t_s))
         return ACCEPTED
 
     # ------------------------------------------------------------------ control

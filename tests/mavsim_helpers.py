@@ -1,0 +1,152 @@
+"""Helpers for the fts-sim tests: free ports, a running simulator, a pymavlink client."""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim_bridge.mavsim.config import SimConfig
+from sim_bridge.mavsim.server import SimServer, World, builtin_world
+
+NAN = float("nan")
+VEL_ACC_YAWRATE = 0x0407  # 1031: velocity + acceleration + yaw rate
+VEL_ONLY = 3527  # velocity only (no yaw, no yaw rate)
+VEL_XY_ALT = 3555  # vx, vy and z position (altitude), no yaw, no yaw rate
+
+
+def free_udp_base(n: int, start: int = 30000) -> int:
+    """A port base b with b .. b+n-1 free for UDP on 127.0.0.1."""
+    for base in range(start, 60000, n + 7):
+        socks = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free UDP port range")
+
+
+def sim_config(dialect: str, n: int, **kw: Any) -> SimConfig:
+    if dialect == "px4":
+        base = free_udp_base(n + 1)
+        kw.setdefault("px4_offboard_remote_base", base)
+        kw.setdefault("px4_gcs_remote_port", base + n)
+        kw.setdefault("px4_offboard_local_base", 0)
+        kw.setdefault("px4_gcs_local_base", 0)
+    else:
+        kw.setdefault("ap_tcp_base", 0)
+    return SimConfig(dialect=dialect, **kw)  # type: ignore[arg-type]
+
+
+@contextmanager
+def running_sim(
+    dialect: str, n: int = 1, world: World | None = None, **kw: Any
+) -> Iterator[SimServer]:
+    server = SimServer(world or builtin_world(n, calm=True), sim_config(dialect, n, **kw))
+    server.open()
+    th, stop = server.start_thread()
+    try:
+        yield server
+    finally:
+        stop.set()
+        th.join(5.0)
+        server.close()
+
+
+@contextmanager
+def client(url: str) -> Iterator[Any]:
+    conn = mavutil.mavlink_connection(
+        url, source_system=255, source_component=190, dialect="common"
+    )
+    try:
+        yield conn
+    finally:
+        conn.close()
+
+
+def wait_msg(
+    conn: Any, mtype: str, timeout_s: float = 5.0, cond: Callable[[Any], bool] | None = None
+) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = conn.recv_match(type=mtype, blocking=True, timeout=0.2)
+        if m is not None and (cond is None or cond(m)):
+            return m
+    raise TimeoutError(f"no {mtype} within {timeout_s} s")
+
+
+def wait_until(pred: Callable[[], bool], timeout_s: float = 5.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        time.sleep(0.01)
+    raise TimeoutError(f"{what} not met within {timeout_s} s")
+
+
+def command(conn: Any, sysid: int, cmd: int, *params: float, timeout_s: float = 3.0) -> int:
+    p = [*params, *([0.0] * (7 - len(params)))]
+    conn.mav.command_long_send(sysid, 1, cmd, 0, *p)
+    ack = wait_msg(conn, "COMMAND_ACK", timeout_s, lambda m: m.command == cmd)
+    return int(ack.result)
+
+
+def send_sp(
+    conn: Any,
+    sysid: int,
+    type_mask: int,
+    frame: int = 1,
+    x: float = NAN,
+    y: float = NAN,
+    z: float = NAN,
+    vx: float = 0.0,
+    vy: float = 0.0,
+    vz: float = 0.0,
+    ax: float = 0.0,
+    ay: float = 0.0,
+    az: float = 0.0,
+    yaw: float = 0.0,
+    yaw_rate: float = 0.0,
+) -> None:
+    conn.mav.set_position_target_local_ned_send(
+        0, sysid, 1, frame, type_mask, x, y, z, vx, vy, vz, ax, ay, az, yaw, yaw_rate
+    )
+
+
+def px4_mode_params(mode: str) -> tuple[float, float, float]:
+    from sim_bridge.mavsim.dialect_px4 import MODES
+
+    main, sub = MODES[mode]
+    return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub)
+
+
+def finite(*xs: float) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+def stream_for(conn: Any, seconds: float, send: Callable[[], None], rate_hz: float = 20.0) -> None:
+    """Call ``send`` at ``rate_hz`` for ``seconds`` (deadline-paced), draining input meanwhile."""
+    period = 1.0 / rate_hz
+    t_end = time.monotonic() + seconds
+    nxt = time.monotonic()
+    while nxt < t_end:
+        send()
+        nxt += period
+        while True:
+            left = nxt - time.monotonic()
+            if left <= 0:
+                break
+            conn.recv_match(blocking=True, timeout=min(left, 0.02))
