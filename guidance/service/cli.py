@@ -75,6 +75,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     args = _parser().parse_args(argv)
+    # The control tick waits for the GIL when Zenoh callbacks run: a 1 ms switch interval (5 ms
+    # by default) bounds that wait, which is most of the p99 sample-to-setpoint latency.
+    sys.setswitchinterval(0.001)
     logging.basicConfig(
         level=getattr(logging, str(args.log_level).upper(), logging.INFO),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

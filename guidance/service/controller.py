@@ -144,7 +144,7 @@ class Controller:
             flags |= FLAG_RESTARTED
             dt = 0.0
         else:
-            self.observer = self.observer.advance(self.law.c, y, dt)
+            self.observer = self.observer.advance(self.law, y, dt)
         ob = self.observer
         self.counters["ticks"] += 1
         neighbours, lost_near = neighbours_at(_t2(ob.r_hat_m[0]))

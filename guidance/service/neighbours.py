@@ -72,7 +72,10 @@ class NeighbourTable:
         self.rule = rule
         self.sensing = sensing
         self._lock = threading.Lock()
-        self._latest: dict[str, tuple[NeighbourState, float]] = {}
+        # latest value per id, one row each: north, east, vn, ve, stamp_s, received_at, seq
+        self._rows: dict[str, int] = {}
+        self._ids: list[str] = []
+        self._data = np.zeros((16, 7), dtype=np.float64)
         self._target_index: dict[str, int] = {}
         self.counters: Counter[str] = Counter()
 
@@ -92,73 +95,76 @@ class NeighbourTable:
             self.counters["own"] += 1
             return
         with self._lock:
-            held = self._latest.get(st.id)
-            if held is not None and (
-                st.stamp_s < held[0].stamp_s
-                or (st.stamp_s == held[0].stamp_s and st.seq <= held[0].seq)
-            ):
-                self.counters["old"] += 1
-                return
-            self._latest[st.id] = (st, now_s)
+            row = self._rows.get(st.id)
+            if row is not None:
+                stamp, seq = self._data[row, 4], self._data[row, 6]
+                if st.stamp_s < stamp or (st.stamp_s == stamp and st.seq <= seq):
+                    self.counters["old"] += 1
+                    return
+            else:
+                row = len(self._ids)
+                if row == self._data.shape[0]:
+                    self._data = np.concatenate([self._data, np.zeros_like(self._data)])
+                self._rows[st.id] = row
+                self._ids.append(st.id)
+            self._data[row] = (
+                st.north_m,
+                st.east_m,
+                st.vn_mps,
+                st.ve_mps,
+                st.stamp_s,
+                now_s,
+                st.seq,
+            )
         self.counters["accepted"] += 1
 
     # -- control side ---------------------------------------------------------------------------
     def snapshot(self, self_pos_m: tuple[float, float], now_s: float) -> Snapshot:
+        """Freeze the table around self_pos_m at now_s (vectorised over the bodies held)."""
         with self._lock:
-            items = list(self._latest.items())
+            n_items = len(self._ids)
+            raw = self._data[:n_items].copy()
+            ids_all = list(self._ids)
         rule, R_c = self.rule, self.R_c
-        pos: list[tuple[float, float]] = []
-        vel: list[tuple[float, float]] = []
-        ids: list[str] = []
-        lost_near: list[str] = []
-        n_stale = 0
-        nearest_id, nearest = None, math.inf
-        max_age = 0.0
-        forget: list[str] = []
+        if n_items == 0:
+            return Snapshot(Neighbours.empty(1), (), 0, 0, (), None, math.inf, 0.0)
         sx, sy = self_pos_m
-        for vid, (st, received_at) in items:
-            age = max(now_s - st.stamp_s, now_s - received_at, 0.0)
-            max_age = max(max_age, age)
-            if age > rule.forget_s:
-                forget.append(vid)
-                continue
-            if age > rule.hold_s:
-                d_last = math.hypot(sx - st.north_m, sy - st.east_m)
-                if d_last - age * rule.max_speed_mps <= R_c:
-                    lost_near.append(vid)
-                continue
-            px = st.north_m + st.vn_mps * age
-            py = st.east_m + st.ve_mps * age
-            dx, dy = sx - px, sy - py
-            d = math.hypot(dx, dy)
-            if age > rule.stale_s:
-                n_stale += 1
-                grow = min((age - rule.stale_s) * rule.max_speed_mps, d)
-                if d > 0.0:
-                    px += dx / d * grow
-                    py += dy / d * grow
-                d -= grow
-            if d < nearest:
-                nearest, nearest_id = d, vid
-            if d > R_c:
-                continue
-            ids.append(vid)
-            pos.append((px, py))
-            vel.append((st.vn_mps, st.ve_mps))
+        age = np.maximum(np.maximum(now_s - raw[:, 4], now_s - raw[:, 5]), 0.0)
+        max_age = float(age.max())
+        live = age <= rule.hold_s
+        # lost: quiet beyond hold_s; brake if it could now be within R_c
+        lost = (age > rule.hold_s) & (age <= rule.forget_s)
+        d_last = np.hypot(sx - raw[:, 0], sy - raw[:, 1])
+        lost_near = tuple(
+            sorted(
+                ids_all[i]
+                for i in np.flatnonzero(lost & (d_last - age * rule.max_speed_mps <= R_c))
+            )
+        )
+        # fresh and stale: extrapolate with the last velocity over the age
+        px = raw[:, 0] + raw[:, 2] * age
+        py = raw[:, 1] + raw[:, 3] * age
+        dx, dy = sx - px, sy - py
+        d = np.hypot(dx, dy)
+        stale = live & (age > rule.stale_s)
+        # stale: the nearest point of its uncertainty disc, radius (age - stale_s) x v_max
+        grow = np.where(stale, np.minimum((age - rule.stale_s) * rule.max_speed_mps, d), 0.0)
+        unit = np.where(d > 0.0, 1.0 / np.where(d > 0.0, d, 1.0), 0.0)
+        px = px + dx * unit * grow
+        py = py + dy * unit * grow
+        d = d - grow
+        nearest_id, nearest = None, math.inf
+        if live.any():
+            j = int(np.argmin(np.where(live, d, np.inf)))
+            nearest_id, nearest = ids_all[j], float(d[j])
+        keep = np.flatnonzero(live & (d <= R_c))
+        forget = [ids_all[i] for i in np.flatnonzero(age > rule.forget_s)]
         if forget:
-            with self._lock:
-                for vid in forget:
-                    held = self._latest.get(vid)
-                    if (
-                        held is not None
-                        and max(now_s - held[0].stamp_s, now_s - held[1]) > rule.forget_s
-                    ):
-                        del self._latest[vid]
-                        log.warning("forgot neighbour %s: silent for > %g s", vid, rule.forget_s)
-                        self.counters["forgotten"] += 1
-        k = len(ids)
-        p = np.array(pos, dtype=np.float64).reshape(1, k, 2)
-        v = np.array(vel, dtype=np.float64).reshape(1, k, 2)
+            self._forget(forget, now_s)
+        k = len(keep)
+        p = np.stack([px[keep], py[keep]], axis=1).reshape(1, k, 2)
+        v = raw[keep][:, 2:4].reshape(1, k, 2)
+        ids = tuple(ids_all[i] for i in keep)
         if self.sensing is not None and k:
             for vid in ids:
                 self._target_index.setdefault(vid, len(self._target_index))
@@ -168,18 +174,37 @@ class NeighbourTable:
             v = v + ev
         return Snapshot(
             Neighbours(p, v, np.ones((1, k), dtype=bool)),
-            tuple(ids),
-            len(items),
-            n_stale,
-            tuple(sorted(lost_near)),
+            ids,
+            n_items,
+            int(stale.sum()),
+            lost_near,
             nearest_id,
             nearest,
             max_age,
         )
 
+    def _forget(self, ids: list[str], now_s: float) -> None:
+        with self._lock:
+            for vid in ids:
+                row = self._rows.get(vid)
+                if row is None:
+                    continue
+                stamp, received = self._data[row, 4], self._data[row, 5]
+                if max(now_s - stamp, now_s - received) <= self.rule.forget_s:
+                    continue  # it spoke again meanwhile
+                last = len(self._ids) - 1  # move the last row into the hole
+                self._data[row] = self._data[last]
+                moved = self._ids[last]
+                self._ids[row] = moved
+                self._rows[moved] = row
+                self._ids.pop()
+                del self._rows[vid]
+                log.warning("forgot neighbour %s: silent for > %g s", vid, self.rule.forget_s)
+                self.counters["forgotten"] += 1
+
     def ages(self, now_s: float) -> dict[str, float]:
         with self._lock:
             return {
-                vid: max(now_s - st.stamp_s, now_s - r, 0.0)
-                for vid, (st, r) in self._latest.items()
+                vid: round(max(now_s - self._data[i, 4], now_s - self._data[i, 5], 0.0), 3)
+                for vid, i in self._rows.items()
             }

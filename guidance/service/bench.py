@@ -1,0 +1,196 @@
+"""Suite ``loop`` of fts-bench: sample-to-setpoint latency and CPU share of one fts-guidance process.
+
+A real ``fts-guidance`` process (``python -m guidance.service.cli``) flies against an in-bench
+MAVLink peer (``fakeap.MiniAutopilot``, UDP loopback) and a Zenoh session that publishes K
+neighbour states (inside R_c) at the control rate. The bench sends LOCAL_POSITION_NED at 50 Hz
+and times each one until its SET_POSITION_TARGET_LOCAL_NED arrives back: the whole path (socket,
+pymavlink parse, observer, neighbour snapshot, law, mapping, pack, socket), both directions
+through the kernel. Each sample is tagged by its altitude (the setpoint's v_down = gain x
+altitude error is unique per sample), so re-sends of the streamer are never mistaken for it.
+
+``loop_cpu_share``: CPU time (user + system, all threads, Zenoh's included) of the process over
+wall time, at 50 Hz with 50 neighbours. 1.0 is one core.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from ..wire import KIND_VEHICLE, NeighbourState, state_key, status_key
+from .fakeap import DEFAULT_ORIGIN as O
+from .fakeap import MiniAutopilot
+
+RATE_HZ = 50.0
+ALT_M = 20.0
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _config(path: Path) -> None:
+    cfg = {
+        "schema_version": 1,
+        "fleet": {
+            "name": "bench",
+            "origin": {"lat_deg": O.lat_deg, "lon_deg": O.lon_deg, "alt_m": O.alt_m},
+        },
+        "vehicles": [{"id": "me", "altitude_m": ALT_M, "goal_m": [300.0, 200.0]}],
+        # the setpoint streamer re-sends only when no fresh setpoint went out for a period
+        "rates": {"setpoint_hz": 10.0},
+        "timeouts": {"engage_stream_s": 1.1, "command_stale_s": 1.0, "sample_s": 1.0},
+        "records": {"dir": ""},
+        "law": {"w_av": [0.0, 0.0], "delta_w": 0.5},
+    }
+    path.write_text(yaml.safe_dump(cfg))
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _zenoh(listen: str) -> Any:
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([listen]))
+    return zenoh.open(conf)
+
+
+def _status(session: Any) -> dict[str, Any]:
+    for reply in session.get(status_key("bench", "me"), timeout=0.5):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())  # type: ignore[no-any-return]
+    return {}
+
+
+def _case(k: int, n_samples: int, measure_cpu: bool) -> tuple[list[float], float | None]:
+    udp = _free_port(socket.SOCK_DGRAM)
+    endpoint = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+    session = _zenoh(endpoint)
+    ap = MiniAutopilot(f"udpout:127.0.0.1:{udp}", rate_hz=RATE_HZ, pos_ned_m=(0.0, 0.0, -ALT_M))
+    ap.send_positions = False  # the bench sends them, one at a time, from a fixed position
+    ap.step_once = lambda dt_s: None  # type: ignore[method-assign]
+    arrivals: dict[int, float] = {}
+    lock = threading.Lock()
+
+    def on_setpoint(t: float, msg: Any) -> None:
+        tag = round(-float(msg.vz) * 1e4)  # v_down = 1.0 x (down_target - down) = -tag x 1e-4
+        with lock:
+            arrivals.setdefault(tag, t)
+
+    ap.on_setpoint = on_setpoint
+    ap.start()
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = Path(tmp) / "bench.yaml"
+        _config(cfg)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "guidance.service.cli", "--config", str(cfg), "--vehicle",
+             "me", "--mavlink", f"udpin:127.0.0.1:{udp}", "--zenoh", endpoint,
+             "--log-level", "WARNING"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        try:
+            rng = np.random.default_rng(k)
+            ang = rng.uniform(0, 2 * np.pi, k)
+            rad = rng.uniform(40.0, 95.0, k)
+            nb = np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
+            pubs = [session.declare_publisher(state_key("bench", f"n{j}")) for j in range(k)]
+            seq = 0
+
+            def publish_neighbours() -> None:
+                nonlocal seq
+                seq += 1
+                now = time.time()
+                for j, pub in enumerate(pubs):
+                    st = NeighbourState(f"n{j}", KIND_VEHICLE, seq, now, nb[j, 0], nb[j, 1],
+                                        -ALT_M, 0.5, -0.5)  # fmt: skip
+                    pub.put(st.encode())
+
+            def send(tag: int) -> float:
+                ap.pos = [0.0, 0.0, -ALT_M + tag * 1e-4]  # v_down tag: see on_setpoint
+                t = time.monotonic()
+                ap.send_position()
+                ap.t_ms += 20
+                return t
+
+            # warm up: samples until it is engaged (streams, OFFBOARD)
+            deadline = time.monotonic() + 60.0
+            tag = 1
+            while time.monotonic() < deadline and proc.poll() is None:
+                publish_neighbours()
+                send(tag)
+                tag = tag % 400 + 1
+                time.sleep(1.0 / RATE_HZ)
+                if tag % 25 == 0 and _status(session).get("active"):
+                    break
+            else:
+                raise RuntimeError(f"fts-guidance did not engage (exit {proc.poll()})")
+            sent: dict[int, float] = {}
+            lat: list[float] = []
+            cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
+            next_t = time.monotonic()
+            for i in range(n_samples):
+                tag = 1000 + (i % 4000)  # unique within the window a reply can come back in
+                publish_neighbours()
+                with lock:
+                    arrivals.pop(tag, None)
+                sent[tag] = send(tag)
+                next_t += 1.0 / RATE_HZ
+                time.sleep(max(next_t - time.monotonic(), 0.0))
+                with lock:
+                    for t_tag, t_arr in list(arrivals.items()):
+                        if t_tag in sent:
+                            lat.append((t_arr - sent.pop(t_tag)) * 1e6)
+                            del arrivals[t_tag]
+            cpu = (_cpu_s(proc.pid) - cpu0) / (time.monotonic() - wall0) if measure_cpu else None
+            return lat, cpu
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(20.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5.0)
+            ap.close()
+            session.close()
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    """{"loop_latency_us": {"0": {"p50", "p99"}, "10": ..., "50": ...}, "loop_cpu_share": x}."""
+    n = 250 if quick else 1500
+    out: dict[str, Any] = {"loop_latency_us": {}}
+    for k in (0, 10, 50):
+        lat, cpu = _case(k, n, measure_cpu=(k == 50))
+        if not lat:
+            raise RuntimeError(f"no setpoint came back with {k} neighbours")
+        a = np.array(lat)
+        out["loop_latency_us"][str(k)] = {
+            "p50": round(float(np.percentile(a, 50)), 1),
+            "p99": round(float(np.percentile(a, 99)), 1),
+            "n": len(lat),
+        }
+        if cpu is not None:
+            out["loop_cpu_share"] = round(cpu, 4)
+    return out
+
+
+if __name__ == "__main__":
+    print(json.dumps(run(quick="--quick" in sys.argv), indent=2))
