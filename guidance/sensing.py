@@ -29,9 +29,13 @@ SENSING_MODELS = ("none", "uniform", "bias", "walk")
 
 def _disc(rng: np.random.Generator, shape: tuple[int, ...], radius: float) -> F64:
     """Uniform samples over a disc of the given radius: shape + (2,)."""
-    ang = rng.uniform(0.0, 2.0 * np.pi, shape)
-    rad = radius * np.sqrt(rng.uniform(0.0, 1.0, shape))
-    return np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=-1)
+    u = rng.random((2, *shape))
+    ang = (2.0 * np.pi) * u[0]
+    rad = radius * np.sqrt(u[1])
+    out = np.empty((*shape, 2))
+    out[..., 0] = rad * np.cos(ang)
+    out[..., 1] = rad * np.sin(ang)
+    return out
 
 
 def _clip(x: F64, bound: float) -> F64:

@@ -148,7 +148,9 @@ def run_scenario(
     rec: dict[str, list[F64]] = {
         k: [] for k in ("t", "pa", "pb", "rh", "uh", "ut", "uid", "acc", "spd", "wg", "ms")
     }
-    guard = dict.fromkeys(FLAG_NAMES.values(), 0)
+    flag_bits = np.array(list(FLAG_NAMES), dtype=np.int64)
+    guard_counts = np.zeros(len(flag_bits), np.int64)
+    flags_seen = np.zeros(n, np.int64)
     wall0 = time.perf_counter()
     next_progress = 1.0
     t = 0.0
@@ -167,8 +169,10 @@ def run_scenario(
         nb.pos_m[...] += dpos
         nb.vel_mps[...] += dvel
         out, mem = law(obs.r_hat_m, obs.u_hat_mps, obs.e_m, goals, nb, dt, mem)
-        for bit, name in FLAG_NAMES.items():
-            guard[name] += int(np.count_nonzero(out.flags & bit))
+        flags_seen |= out.flags
+        if flags_seen.any():
+            bits = (out.flags[:, None] & flag_bits[None, :]) != 0
+            guard_counts += bits.sum(axis=0)
         obs = obs.with_command(out.accel_mps2)
         vel_sp, acc_sp = setpoint_from_state(obs.u_hat_mps, out.accel_mps2, p.w_av_vec)
 
@@ -239,7 +243,9 @@ def run_scenario(
         sim_time_s=t,
         wall_time_s=wall,
         agent_steps=(k + 1) * n,
-        guard_ticks=guard,
+        guard_ticks={
+            name: int(c) for name, c in zip(FLAG_NAMES.values(), guard_counts, strict=True)
+        },
         violations=check_assumptions(sc),
         obstacle_ids=obst.ids,
     )

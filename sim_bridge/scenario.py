@@ -155,9 +155,12 @@ class Violation:
         return f"{self.assumption}: {self.detail}"
 
 
-def _min_pair(points: np.ndarray) -> tuple[float, int, int]:
+def _min_pair(points: np.ndarray, first: int | None = None) -> tuple[float, int, int]:
+    """Closest pair (distance, i, j); with ``first``, only pairs whose i < first."""
     best = (math.inf, -1, -1)
     for i, j in itertools.combinations(range(len(points)), 2):
+        if first is not None and i >= first:
+            continue
         d = float(np.hypot(*(points[i] - points[j])))
         if d < best[0]:
             best = (d, i, j)
@@ -173,7 +176,7 @@ def check_assumptions(sc: Scenario, sample_hz: float = 1.0) -> list[Violation]:
     pos_b0, _ = obst.state(0.0)
     starts = np.vstack([sc.starts(), pos_b0])
     all_ids = ids + list(obst.ids)
-    d, i, j = _min_pair(starts)
+    d, i, j = _min_pair(starts, first=len(ids))  # pairs with a class-A agent (B-B is Assumption 5)
     if d <= p.d_s:
         out.append(
             Violation(
@@ -193,11 +196,11 @@ def check_assumptions(sc: Scenario, sample_hz: float = 1.0) -> list[Violation]:
     if obst.count:
         times = np.arange(0.0, sc.duration_s + 1e-9, 1.0 / sample_hz)
         close_pairs = 0
-        near_goal = 0
+        near_goal_t = np.zeros(len(times), bool)
         worst_bb = math.inf
         worst_goal = math.inf
         goals = sc.goals()
-        for t in times:
+        for ti, t in enumerate(times):
             pb, _ = obst.state(float(t))
             if obst.count > 1:
                 dd = np.linalg.norm(pb[:, None] - pb[None], axis=-1)
@@ -207,9 +210,12 @@ def check_assumptions(sc: Scenario, sample_hz: float = 1.0) -> list[Violation]:
                 close_pairs += m <= 2 * p.d_s
             dg = float(np.linalg.norm(pb[:, None] - goals[None], axis=-1).min())
             worst_goal = min(worst_goal, dg)
-            near_goal += dg < p.R_c + p.delta_e
+            near_goal_t[ti] = dg < p.R_c + p.delta_e
         frac_bb = close_pairs / len(times)
-        frac_g = near_goal / len(times)
+        # "for almost all t" (Remark 5: obstacles do not *remain* near the goals): a pass over
+        # a goal is transient; a violation is one that persists into the last fifth of the run.
+        tail = times >= 0.8 * sc.duration_s
+        frac_tail = float(np.mean(near_goal_t[tail])) if tail.any() else 0.0
         if frac_bb > 0.05:
             out.append(
                 Violation(
@@ -217,11 +223,11 @@ def check_assumptions(sc: Scenario, sample_hz: float = 1.0) -> list[Violation]:
                     f"class-B bodies within 2 d_s = {2 * p.d_s} m of each other {100 * frac_bb:.0f}% of the time (closest {worst_bb:.1f} m)",
                 )
             )
-        if frac_g > 0.05:
+        if frac_tail > 0.05:
             out.append(
                 Violation(
                     "Assumption 5 (goals clear)",
-                    f"a class-B body within R_c + delta_e = {p.R_c + p.delta_e} m of a goal {100 * frac_g:.0f}% of the time (closest {worst_goal:.1f} m)",
+                    f"a class-B body stays within R_c + delta_e = {p.R_c + p.delta_e} m of a goal ({100 * frac_tail:.0f}% of the last fifth of the run; closest {worst_goal:.1f} m)",
                 )
             )
     return out

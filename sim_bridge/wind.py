@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from guidance.errors import ConfigError
@@ -22,6 +23,42 @@ PERIOD_M = 200.0  # eq. (42): w(x +- 200, y +- 200, t) = w(x, y, t)
 
 class WindBoundError(ConfigError):
     """A wind field exceeds the stated bound |w - w_av| <= delta_w."""
+
+
+_KINDS = {"constant": 0, "spatial": 1, "spatiotemporal": 2}
+
+
+@njit(cache=True)
+def _wind_kernel(
+    p: F64,
+    t: float,
+    kind: int,
+    wx: float,
+    wy: float,
+    ox: float,
+    oy: float,
+    s: float,
+    drift: float,
+    omega: float,
+    out: F64,
+) -> None:
+    k = math.pi / (PERIOD_M / 2.0)  # one period per 200 m (eq. 42)
+    for i in range(p.shape[0]):
+        if kind == 0:
+            out[i, 0] = wx + ox
+            out[i, 1] = wy + oy
+            continue
+        if kind == 1:
+            ax = k * p[i, 0]
+            ay = k * p[i, 1]
+            ph = 0.0
+        else:
+            ax = k * (p[i, 0] - drift * t)
+            ay = k * (p[i, 1] + 0.5 * drift * t)
+            ph = omega * t
+        # (sin a cos b, cos a sin b) has norm <= 1 (sin^2 a cos^2 b + cos^2 a sin^2 b <= 1)
+        out[i, 0] = wx + s * math.sin(ax + ph) * math.cos(ay)
+        out[i, 1] = wy + s * math.cos(ax + ph) * math.sin(ay)
 
 
 @dataclass(frozen=True)
@@ -50,30 +87,23 @@ class WindField:
         self.check_bound()
 
     def __call__(self, pos_m: F64, t_s: float) -> F64:
-        p = np.asarray(pos_m, dtype=np.float64)
-        w = np.empty_like(p)
-        w[:, 0] = self.w_av[0]
-        w[:, 1] = self.w_av[1]
-        if self.kind == "constant":
-            w[:, 0] += self.offset[0]
-            w[:, 1] += self.offset[1]
-            return w
-        k = math.pi / (PERIOD_M / 2.0)  # one period per 200 m
-        if self.kind == "spatial":
-            ax = k * p[:, 0]
-            ay = k * p[:, 1]
-            ph = 0.0
-        else:
-            ax = k * (p[:, 0] - self.drift_mps * t_s)
-            ay = k * (p[:, 1] + 0.5 * self.drift_mps * t_s)
-            ph = self.omega_rad_s * t_s
-        # (sin a cos b, cos a sin b) has norm <= 1 (sin^2 a cos^2 b + cos^2 a sin^2 b <= 1).
-        gx = np.sin(ax + ph) * np.cos(ay)
-        gy = np.cos(ax + ph) * np.sin(ay)
-        s = self.delta_w * self.amplitude
-        w[:, 0] += s * gx
-        w[:, 1] += s * gy
-        return w
+        p = np.ascontiguousarray(pos_m, dtype=np.float64)
+        out = np.empty_like(p)
+        kind = _KINDS[self.kind]
+        _wind_kernel(
+            p,
+            float(t_s),
+            kind,
+            self.w_av[0],
+            self.w_av[1],
+            self.offset[0],
+            self.offset[1],
+            self.delta_w * self.amplitude,
+            self.drift_mps,
+            self.omega_rad_s,
+            out,
+        )
+        return out
 
     def check_bound(self, samples: int = 41, times: tuple[float, ...] = (0.0, 7.3, 123.0)) -> None:
         """Sample one period (and a few times) and refuse if |w - w_av| > delta_w anywhere."""

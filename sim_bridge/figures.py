@@ -1,0 +1,725 @@
+"""Figures of a run directory like the paper's (issue 3 item 6, SPEC section 11).
+
+Input: ``RUN_DIR/trajectories.npz`` (``sim_bridge.batch.save_run``) and, if present,
+``RUN_DIR/metrics.json``. Output (PNG, one file each, written atomically):
+
+- ``min_distance.png``: smallest true distance involving a class-A agent vs time, with d_m
+  and d_s (paper Figs 5, 7, 17).
+- ``final_goal_error.png``: final distance from the goal per class-A agent, with Delta_e.
+- ``estimation_error.png``: |r_ie| = |r_i - r_hat_i|, |u_ie| = |u_i - u_hat_i| and
+  |w(r_gi, t) - w_av| per agent vs time (Figs 6, 8).
+- ``speed_accel.png``: |u_hat|, |u_id| (eq. 22) and |a| (eq. 27) of one agent (Fig. 9).
+- ``snapshots.png``: positions with trails at a few instants, class-A blue with goals (x),
+  class-B red (Figs 4, 10-16).
+- ``run.gif``: the run animated (subsampled to at most ``max_frames`` frames).
+
+Plot convention: positions are (north, east) [m]; maps show east on x and north on y, equal
+axes. Non-finite samples (NaN, inf) are skipped, never plotted and never an error.
+
+matplotlib is used through ``Figure`` + the Agg canvas only (no pyplot, no global backend
+switch), so this works headless and inside other processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+log = logging.getLogger(__name__)
+
+F64 = NDArray[np.float64]
+
+PNG_NAMES = (
+    "min_distance.png",
+    "final_goal_error.png",
+    "estimation_error.png",
+    "speed_accel.png",
+    "snapshots.png",
+)
+GIF_NAME = "run.gif"
+DPI = 110
+MAX_LINE_POINTS = 2000  # per curve; longer records are block-reduced (min or max kept)
+BLUE = "tab:blue"
+RED = "tab:red"
+EAST_LABEL = "east [m]  (x)"
+NORTH_LABEL = "north [m]  (y)"
+
+
+class FiguresError(ValueError):
+    """A run directory that cannot be plotted (missing or malformed trajectories), naming it."""
+
+
+# ---------------------------------------------------------------------------------- input
+
+
+@dataclass(frozen=True)
+class RunData:
+    """A run read back from disk. Shapes: t_s (T,), pos_a_m (T, N, 2), pos_b_m (T, M, 2),
+    r_hat_m, u_hat_mps, u_true_mps, u_id_mps, accel_mps2 (T, N, 2), speed_mps and
+    wind_goal_dev_mps (T, N), min_sep_m (T,), goals_m (N, 2); (north, east) [m]."""
+
+    name: str
+    t_s: F64
+    pos_a_m: F64
+    pos_b_m: F64
+    r_hat_m: F64
+    u_hat_mps: F64
+    u_true_mps: F64
+    u_id_mps: F64
+    accel_mps2: F64
+    speed_mps: F64
+    wind_goal_dev_mps: F64
+    min_sep_m: F64
+    goals_m: F64
+    agent_ids: tuple[str, ...]
+    obstacle_ids: tuple[str, ...]
+    d_m: float
+    d_s: float
+    R_c: float
+    Delta_e: float
+    final_goal_error_m: F64
+
+    @property
+    def n_a(self) -> int:
+        return int(self.pos_a_m.shape[1])
+
+    @property
+    def n_b(self) -> int:
+        return int(self.pos_b_m.shape[1])
+
+    @property
+    def n_t(self) -> int:
+        return int(self.t_s.shape[0])
+
+
+def _scalar(z: Any, key: str) -> float:
+    if key not in z:
+        return math.nan
+    try:
+        return float(np.asarray(z[key], dtype=np.float64).reshape(-1)[0])
+    except (ValueError, TypeError, IndexError):
+        return math.nan
+
+
+def _array(z: Any, key: str, shape: tuple[int, ...], path: Path) -> F64:
+    """``z[key]`` as float64 of ``shape``; NaN-filled if absent; FiguresError if misshapen."""
+    if key not in z:
+        log.info("%s: no %s, plotted as missing", path, key)
+        return np.full(shape, np.nan)
+    try:
+        a = np.asarray(z[key], dtype=np.float64)
+    except (ValueError, TypeError) as exc:
+        raise FiguresError(f"{path}: {key} is not numeric ({exc})") from exc
+    if a.shape != shape:
+        raise FiguresError(f"{path}: {key} has shape {a.shape}, expected {shape}")
+    return a
+
+
+def load_run(run_dir: str | Path) -> RunData:
+    """Read ``run_dir/trajectories.npz`` (and ``metrics.json`` if present)."""
+    d = Path(run_dir)
+    npz = d / "trajectories.npz"
+    if not npz.is_file():
+        raise FiguresError(f"{npz}: no such file (expected a run directory of fts-scenario)")
+    metrics: dict[str, Any] = {}
+    mj = d / "metrics.json"
+    if mj.is_file():
+        try:
+            loaded = json.loads(mj.read_text())
+            if isinstance(loaded, dict):
+                metrics = loaded
+        except (OSError, json.JSONDecodeError) as exc:
+            log.warning("%s: unreadable (%s); figures use the trajectories only", mj, exc)
+    try:
+        z = np.load(npz, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise FiguresError(f"{npz}: not a readable npz ({exc})") from exc
+    with z:
+        if "pos_a_m" not in z:
+            raise FiguresError(f"{npz}: no pos_a_m (class-A positions)")
+        pos_a = np.asarray(z["pos_a_m"], dtype=np.float64)
+        if pos_a.ndim != 3 or pos_a.shape[2] != 2:
+            raise FiguresError(f"{npz}: pos_a_m has shape {pos_a.shape}, expected (T, N, 2)")
+        n_t, n_a = int(pos_a.shape[0]), int(pos_a.shape[1])
+        t_s = _array(z, "t_s", (n_t,), npz)
+        if not np.all(np.isfinite(t_s)):
+            log.warning("%s: t_s not finite everywhere; the record index is used as time", npz)
+            t_s = np.arange(n_t, dtype=np.float64)
+        if "pos_b_m" in z and np.asarray(z["pos_b_m"]).ndim == 3:
+            n_b = int(np.asarray(z["pos_b_m"]).shape[1])
+        else:
+            n_b = 0
+        tn2 = (n_t, n_a, 2)
+        goals = _array(z, "goals_m", (n_a, 2), npz)
+        ids = (
+            tuple(str(s) for s in np.asarray(z["agent_ids"]).reshape(-1))
+            if "agent_ids" in z
+            else ()
+        )
+        if len(ids) != n_a:
+            ids = tuple(f"a{i}" for i in range(n_a))
+        ob_ids = (
+            tuple(str(s) for s in np.asarray(z["obstacle_ids"]).reshape(-1))
+            if "obstacle_ids" in z
+            else ()
+        )
+        if len(ob_ids) != n_b:
+            ob_ids = tuple(f"b{j}" for j in range(n_b))
+        pos_b = _array(z, "pos_b_m", (n_t, n_b, 2), npz)
+        fge = _final_goal_error(metrics, pos_a, goals)
+        name = str(metrics.get("scenario") or d.resolve().name)
+        return RunData(
+            name=name,
+            t_s=t_s,
+            pos_a_m=pos_a,
+            pos_b_m=pos_b,
+            r_hat_m=_array(z, "r_hat_m", tn2, npz),
+            u_hat_mps=_array(z, "u_hat_mps", tn2, npz),
+            u_true_mps=_array(z, "u_true_mps", tn2, npz),
+            u_id_mps=_array(z, "u_id_mps", tn2, npz),
+            accel_mps2=_array(z, "accel_mps2", tn2, npz),
+            speed_mps=_array(z, "speed_mps", (n_t, n_a), npz),
+            wind_goal_dev_mps=_array(z, "wind_goal_dev_mps", (n_t, n_a), npz),
+            min_sep_m=_array(z, "min_sep_m", (n_t,), npz),
+            goals_m=goals,
+            agent_ids=ids,
+            obstacle_ids=ob_ids,
+            d_m=_scalar(z, "d_m"),
+            d_s=_scalar(z, "d_s"),
+            R_c=_scalar(z, "R_c"),
+            Delta_e=_scalar(z, "Delta_e"),
+            final_goal_error_m=fge,
+        )
+
+
+def _final_goal_error(metrics: dict[str, Any], pos_a: F64, goals: F64) -> F64:
+    """metrics.json's final_goal_error_m if it fits, else |r_i(T) - r_gi| from the record."""
+    n_a = pos_a.shape[1]
+    raw = metrics.get("final_goal_error_m")
+    if isinstance(raw, list) and len(raw) == n_a:
+        return np.array([math.nan if v is None else float(v) for v in raw], dtype=np.float64)
+    if pos_a.shape[0] == 0:
+        return np.full(n_a, np.nan)
+    return np.asarray(np.hypot(*(pos_a[-1] - goals).T), dtype=np.float64)
+
+
+# ------------------------------------------------------------------------------ helpers
+
+
+def _norm(v: F64) -> F64:
+    """|v| over the last axis (size 2)."""
+    return np.asarray(np.hypot(v[..., 0], v[..., 1]), dtype=np.float64)
+
+
+def _block_reduce(t_s: F64, y: F64, how: str, max_points: int = MAX_LINE_POINTS) -> tuple[F64, F64]:
+    """Shorten (T,) / (T, K) curves to <= max_points per curve, keeping each block's min or max
+    so the extremes (a near miss, an error peak) survive the downsampling. NaN is ignored."""
+    n = t_s.shape[0]
+    k = max(1, math.ceil(n / max_points))
+    if k == 1:
+        return t_s, y
+    nb = math.ceil(n / k)
+    pad = nb * k - n
+    yy = np.concatenate([y, np.full((pad, *y.shape[1:]), np.nan)]) if pad else y
+    yy = yy.reshape(nb, k, *y.shape[1:])
+    red = np.fmin if how == "min" else np.fmax
+    return t_s[::k], np.asarray(red.reduce(yy, axis=1), dtype=np.float64)
+
+
+def _finite(y: F64) -> F64:
+    """y with non-finite entries turned to NaN (matplotlib leaves gaps at NaN)."""
+    return np.where(np.isfinite(y), y, np.nan)
+
+
+def _bounds(*arrays: F64, margin: float = 0.06) -> tuple[float, float, float, float]:
+    """(east_min, east_max, north_min, north_max) over (..., 2) (north, east) arrays, square."""
+    pts = [a.reshape(-1, 2) for a in arrays if a.size]
+    allp = np.concatenate(pts) if pts else np.zeros((0, 2))
+    allp = allp[np.all(np.isfinite(allp), axis=1)]
+    if allp.shape[0] == 0:
+        return -1.0, 1.0, -1.0, 1.0
+    n0, e0 = allp.min(axis=0)
+    n1, e1 = allp.max(axis=0)
+    half = max(n1 - n0, e1 - e0, 2.0) * (0.5 + margin)
+    nc, ec = 0.5 * (n0 + n1), 0.5 * (e0 + e1)
+    return float(ec - half), float(ec + half), float(nc - half), float(nc + half)
+
+
+def _new_figure(w_in: float, h_in: float, dpi: float = DPI) -> Any:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w_in, h_in), dpi=dpi, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save_atomic(fig: Any, path: Path, dpi: float = DPI) -> Path:
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    try:
+        fig.savefig(tmp, format="png", dpi=dpi)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def _no_data(ax: Any, text: str) -> None:
+    ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", color="0.4")
+
+
+def _hline(ax: Any, y: float, **kw: Any) -> None:
+    if math.isfinite(y):
+        ax.axhline(y, **kw)
+
+
+def _agent_colors(n: int) -> list[Any]:
+    """One colour per agent; blue-ish family so class A reads as blue in every figure."""
+    from matplotlib import colormaps
+
+    cmap = colormaps["viridis"]
+    return [cmap(0.15 + 0.7 * i / max(n - 1, 1)) for i in range(n)]
+
+
+def _maybe_log(ax: Any, y: F64, extra: Sequence[float] = ()) -> None:
+    """Log y axis when the finite positive values span more than a decade and a half."""
+    v = y[np.isfinite(y) & (y > 0.0)]
+    vals = np.concatenate([v, [e for e in extra if math.isfinite(e) and e > 0.0]])
+    if vals.size and v.size == np.count_nonzero(np.isfinite(y)) and vals.max() > 30 * vals.min():
+        ax.set_yscale("log")
+
+
+# ------------------------------------------------------------------------------ figures
+
+
+def fig_min_distance(run: RunData, path: Path) -> Path:
+    """Paper Figs 5, 7, 17 (safety): the smallest true distance involving a class-A agent."""
+    fig = _new_figure(7.0, 4.0)
+    ax = fig.add_subplot()
+    t, y = _block_reduce(run.t_s, _finite(run.min_sep_m), "min")
+    ok = np.isfinite(y)
+    if ok.any():
+        ax.plot(t, y, color=BLUE, lw=1.2, label="min distance (true, any pair with class A)")
+        i = int(np.nanargmin(y))
+        ax.plot(
+            t[i], y[i], "o", color=BLUE, ms=5, label=f"overall min {y[i]:.2f} m at {t[i]:.0f} s"
+        )
+        _maybe_log(ax, y, (run.d_m,))
+    else:
+        _no_data(ax, "no pair within sensing range R_c during the run")
+    _hline(ax, run.d_m, color=RED, lw=1.5, label=f"d_m = {run.d_m:g} m (safety bound)")
+    _hline(ax, run.d_s, color="0.3", lw=1.0, ls="--", label=f"d_s = {run.d_s:g} m")
+    if run.n_t and run.t_s[-1] > run.t_s[0]:
+        ax.set_xlim(run.t_s[0], run.t_s[-1])  # gaps: no pair within R_c then
+    ax.set_xlabel("time t [s]   (gaps: no pair within R_c)")
+    ax.set_ylabel("minimum inter-agent distance [m]")
+    ax.set_title(f"{run.name}: safety (minimum inter-agent distance)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save_atomic(fig, path)
+
+
+def fig_final_goal_error(run: RunData, path: Path) -> Path:
+    """Paper Figs 5, 7, 17 (convergence): final distance from the goal per class-A agent."""
+    n = run.n_a
+    fig = _new_figure(max(6.0, min(14.0, 2.0 + 0.22 * n)), 4.0)
+    ax = fig.add_subplot()
+    e = _finite(run.final_goal_error_m)
+    x = np.arange(n)
+    ax.bar(x, np.nan_to_num(e, nan=0.0), color=BLUE, label="final distance from goal")
+    bad = ~np.isfinite(e)
+    if bad.any():
+        ax.plot(x[bad], np.zeros(int(bad.sum())), "x", color="0.4", label="no finite value")
+    _hline(ax, run.Delta_e, color=RED, lw=1.5, ls="--", label=f"Delta_e = {run.Delta_e:g} m")
+    ax.set_xticks(x)
+    ax.set_xticklabels(run.agent_ids, rotation=90 if n > 12 else 0, fontsize=7 if n > 24 else 9)
+    ax.set_xlabel("class-A agent")
+    ax.set_ylabel("final distance from goal [m]")
+    top = np.nanmax(np.concatenate([e[np.isfinite(e)], [run.Delta_e, 0.0]]))
+    if math.isfinite(top) and top > 0.0:
+        ax.set_ylim(0.0, 1.15 * top)
+    worst = f"max {np.nanmax(e):.3g} m" if np.isfinite(e).any() else "no finite value"
+    ax.set_title(f"{run.name}: convergence (final distance from goal, {worst})")
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save_atomic(fig, path)
+
+
+def fig_estimation_error(run: RunData, path: Path) -> Path:
+    """Paper Figs 6, 8: |r_ie|, |u_ie| and |w(r_gi, t) - w_av| for every class-A agent."""
+    fig = _new_figure(7.5, 7.0)
+    axs = fig.subplots(3, 1, sharex=True)
+    curves = (
+        (
+            _norm(run.pos_a_m - run.r_hat_m),
+            "|r_ie| = |r_i - r_hat_i| [m]",
+            "position estimation error",
+        ),
+        (
+            _norm(run.u_true_mps - run.u_hat_mps),
+            "|u_ie| = |u_i - u_hat_i| [m/s]",
+            "velocity estimation error",
+        ),
+        (run.wind_goal_dev_mps, "|w(r_gi, t) - w_av| [m/s]", "wind deviation at the goal"),
+    )
+    colors = _agent_colors(run.n_a)
+    for ax, (y_full, ylabel, what) in zip(axs, curves, strict=True):
+        t, y = _block_reduce(run.t_s, _finite(y_full), "max")
+        if np.isfinite(y).any():
+            for i in range(run.n_a):
+                lbl = run.agent_ids[i] if run.n_a <= 8 else None
+                ax.plot(t, y[:, i], color=colors[i], lw=0.8, alpha=0.85, label=lbl)
+        else:
+            _no_data(ax, f"no finite {what}")
+        ax.set_ylabel(ylabel, fontsize=9)
+        ax.set_title(what, fontsize=9)
+        ax.grid(True, alpha=0.3)
+    if 0 < run.n_a <= 8:
+        axs[0].legend(loc="best", fontsize=7, ncols=min(run.n_a, 4))
+    else:
+        axs[0].text(
+            0.99, 0.95, f"{run.n_a} agents, one line each", transform=axs[0].transAxes,
+            ha="right", va="top", fontsize=8,
+        )  # fmt: skip
+    axs[-1].set_xlabel("time t [s]")
+    fig.suptitle(f"{run.name}: estimation errors and wind deviation at the goal")
+    return _save_atomic(fig, path)
+
+
+def _agent_index(run: RunData, agent: str | int | None) -> int:
+    if agent is None:
+        return 0
+    if isinstance(agent, int) or (isinstance(agent, str) and agent not in run.agent_ids):
+        try:
+            i = int(agent)
+        except ValueError:
+            raise FiguresError(
+                f"agent {agent!r}: not an agent id ({', '.join(run.agent_ids[:8])}...)"
+            ) from None
+        if not 0 <= i < run.n_a:
+            raise FiguresError(f"agent index {i}: out of range 0..{run.n_a - 1}")
+        return i
+    return run.agent_ids.index(agent)
+
+
+def fig_speed_accel(run: RunData, path: Path, agent: str | int | None = None) -> Path:
+    """Paper Fig. 9: velocity and acceleration magnitudes of one class-A agent."""
+    i = _agent_index(run, agent)
+    fig = _new_figure(7.0, 5.5)
+    ax_v, ax_a = fig.subplots(2, 1, sharex=True)
+    vel = np.stack(
+        [
+            _norm(run.u_hat_mps[:, i]),
+            _norm(run.u_id_mps[:, i]),
+            _finite(run.speed_mps[:, i]),
+        ],
+        axis=1,
+    )
+    t, v = _block_reduce(run.t_s, _finite(vel), "max")
+    labels = ("|u_hat| (observer velocity)", "|u_id| (desired velocity, eq. 22)", "s_i (speed)")
+    styles = (
+        dict(color=BLUE, lw=1.2),
+        dict(color="tab:orange", lw=1.0),
+        dict(color="0.4", lw=1.0, ls=":"),
+    )
+    if np.isfinite(v).any():
+        for k in range(3):
+            ax_v.plot(t, v[:, k], label=labels[k], **styles[k])
+        ax_v.legend(loc="best", fontsize=8)
+    else:
+        _no_data(ax_v, "no finite velocity")
+    ax_v.set_ylabel("velocity magnitude [m/s]")
+    ax_v.grid(True, alpha=0.3)
+    t, a = _block_reduce(run.t_s, _finite(_norm(run.accel_mps2[:, i])), "max")
+    if np.isfinite(a).any():
+        ax_a.plot(t, a, color=RED, lw=1.0, label="|a| (command, eq. 27)")
+        ax_a.legend(loc="best", fontsize=8)
+    else:
+        _no_data(ax_a, "no finite acceleration")
+    ax_a.set_ylabel("acceleration magnitude [m/s²]")
+    ax_a.set_xlabel("time t [s]")
+    ax_a.grid(True, alpha=0.3)
+    fig.suptitle(f"{run.name}: speed and acceleration of agent {run.agent_ids[i]}")
+    return _save_atomic(fig, path)
+
+
+def _trail(pos: F64, k: int, k0: int) -> list[F64]:
+    """Per body, its (east, north) polyline over records k0..k; (T, M, 2) (north, east) in."""
+    seg = pos[k0 : k + 1]
+    return [seg[:, j, ::-1] for j in range(pos.shape[1])]
+
+
+def _draw_map(
+    ax: Any, run: RunData, k: int, trail_k: int, bounds: tuple[float, float, float, float],
+    sensing: bool,
+) -> None:  # fmt: skip
+    from matplotlib.collections import LineCollection
+
+    k0 = max(0, k - trail_k)
+    g = run.goals_m
+    ax.plot(g[:, 1], g[:, 0], "x", color=BLUE, ms=5, mew=1.2, alpha=0.7, label="goal (class A)")
+    if run.n_t:
+        ax.add_collection(
+            LineCollection(_trail(run.pos_a_m, k, k0), colors=BLUE, lw=0.8, alpha=0.5)
+        )
+        pa = run.pos_a_m[k]
+        ax.plot(pa[:, 1], pa[:, 0], "o", color=BLUE, ms=4, label="class A")
+        if sensing and math.isfinite(run.R_c):
+            from matplotlib.patches import Circle
+
+            for p in pa[np.all(np.isfinite(pa), axis=1)]:
+                ax.add_patch(
+                    Circle((p[1], p[0]), run.R_c, fill=False, color=BLUE, lw=0.4, alpha=0.3)
+                )
+        if run.n_b:
+            ax.add_collection(
+                LineCollection(_trail(run.pos_b_m, k, k0), colors=RED, lw=0.8, alpha=0.5)
+            )
+            pb = run.pos_b_m[k]
+            ax.plot(pb[:, 1], pb[:, 0], "D", color=RED, ms=3.5, label="class B")
+    ax.set_xlim(bounds[0], bounds[1])
+    ax.set_ylim(bounds[2], bounds[3])
+    ax.set_aspect("equal")
+    ax.grid(True, alpha=0.25)
+
+
+def _snapshot_indices(run: RunData, times_s: Sequence[float] | None, n: int) -> list[int]:
+    if run.n_t == 0:
+        return [0]
+    if times_s:
+        ks = np.searchsorted(run.t_s, np.asarray(times_s, dtype=np.float64)).clip(0, run.n_t - 1)
+    else:
+        ks = np.linspace(0, run.n_t - 1, min(n, run.n_t)).round().astype(int)
+    return sorted({int(k) for k in ks})
+
+
+def _record_dt(run: RunData) -> float:
+    if run.n_t < 2:
+        return 1.0
+    dt = float(np.median(np.diff(run.t_s)))
+    return dt if dt > 0.0 and math.isfinite(dt) else 1.0
+
+
+def fig_snapshots(
+    run: RunData,
+    path: Path,
+    times_s: Sequence[float] | None = None,
+    trail_s: float | None = None,
+    sensing: bool = False,
+) -> Path:
+    """Paper Figs 4, 10-16: positions at a few instants, with the trails of the last trail_s."""
+    ks = _snapshot_indices(run, times_s, 4)
+    ncol = min(3, len(ks)) if len(ks) != 4 else 2
+    nrow = math.ceil(len(ks) / ncol)
+    fig = _new_figure(4.2 * ncol + 0.3, 4.2 * nrow + 0.6)
+    axs = np.atleast_1d(fig.subplots(nrow, ncol, squeeze=False)).reshape(-1)
+    duration = float(run.t_s[-1] - run.t_s[0]) if run.n_t else 0.0
+    trail = trail_s if trail_s is not None else max(duration / 4.0, 1.0)
+    trail_k = max(1, round(trail / _record_dt(run)))
+    bounds = _bounds(run.pos_a_m, run.pos_b_m, run.goals_m)
+    for ax, k in zip(axs, ks, strict=False):
+        _draw_map(ax, run, k, trail_k, bounds, sensing)
+        t = run.t_s[k] if run.n_t else 0.0
+        ax.set_title(f"T = {t:.0f} s", fontsize=10)
+        ax.set_xlabel(EAST_LABEL, fontsize=9)
+        ax.set_ylabel(NORTH_LABEL, fontsize=9)
+    for ax in axs[len(ks) :]:
+        ax.set_axis_off()
+    axs[0].legend(loc="upper left", fontsize=7)
+    fig.suptitle(f"{run.name}: snapshots, trails of the last {trail:.0f} s")
+    return _save_atomic(fig, path)
+
+
+def write_gif(
+    run: RunData,
+    path: Path,
+    max_frames: int = 150,
+    fps: int = 15,
+    dpi: float = 64,
+    trail_s: float | None = None,
+) -> Path:
+    """The run animated: <= max_frames frames, trails, class A blue, class B red, time in title.
+
+    Frames are blitted (the axes, ticks and goals drawn once, only trails, dots and the title
+    redrawn) and handed to Pillow with one shared palette: what ``PillowWriter`` does, at about
+    a tenth of its cost, since it re-renders and re-lays-out the whole figure per frame."""
+    from matplotlib.collections import LineCollection
+    from PIL import Image
+
+    n_frames = max(1, min(max_frames, run.n_t))
+    ks = np.linspace(0, max(run.n_t - 1, 0), n_frames).round().astype(int)
+    duration = float(run.t_s[-1] - run.t_s[0]) if run.n_t else 0.0
+    trail = trail_s if trail_s is not None else max(duration / 6.0, 1.0)
+    trail_k = max(1, round(trail / _record_dt(run)))
+    fig = _new_figure(6.0, 6.2, dpi=dpi)
+    ax = fig.add_subplot()
+    bounds = _bounds(run.pos_a_m, run.pos_b_m, run.goals_m)
+    ax.set_xlim(bounds[0], bounds[1])
+    ax.set_ylim(bounds[2], bounds[3])
+    ax.set_aspect("equal")
+    ax.grid(True, alpha=0.25)
+    ax.set_xlabel(EAST_LABEL)
+    ax.set_ylabel(NORTH_LABEL)
+    g = run.goals_m
+    ax.plot(g[:, 1], g[:, 0], "x", color=BLUE, ms=5, alpha=0.7, label="goal")
+    trail_a = LineCollection([], colors=BLUE, lw=0.8, alpha=0.5, animated=True)
+    trail_b = LineCollection([], colors=RED, lw=0.8, alpha=0.5, animated=True)
+    ax.add_collection(trail_a)
+    ax.add_collection(trail_b)
+    (dots_a,) = ax.plot([], [], "o", color=BLUE, ms=4, label="class A", animated=True)
+    lbl_b = "class B" if run.n_b else "_class B"  # no legend entry without class B
+    (dots_b,) = ax.plot([], [], "D", color=RED, ms=3.5, label=lbl_b, animated=True)
+    ax.legend(loc="upper left", fontsize=7)
+    title = ax.set_title(f"{run.name}   T = {0.0:6.1f} s", animated=True)
+    canvas = fig.canvas
+    canvas.draw()  # lays out with a title in place, then freezes the layout
+    fig.set_layout_engine("none")
+    background = canvas.copy_from_bbox(fig.bbox)
+    frames: list[Any] = []
+    palette: Any = None
+    for k in ks:
+        k = int(k)
+        t = 0.0
+        if run.n_t:
+            k0 = max(0, k - trail_k)
+            trail_a.set_segments(_trail(run.pos_a_m, k, k0))
+            dots_a.set_data(run.pos_a_m[k, :, 1], run.pos_a_m[k, :, 0])
+            trail_b.set_segments(_trail(run.pos_b_m, k, k0))
+            dots_b.set_data(run.pos_b_m[k, :, 1], run.pos_b_m[k, :, 0])
+            t = float(run.t_s[k])
+        title.set_text(f"{run.name}   T = {t:6.1f} s")
+        canvas.restore_region(background)
+        for artist in (trail_a, trail_b, dots_a, dots_b):
+            ax.draw_artist(artist)
+        fig.draw_artist(title)
+        rgb = Image.fromarray(np.asarray(canvas.buffer_rgba())[..., :3])
+        if palette is None:
+            palette = rgb.quantize(colors=128, method=Image.Quantize.MEDIANCUT)
+        frames.append(rgb.quantize(palette=palette, dither=Image.Dither.NONE))
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    try:
+        frames[0].save(
+            tmp,
+            format="GIF",
+            save_all=True,
+            append_images=frames[1:],
+            duration=int(1000 / fps),
+            loop=0,
+        )
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+# ----------------------------------------------------------------------------------- API
+
+
+def write_figures(
+    run_dir: str | Path,
+    out_dir: str | Path | None = None,
+    gif: bool = True,
+    *,
+    agent: str | int | None = None,
+    snapshot_times_s: Sequence[float] | None = None,
+    trail_s: float | None = None,
+    max_frames: int = 150,
+    sensing_circles: bool = False,
+) -> list[Path]:
+    """Write the figures of ``run_dir`` into ``out_dir`` (default: ``run_dir``); returns paths.
+
+    ``agent`` (id or index) picks the agent of speed_accel.png (default: the first);
+    ``snapshot_times_s`` the instants of snapshots.png (default: 4 evenly spaced);
+    ``trail_s`` the trail length (default: a quarter of the run, a sixth in the GIF).
+    """
+    run = load_run(run_dir)
+    out = Path(out_dir) if out_dir is not None else Path(run_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs: list[tuple[str, Callable[[], Path]]] = [
+        ("min_distance.png", lambda: fig_min_distance(run, out / "min_distance.png")),
+        ("final_goal_error.png", lambda: fig_final_goal_error(run, out / "final_goal_error.png")),
+        ("estimation_error.png", lambda: fig_estimation_error(run, out / "estimation_error.png")),
+        ("speed_accel.png", lambda: fig_speed_accel(run, out / "speed_accel.png", agent)),
+        (
+            "snapshots.png",
+            lambda: fig_snapshots(
+                run, out / "snapshots.png", snapshot_times_s, trail_s, sensing_circles
+            ),
+        ),
+    ]
+    if gif:
+        jobs.append((GIF_NAME, lambda: write_gif(run, out / GIF_NAME, max_frames, trail_s=trail_s)))
+    paths: list[Path] = []
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        # All-NaN slices and log axes with nothing positive are handled; their warnings are noise.
+        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", UserWarning)
+        for name, job in jobs:
+            t0 = time.perf_counter()
+            paths.append(job())
+            log.debug("%s written in %.2f s", name, time.perf_counter() - t0)
+    return paths
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m sim_bridge.figures RUN_DIR [--out DIR] [--no-gif]``; 0 ok, 2 bad input."""
+    ap = argparse.ArgumentParser(
+        prog="python -m sim_bridge.figures",
+        description="Figures (PNG, GIF) of an fts-scenario run directory, like the paper's.",
+    )
+    ap.add_argument("run_dir", help="directory with trajectories.npz (and metrics.json)")
+    ap.add_argument("--out", default=None, help="output directory (default: RUN_DIR)")
+    ap.add_argument("--no-gif", action="store_true", help="skip the animated GIF (the slow part)")
+    ap.add_argument("--agent", default=None, help="agent id or index for speed_accel.png")
+    ap.add_argument(
+        "--times", default=None, help="snapshot instants [s], comma separated (e.g. 0,280,420,700)"
+    )
+    ap.add_argument("--trail-s", type=float, default=None, help="trail length [s]")
+    ap.add_argument("--max-frames", type=int, default=150, help="GIF frames at most")
+    ap.add_argument("--sensing", action="store_true", help="draw the R_c circles in snapshots")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        times = [float(s) for s in args.times.split(",") if s.strip()] if args.times else None
+    except ValueError:
+        log.error("--times %r: expected numbers separated by commas", args.times)
+        return 2
+    if args.max_frames < 1:
+        log.error("--max-frames %d: must be >= 1", args.max_frames)
+        return 2
+    t0 = time.perf_counter()
+    try:
+        paths = write_figures(
+            args.run_dir,
+            args.out,
+            gif=not args.no_gif,
+            agent=args.agent,
+            snapshot_times_s=times,
+            trail_s=args.trail_s,
+            max_frames=args.max_frames,
+            sensing_circles=args.sensing,
+        )
+    except FiguresError as exc:
+        log.error("%s", exc)
+        return 2
+    for p in paths:
+        print(p)
+    log.info("%d figures in %.2f s", len(paths), time.perf_counter() - t0)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

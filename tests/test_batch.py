@@ -1,0 +1,163 @@
+"""Batch simulator: the small scenarios, refereed by ground truth (issue 3)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from guidance.errors import ConfigError
+from sim_bridge.batch import RunResult, result_metrics, run_scenario, save_run
+from sim_bridge.metrics import REQUIRED_KEYS
+from sim_bridge.paper_scenarios import scenario_texts
+from sim_bridge.scenario import check_assumptions, load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+SCEN = ROOT / "config" / "scenarios"
+
+_RUNS: dict[str, RunResult] = {}
+
+
+def run(name: str) -> RunResult:
+    if name not in _RUNS:
+        sc, warnings = load_scenario(SCEN / f"{name}.yaml")
+        assert warnings == []
+        _RUNS[name] = run_scenario(sc)
+    return _RUNS[name]
+
+
+@pytest.mark.parametrize("name", ["swap-2", "cross-4", "circle-8", "obstacle-2"])
+def test_small_scenarios_are_safe_and_converge(name: str) -> None:
+    res = run(name)
+    p = res.scenario.law
+    # ground truth: the true minimum separation over every pair with a class-A agent
+    assert min(res.min_sep_aa_m, res.min_sep_ab_m) >= p.d_m
+    # and, recomputed independently from the recorded true positions
+    pa = res.pos_a_m
+    allpos = np.concatenate([pa, res.pos_b_m], axis=1)
+    d = np.linalg.norm(pa[:, :, None] - allpos[:, None, :], axis=-1)
+    for i in range(pa.shape[1]):
+        d[:, i, i] = np.inf
+    assert d.min() >= p.d_m
+    assert d.min() >= min(res.min_sep_aa_m, res.min_sep_ab_m) - 1e-9  # the tracker sees more
+    assert res.reached.all(), res.final_goal_error_m
+    assert (res.final_goal_error_m <= p.Delta_e).all()
+    m = result_metrics(res)
+    assert all(t is not None and t <= res.sim_time_s for t in m["time_to_goal_s"])
+
+
+def test_obstacle_is_avoided_by_more_than_d_s_minus_errors() -> None:
+    res = run("obstacle-2")
+    p = res.scenario.law
+    # Thm 5: d_hat >= d_s keeps the true distance >= d_m; with small real errors it stays near d_s
+    assert res.min_sep_ab_m >= p.d_s - p.eps_s - 2.0
+
+
+def test_deterministic_for_a_seed() -> None:
+    sc, _ = load_scenario(SCEN / "obstacle-2.yaml", ["duration_s=40", "stop_when_reached=false"])
+    a = run_scenario(sc)
+    b = run_scenario(sc)
+    c = run_scenario(sc, seed=99)
+    assert np.array_equal(a.pos_a_m, b.pos_a_m)
+    assert not np.array_equal(a.pos_a_m, c.pos_a_m)
+
+
+def test_metrics_and_npz_written(tmp_path: Path) -> None:
+    res = run("swap-2")
+    save_run(res, tmp_path)
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert list(m)[: len(REQUIRED_KEYS)] == list(REQUIRED_KEYS)
+    assert m["n_class_a"] == 2 and m["n_class_b"] == 0 and m["min_separation_ab_m"] is None
+    z = np.load(tmp_path / "trajectories.npz")
+    assert z["pos_a_m"].shape == (len(z["t_s"]), 2, 2)
+    assert not list(tmp_path.glob("*.tmp*"))
+
+
+def test_paper_scenario_files_are_generated() -> None:
+    for name, text in scenario_texts().items():
+        assert (SCEN / f"{name}.yaml").read_text() == text, (
+            f"{name}.yaml is stale: run python -m sim_bridge.paper_scenarios"
+        )
+
+
+def test_paper_scenarios_load_and_report_assumptions() -> None:
+    found = {}
+    for i in range(1, 6):
+        sc, warnings = load_scenario(SCEN / f"paper-{i}.yaml")
+        assert warnings == []
+        found[i] = [v.assumption for v in check_assumptions(sc)]
+    n = {i: len(load_scenario(SCEN / f"paper-{i}.yaml")[0].agents) for i in (1, 4, 5)}
+    assert n == {1: 26, 4: 3, 5: 48}
+    for i in (3, 4):  # violated on purpose (herding)
+        assert "Assumption 5 (obstacle spacing)" in found[i]
+    for i in (1, 2, 5):
+        assert not any(a.startswith("Assumption 5") for a in found[i])
+
+
+def test_bad_scenario_is_a_named_error(tmp_path: Path) -> None:
+    p = tmp_path / "bad.yaml"
+    p.write_text(
+        "name: x\nduration_s: 10\nagents:\n  - {id: a, start: [0, 0], goal: [1, 1], altitud_m: 3}\n"
+    )
+    with pytest.raises(
+        ConfigError, match=r"bad.yaml:4: agents\[0\].altitud_m.*did you mean 'altitude_m'"
+    ):
+        load_scenario(p)
+    p.write_text("name: x\nduration_s: 10\nagents: []\n")
+    with pytest.raises(ConfigError, match="at least one class-A agent"):
+        load_scenario(p)
+    p.write_text(
+        "name: x\nduration_s: 10\nwind: {kind: spatial, amplitude: 1.5}\nagents:\n  - {id: a, start: [0, 0], goal: [1, 1]}\n"
+    )
+    with pytest.raises(ConfigError, match="exceeds delta_w"):
+        load_scenario(p)
+    p.write_text(
+        "name: x\nduration_s: 10\nplant_rate_hz: 75\nagents:\n  - {id: a, start: [0, 0], goal: [1, 1]}\n"
+    )
+    with pytest.raises(ConfigError, match="whole multiple"):
+        load_scenario(p)
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "sim_bridge.cli", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_cli_run_check_and_exit_codes(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    r = _cli(
+        "run",
+        str(SCEN / "swap-2.yaml"),
+        "--out",
+        str(out),
+        "--no-progress",
+        "--no-figures",
+        cwd=ROOT,
+    )
+    assert r.returncode == 0, r.stderr
+    assert "2/2 reached" in r.stdout
+    assert json.loads((out / "metrics.json").read_text())["reached"] == [True, True]
+    r = _cli("run", str(SCEN / "paper-4.yaml"), "--out", str(tmp_path / "x"), "--strict", cwd=ROOT)
+    assert r.returncode == 3 and "Assumption 5" in r.stderr
+    assert not (tmp_path / "x").exists()
+    r = _cli(
+        "run",
+        str(SCEN / "swap-2.yaml"),
+        "--out",
+        str(tmp_path / "y"),
+        "--set",
+        "law.mu=-1",
+        cwd=ROOT,
+    )
+    assert r.returncode == 2 and "law.mu = -1" in r.stderr
+    r = _cli("check", str(SCEN / "paper-3.yaml"), cwd=ROOT)
+    assert r.returncode == 0 and "Assumption 5 (obstacle spacing)" in r.stdout
