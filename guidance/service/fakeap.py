@@ -125,8 +125,9 @@ class MiniAutopilot:
                     self.mode = int(msg.param2)
             elif msg.command == 400:
                 self.armed = msg.param1 > 0.5
-            elif msg.command == 22:
-                self.pos[2] = -float(msg.param7)
+            elif msg.command == 22:  # PX4: param7 AMSL; ArduPilot: above home
+                alt = float(msg.param7)
+                self.pos[2] = -(alt - self.origin.alt_m if self.autopilot == "px4" else alt)
             elif msg.command == 512:
                 self._send_message(int(msg.param1))
             with self.lock:

@@ -538,16 +538,23 @@ class Service:
         return False
 
     def arm_takeoff(self) -> bool:
-        alt_local = -(-self.vcfg.altitude_m - self.offset_ned_m[2])
+        """Arm and take off to the altitude band (only when asked: flag or command)."""
+        alt_local = -(-self.vcfg.altitude_m - self.offset_ned_m[2])  # above the local origin
         if self.autopilot == "ardupilot":
-            self.request_mode(engage_mode("ardupilot"), "GUIDED")
+            self.request_mode(engage_mode("ardupilot"), "GUIDED")  # takeoff needs GUIDED
         if not self.armed:
             self.link.arm()
             if not self._wait(lambda: self.armed, 5.0):
                 log.error("%s: the vehicle did not arm", self.id)
                 self.flags.add("arm_failed")
                 return False
-        self.link.takeoff(alt_local)
+        if self.autopilot == "px4":
+            # PX4's NAV_TAKEOFF param7 is AMSL; ArduCopter's is above home
+            origin_alt = self.origin.point.alt_m if self.origin is not None else math.nan
+            self.link.takeoff(origin_alt + alt_local)
+        else:
+            self.link.takeoff(alt_local)
+        log.info("%s: armed, taking off to %.1f m", self.id, self.vcfg.altitude_m)
         ok = self._wait(
             lambda: self.last is not None and abs(self.last.down_m + self.vcfg.altitude_m) < 1.0,
             60.0,
