@@ -14,6 +14,7 @@ refusals answer MAV_RESULT_TEMPORARILY_REJECTED), ROMFS ``px4-rc.mavlink`` (port
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any
 
@@ -142,13 +143,21 @@ class Px4Vehicle(VehicleBase):
             sub = 0
         return _BY_CODE.get((main, sub))
 
-    # --- offboard signal (Commander: offboard_control_mode within COM_OF_LOSS_T, > 2 Hz) ---
+    # --- offboard signal ---
     def offboard_signal(self, t_s: float) -> bool:
-        c = self.cfg
-        if t_s - self.sp_time_s > c.px4_offboard_loss_s:
+        """True if setpoints stream at more than ``px4_offboard_min_rate_hz`` (2 Hz).
+
+        Over the last second no gap between setpoints (nor since the last one) may reach the
+        period 1 / 2 Hz. PX4's Commander itself only checks the age of the last
+        offboard_control_mode against COM_OF_LOSS_T; the 2 Hz rule is PX4's documented
+        requirement. A stream that has just started counts (one setpoint 50 ms ago is a live
+        stream): that is MAVSDK's "set a first setpoint, then start()", which works on SITL.
+        """
+        period = 1.0 / self.cfg.px4_offboard_min_rate_hz
+        recent = [r for r in self.sp_stream if t_s - r <= 1.0]
+        if not recent or t_s - recent[-1] >= period:
             return False
-        recent = sum(1 for r in self.sp_stream if t_s - r <= 1.0)
-        return recent > c.px4_offboard_min_rate_hz
+        return all(b - a < period for a, b in itertools.pairwise(recent))
 
     def set_mode(self, mode: str, t_s: float) -> int:
         if mode in _NEEDS_RC or mode == "MISSION":

@@ -344,6 +344,7 @@ class VehicleBase:
         fn = self._commands.get(cmd.command)
         self._after_ack = []
         result = UNSUPPORTED if fn is None else fn(cmd, link, t_s)
+        log.debug("%s: command %d %s -> %d", self.id, cmd.command, cmd.params, result)
         self.ack(link, cmd.command, result, cmd.src_system, cmd.src_component, t_s)
         for msg in self._after_ack:  # the requested message follows its COMMAND_ACK
             link.send_msg(msg, t_s)
