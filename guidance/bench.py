@@ -33,7 +33,7 @@ Suite = Callable[[bool], dict[str, Any]]
 # suite name -> "module:function" (imported lazily so one suite's dependencies don't load others)
 SUITES: dict[str, str] = {
     "core": "guidance.bench:run_core",
-    "scenario": "sim_bridge.bench:run_scenario",
+    "scenario": "sim_bridge.bench:run_scenario_suite",
     "sim": "sim_bridge.mavsim.bench:run",
     "loop": "guidance.service.bench:run",
 }

@@ -244,3 +244,32 @@ def validate(p: LawParams, prefix: str = "law") -> list[str]:
             f"(r_e from eq. 36 with |u_ide(0)| <= {p.u_ide0_max:g} m/s)"
         )
     return warnings
+
+
+def parameters_markdown() -> str:
+    """The parameter reference (docs/parameters.md), generated from the field metadata."""
+    rows = [
+        "# Parameters (`law:` section)",
+        "",
+        "Generated from `guidance.params.LawParams` (a test keeps it in sync). Defaults are the",
+        "paper's Sec. V values and the project's choices (docs/decisions.md). In YAML write",
+        "`lambda` for `lambda_`.",
+        "",
+        "| key | default | unit | meaning |",
+        "|---|---|---|---|",
+    ]
+    for f in fields(LawParams):
+        key = f.name.rstrip("_") if f.name.endswith("_") else f.name
+        rows.append(f"| `{key}` | `{f.default}` | {f.metadata['unit']} | {f.metadata['doc']} |")
+    d = derive(LawParams())
+    rows += [
+        "",
+        "Derived once (`guidance.params.derive`) from the defaults:",
+        "",
+        f"- R_1 = {d.R_1:.5f} m (eq. 16), k_2 = {d.k_2:.4f} (eq. 15)",
+        f"- bump coefficients (eq. 5): a = {d.bump_a:.6g}, b = {d.bump_b:.6g}, c = {d.bump_c:.6g}, d = {d.bump_d:.6g}",
+        f"- u_e = {d.u_e_const:.4f} + eps_s |u_js| / d_s (eq. 31)",
+        f"- r_e = {d.r_e:.3f} m (eq. 36), Thm 5 bound d_m + r_e + delta_e + eps_s = {d.d_s_lower:.3f} m",
+        "",
+    ]
+    return "\n".join(rows)

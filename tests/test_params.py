@@ -89,3 +89,14 @@ def test_rules_name_key_value_rule(key: str, value: object, rule: str) -> None:
     assert exc.value.key == f"law.{key}"
     assert rule in exc.value.rule
     assert repr(value) in str(exc.value) or str(value) in str(exc.value)
+
+
+def test_parameters_doc_is_in_sync() -> None:
+    from pathlib import Path
+
+    from guidance.params import parameters_markdown
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "parameters.md"
+    assert doc.read_text() == parameters_markdown(), (
+        "regenerate docs/parameters.md from parameters_markdown()"
+    )

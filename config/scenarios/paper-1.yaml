@@ -3,7 +3,7 @@
 # start between the goals and fly outward. Wind varies in space only (Fig. 3, eq. 42).
 name: paper-1
 description: 26 class-A inward to UM, 20 class-B outward, spatial wind
-duration_s: 1200.0
+duration_s: 1500.0
 schema_version: 1
 plant: paper
 plant_rate_hz: 100.0
@@ -13,50 +13,50 @@ sensing: {model: uniform}
 wind: {kind: spatial}
 expect: {min_separation_at_least_d_m: true, all_reach_within_Delta_e: true, note: 'paper: min distance >= d_m, all reach'}
 agents:
-  - {id: a0, start: [748.5, -663.1], goal: [254.2, -560.0], altitude_m: 30.0}
-  - {id: a1, start: [354.6, -935.0], goal: [142.2, -560.0], altitude_m: 32.0}
-  - {id: a2, start: [120.5, -992.7], goal: [30.2, -560.0], altitude_m: 34.0}
-  - {id: a3, start: [-120.5, -992.7], goal: [-81.8, -560.0], altitude_m: 36.0}
-  - {id: a4, start: [-354.6, -935.0], goal: [-193.8, -560.0], altitude_m: 38.0}
-  - {id: a5, start: [-568.1, -823.0], goal: [-305.8, -448.0], altitude_m: 30.0}
-  - {id: a6, start: [-885.5, -464.7], goal: [-305.8, -336.0], altitude_m: 32.0}
-  - {id: a7, start: [-970.9, -239.3], goal: [-305.8, -224.0], altitude_m: 34.0}
-  - {id: a8, start: [-1000.0, -0.0], goal: [-193.8, -112.0], altitude_m: 36.0}
-  - {id: a9, start: [-748.5, -663.1], goal: [-81.8, -112.0], altitude_m: 38.0}
-  - {id: a10, start: [568.1, -823.0], goal: [30.2, -112.0], altitude_m: 30.0}
-  - {id: a11, start: [885.5, -464.7], goal: [142.2, -112.0], altitude_m: 32.0}
-  - {id: a12, start: [970.9, -239.3], goal: [254.2, -112.0], altitude_m: 34.0}
-  - {id: a13, start: [-970.9, 239.3], goal: [-193.8, 112.0], altitude_m: 36.0}
-  - {id: a14, start: [-885.5, 464.7], goal: [-81.8, 112.0], altitude_m: 38.0}
-  - {id: a15, start: [354.6, 935.0], goal: [30.2, 112.0], altitude_m: 30.0}
-  - {id: a16, start: [970.9, 239.3], goal: [142.2, 112.0], altitude_m: 32.0}
-  - {id: a17, start: [1000.0, 0.0], goal: [254.2, 112.0], altitude_m: 34.0}
-  - {id: a18, start: [885.5, 464.7], goal: [142.2, 224.0], altitude_m: 36.0}
-  - {id: a19, start: [-120.5, 992.7], goal: [30.2, 336.0], altitude_m: 38.0}
-  - {id: a20, start: [568.1, 823.0], goal: [142.2, 448.0], altitude_m: 30.0}
-  - {id: a21, start: [748.5, 663.1], goal: [254.2, 560.0], altitude_m: 32.0}
-  - {id: a22, start: [120.5, 992.7], goal: [142.2, 560.0], altitude_m: 34.0}
-  - {id: a23, start: [-354.6, 935.0], goal: [30.2, 560.0], altitude_m: 36.0}
-  - {id: a24, start: [-568.1, 823.0], goal: [-81.8, 560.0], altitude_m: 38.0}
-  - {id: a25, start: [-748.5, 663.1], goal: [-193.8, 560.0], altitude_m: 30.0}
+  - {id: a0, start: [1422.2, -1259.9], goal: [476.5, -1050.0], altitude_m: 30.0}
+  - {id: a1, start: [673.7, -1776.5], goal: [266.5, -1050.0], altitude_m: 32.0}
+  - {id: a2, start: [229.0, -1886.1], goal: [56.5, -1050.0], altitude_m: 34.0}
+  - {id: a3, start: [-229.0, -1886.1], goal: [-153.5, -1050.0], altitude_m: 36.0}
+  - {id: a4, start: [-673.7, -1776.5], goal: [-363.5, -1050.0], altitude_m: 38.0}
+  - {id: a5, start: [-1079.3, -1563.7], goal: [-573.5, -840.0], altitude_m: 30.0}
+  - {id: a6, start: [-1682.4, -883.0], goal: [-573.5, -630.0], altitude_m: 32.0}
+  - {id: a7, start: [-1844.8, -454.7], goal: [-573.5, -420.0], altitude_m: 34.0}
+  - {id: a8, start: [-1900.0, -0.0], goal: [-363.5, -210.0], altitude_m: 36.0}
+  - {id: a9, start: [-1422.2, -1259.9], goal: [-153.5, -210.0], altitude_m: 38.0}
+  - {id: a10, start: [1079.3, -1563.7], goal: [56.5, -210.0], altitude_m: 30.0}
+  - {id: a11, start: [1682.4, -883.0], goal: [266.5, -210.0], altitude_m: 32.0}
+  - {id: a12, start: [1844.8, -454.7], goal: [476.5, -210.0], altitude_m: 34.0}
+  - {id: a13, start: [-1844.8, 454.7], goal: [-363.5, 210.0], altitude_m: 36.0}
+  - {id: a14, start: [-1682.4, 883.0], goal: [-153.5, 210.0], altitude_m: 38.0}
+  - {id: a15, start: [673.7, 1776.5], goal: [56.5, 210.0], altitude_m: 30.0}
+  - {id: a16, start: [1844.8, 454.7], goal: [266.5, 210.0], altitude_m: 32.0}
+  - {id: a17, start: [1900.0, 0.0], goal: [476.5, 210.0], altitude_m: 34.0}
+  - {id: a18, start: [1682.4, 883.0], goal: [266.5, 420.0], altitude_m: 36.0}
+  - {id: a19, start: [-229.0, 1886.1], goal: [56.5, 630.0], altitude_m: 38.0}
+  - {id: a20, start: [1079.3, 1563.7], goal: [266.5, 840.0], altitude_m: 30.0}
+  - {id: a21, start: [1422.2, 1259.9], goal: [476.5, 1050.0], altitude_m: 32.0}
+  - {id: a22, start: [229.0, 1886.1], goal: [266.5, 1050.0], altitude_m: 34.0}
+  - {id: a23, start: [-673.7, 1776.5], goal: [56.5, 1050.0], altitude_m: 36.0}
+  - {id: a24, start: [-1079.3, 1563.7], goal: [-153.5, 1050.0], altitude_m: 38.0}
+  - {id: a25, start: [-1422.2, 1259.9], goal: [-363.5, 1050.0], altitude_m: 30.0}
 obstacles:
-  - {id: b0, motion: constant, start: [-249.8, -168.0], velocity: [-2.074, -1.395]}
-  - {id: b1, motion: constant, start: [-305.8, -280.0], velocity: [-1.844, -1.688]}
-  - {id: b2, motion: constant, start: [198.2, 112.0], velocity: [2.177, 1.230]}
-  - {id: b3, motion: constant, start: [198.2, 504.0], velocity: [0.915, 2.327]}
-  - {id: b4, motion: constant, start: [142.2, 168.0], velocity: [1.615, 1.908]}
-  - {id: b5, motion: constant, start: [-137.8, 560.0], velocity: [-0.597, 2.428]}
-  - {id: b6, motion: constant, start: [-25.8, 560.0], velocity: [-0.115, 2.497]}
-  - {id: b7, motion: constant, start: [86.2, 392.0], velocity: [0.537, 2.442]}
-  - {id: b8, motion: constant, start: [198.2, -112.0], velocity: [2.177, -1.230]}
-  - {id: b9, motion: constant, start: [-249.8, -504.0], velocity: [-1.110, -2.240]}
-  - {id: b10, motion: constant, start: [86.2, 280.0], velocity: [0.736, 2.389]}
-  - {id: b11, motion: constant, start: [86.2, -560.0], velocity: [0.380, -2.471]}
-  - {id: b12, motion: constant, start: [-25.8, 112.0], velocity: [-0.561, 2.436]}
-  - {id: b13, motion: constant, start: [-137.8, -560.0], velocity: [-0.597, -2.428]}
-  - {id: b14, motion: constant, start: [-137.8, -112.0], velocity: [-1.940, -1.577]}
-  - {id: b15, motion: constant, start: [-25.8, -560.0], velocity: [-0.115, -2.497]}
-  - {id: b16, motion: constant, start: [-305.8, -392.0], velocity: [-1.538, -1.971]}
-  - {id: b17, motion: constant, start: [-25.8, -112.0], velocity: [-0.561, -2.436]}
-  - {id: b18, motion: constant, start: [86.2, 112.0], velocity: [1.525, 1.981]}
-  - {id: b19, motion: constant, start: [86.2, 504.0], velocity: [0.421, 2.464]}
+  - {id: b0, motion: constant, start: [-468.5, -315.0], velocity: [-2.075, -1.395]}
+  - {id: b1, motion: constant, start: [-573.5, -525.0], velocity: [-1.844, -1.688]}
+  - {id: b2, motion: constant, start: [371.5, 210.0], velocity: [2.176, 1.230]}
+  - {id: b3, motion: constant, start: [371.5, 945.0], velocity: [0.915, 2.327]}
+  - {id: b4, motion: constant, start: [266.5, 945.0], velocity: [0.679, 2.406]}
+  - {id: b5, motion: constant, start: [266.5, 315.0], velocity: [1.615, 1.909]}
+  - {id: b6, motion: constant, start: [-258.5, 1050.0], velocity: [-0.598, 2.428]}
+  - {id: b7, motion: constant, start: [-48.5, 1050.0], velocity: [-0.115, 2.497]}
+  - {id: b8, motion: constant, start: [371.5, 1050.0], velocity: [0.834, 2.357]}
+  - {id: b9, motion: constant, start: [161.5, 735.0], velocity: [0.537, 2.442]}
+  - {id: b10, motion: constant, start: [371.5, -210.0], velocity: [2.176, -1.230]}
+  - {id: b11, motion: constant, start: [161.5, 315.0], velocity: [1.141, 2.225]}
+  - {id: b12, motion: constant, start: [371.5, 315.0], velocity: [1.907, 1.617]}
+  - {id: b13, motion: constant, start: [-468.5, -945.0], velocity: [-1.110, -2.240]}
+  - {id: b14, motion: constant, start: [161.5, 525.0], velocity: [0.735, 2.389]}
+  - {id: b15, motion: constant, start: [161.5, -1050.0], velocity: [0.380, -2.471]}
+  - {id: b16, motion: constant, start: [-48.5, 210.0], velocity: [-0.563, 2.436]}
+  - {id: b17, motion: constant, start: [-258.5, -1050.0], velocity: [-0.598, -2.428]}
+  - {id: b18, motion: constant, start: [-258.5, -210.0], velocity: [-1.940, -1.576]}
+  - {id: b19, motion: constant, start: [-48.5, -1050.0], velocity: [-0.115, -2.497]}

@@ -3,7 +3,7 @@
 # (bodies 70 m apart, > 2 d_s: Assumption 5 holds). Wind varies in space and time.
 name: paper-2
 description: 26 class-A to UM, a 20-body V swarm crossing, space-time wind
-duration_s: 1500.0
+duration_s: 2500.0
 schema_version: 1
 plant: paper
 plant_rate_hz: 100.0
@@ -13,31 +13,31 @@ sensing: {model: uniform}
 wind: {kind: spatiotemporal}
 expect: {min_separation_at_least_d_m: true, all_reach_within_Delta_e: true, note: 'paper: min distance >= d_m, all reach'}
 agents:
-  - {id: a0, start: [748.5, -663.1], goal: [254.2, -560.0], altitude_m: 30.0}
-  - {id: a1, start: [354.6, -935.0], goal: [142.2, -560.0], altitude_m: 32.0}
-  - {id: a2, start: [120.5, -992.7], goal: [30.2, -560.0], altitude_m: 34.0}
-  - {id: a3, start: [-120.5, -992.7], goal: [-81.8, -560.0], altitude_m: 36.0}
-  - {id: a4, start: [-354.6, -935.0], goal: [-193.8, -560.0], altitude_m: 38.0}
-  - {id: a5, start: [-568.1, -823.0], goal: [-305.8, -448.0], altitude_m: 30.0}
-  - {id: a6, start: [-885.5, -464.7], goal: [-305.8, -336.0], altitude_m: 32.0}
-  - {id: a7, start: [-970.9, -239.3], goal: [-305.8, -224.0], altitude_m: 34.0}
-  - {id: a8, start: [-1000.0, -0.0], goal: [-193.8, -112.0], altitude_m: 36.0}
-  - {id: a9, start: [-748.5, -663.1], goal: [-81.8, -112.0], altitude_m: 38.0}
-  - {id: a10, start: [568.1, -823.0], goal: [30.2, -112.0], altitude_m: 30.0}
-  - {id: a11, start: [885.5, -464.7], goal: [142.2, -112.0], altitude_m: 32.0}
-  - {id: a12, start: [970.9, -239.3], goal: [254.2, -112.0], altitude_m: 34.0}
-  - {id: a13, start: [-970.9, 239.3], goal: [-193.8, 112.0], altitude_m: 36.0}
-  - {id: a14, start: [-885.5, 464.7], goal: [-81.8, 112.0], altitude_m: 38.0}
-  - {id: a15, start: [354.6, 935.0], goal: [30.2, 112.0], altitude_m: 30.0}
-  - {id: a16, start: [970.9, 239.3], goal: [142.2, 112.0], altitude_m: 32.0}
-  - {id: a17, start: [1000.0, 0.0], goal: [254.2, 112.0], altitude_m: 34.0}
-  - {id: a18, start: [885.5, 464.7], goal: [142.2, 224.0], altitude_m: 36.0}
-  - {id: a19, start: [-120.5, 992.7], goal: [30.2, 336.0], altitude_m: 38.0}
-  - {id: a20, start: [568.1, 823.0], goal: [142.2, 448.0], altitude_m: 30.0}
-  - {id: a21, start: [748.5, 663.1], goal: [254.2, 560.0], altitude_m: 32.0}
-  - {id: a22, start: [120.5, 992.7], goal: [142.2, 560.0], altitude_m: 34.0}
-  - {id: a23, start: [-354.6, 935.0], goal: [30.2, 560.0], altitude_m: 36.0}
-  - {id: a24, start: [-568.1, 823.0], goal: [-81.8, 560.0], altitude_m: 38.0}
-  - {id: a25, start: [-748.5, 663.1], goal: [-193.8, 560.0], altitude_m: 30.0}
+  - {id: a0, start: [1422.2, -1259.9], goal: [476.5, -1050.0], altitude_m: 30.0}
+  - {id: a1, start: [673.7, -1776.5], goal: [266.5, -1050.0], altitude_m: 32.0}
+  - {id: a2, start: [229.0, -1886.1], goal: [56.5, -1050.0], altitude_m: 34.0}
+  - {id: a3, start: [-229.0, -1886.1], goal: [-153.5, -1050.0], altitude_m: 36.0}
+  - {id: a4, start: [-673.7, -1776.5], goal: [-363.5, -1050.0], altitude_m: 38.0}
+  - {id: a5, start: [-1079.3, -1563.7], goal: [-573.5, -840.0], altitude_m: 30.0}
+  - {id: a6, start: [-1682.4, -883.0], goal: [-573.5, -630.0], altitude_m: 32.0}
+  - {id: a7, start: [-1844.8, -454.7], goal: [-573.5, -420.0], altitude_m: 34.0}
+  - {id: a8, start: [-1900.0, -0.0], goal: [-363.5, -210.0], altitude_m: 36.0}
+  - {id: a9, start: [-1422.2, -1259.9], goal: [-153.5, -210.0], altitude_m: 38.0}
+  - {id: a10, start: [1079.3, -1563.7], goal: [56.5, -210.0], altitude_m: 30.0}
+  - {id: a11, start: [1682.4, -883.0], goal: [266.5, -210.0], altitude_m: 32.0}
+  - {id: a12, start: [1844.8, -454.7], goal: [476.5, -210.0], altitude_m: 34.0}
+  - {id: a13, start: [-1844.8, 454.7], goal: [-363.5, 210.0], altitude_m: 36.0}
+  - {id: a14, start: [-1682.4, 883.0], goal: [-153.5, 210.0], altitude_m: 38.0}
+  - {id: a15, start: [673.7, 1776.5], goal: [56.5, 210.0], altitude_m: 30.0}
+  - {id: a16, start: [1844.8, 454.7], goal: [266.5, 210.0], altitude_m: 32.0}
+  - {id: a17, start: [1900.0, 0.0], goal: [476.5, 210.0], altitude_m: 34.0}
+  - {id: a18, start: [1682.4, 883.0], goal: [266.5, 420.0], altitude_m: 36.0}
+  - {id: a19, start: [-229.0, 1886.1], goal: [56.5, 630.0], altitude_m: 38.0}
+  - {id: a20, start: [1079.3, 1563.7], goal: [266.5, 840.0], altitude_m: 30.0}
+  - {id: a21, start: [1422.2, 1259.9], goal: [476.5, 1050.0], altitude_m: 32.0}
+  - {id: a22, start: [229.0, 1886.1], goal: [266.5, 1050.0], altitude_m: 34.0}
+  - {id: a23, start: [-673.7, 1776.5], goal: [56.5, 1050.0], altitude_m: 36.0}
+  - {id: a24, start: [-1079.3, 1563.7], goal: [-153.5, 1050.0], altitude_m: 38.0}
+  - {id: a25, start: [-1422.2, 1259.9], goal: [-363.5, 1050.0], altitude_m: 30.0}
 obstacles:
-  - {id: swarm, motion: v_formation, count: 20, start: [0.0, -1300.0], velocity: [0.000, 3.000], spacing_m: 70.0, half_angle_deg: 35.0}
+  - {id: swarm, motion: v_formation, count: 20, start: [0.0, -2300.0], velocity: [0.000, 4.000], spacing_m: 70.0, half_angle_deg: 35.0}
