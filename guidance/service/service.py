@@ -542,12 +542,14 @@ class Service:
         alt_local = -(-self.vcfg.altitude_m - self.offset_ned_m[2])  # above the local origin
         if self.autopilot == "ardupilot":
             self.request_mode(engage_mode("ardupilot"), "GUIDED")  # takeoff needs GUIDED
-        if not self.armed:
+        deadline = self.clock() + 15.0  # an EKF may need a moment before it is armable
+        while not self.armed and self.clock() < deadline and not self.stop_event.is_set():
             self.link.arm()
-            if not self._wait(lambda: self.armed, 5.0):
-                log.error("%s: the vehicle did not arm", self.id)
-                self.flags.add("arm_failed")
-                return False
+            self._wait(lambda: self.armed, 1.0)
+        if not self.armed:
+            log.error("%s: the vehicle did not arm", self.id)
+            self.flags.add("arm_failed")
+            return False
         if self.autopilot == "px4":
             # PX4's NAV_TAKEOFF param7 is AMSL; ArduCopter's is above home
             origin_alt = self.origin.point.alt_m if self.origin is not None else math.nan
