@@ -339,17 +339,29 @@ def fig_final_goal_error(run: RunData, path: Path) -> Path:
     ax = fig.add_subplot()
     e = _finite(run.final_goal_error_m)
     x = np.arange(n)
-    ax.bar(x, np.nan_to_num(e, nan=0.0), color=BLUE, label="final distance from goal")
+    fin = e[np.isfinite(e)]
+    pos = fin[fin > 0.0]
+    # Errors orders of magnitude below Delta_e are invisible on a linear axis: go log then.
+    log_axis = bool(pos.size) and math.isfinite(run.Delta_e) and fin.max() < 0.1 * run.Delta_e
+    floor = 10.0 ** (math.floor(math.log10(pos.min())) - 1) if log_axis else 0.0
+    heights = np.nan_to_num(e, nan=floor) - floor
+    ax.bar(x, heights, bottom=floor, color=BLUE, label="final distance from goal")
+    zero = np.isfinite(e) & (e <= 0.0)
+    if log_axis and zero.any():
+        ax.plot(x[zero], np.full(int(zero.sum()), 1.5 * floor), "v", color=BLUE, ms=4, label="0 m")
     bad = ~np.isfinite(e)
     if bad.any():
-        ax.plot(x[bad], np.zeros(int(bad.sum())), "x", color="0.4", label="no finite value")
+        ax.plot(x[bad], np.full(int(bad.sum()), floor), "x", color="0.4", label="no finite value")
     _hline(ax, run.Delta_e, color=RED, lw=1.5, ls="--", label=f"Delta_e = {run.Delta_e:g} m")
     ax.set_xticks(x)
     ax.set_xticklabels(run.agent_ids, rotation=90 if n > 12 else 0, fontsize=7 if n > 24 else 9)
     ax.set_xlabel("class-A agent")
-    ax.set_ylabel("final distance from goal [m]")
-    top = np.nanmax(np.concatenate([e[np.isfinite(e)], [run.Delta_e, 0.0]]))
-    if math.isfinite(top) and top > 0.0:
+    ax.set_ylabel("final distance from goal [m]" + ("  (log)" if log_axis else ""))
+    top = np.nanmax(np.concatenate([fin, [run.Delta_e, 0.0]]))
+    if log_axis:
+        ax.set_yscale("log")
+        ax.set_ylim(floor, 3.0 * top)
+    elif math.isfinite(top) and top > 0.0:
         ax.set_ylim(0.0, 1.15 * top)
     worst = f"max {np.nanmax(e):.3g} m" if np.isfinite(e).any() else "no finite value"
     ax.set_title(f"{run.name}: convergence (final distance from goal, {worst})")
@@ -456,9 +468,12 @@ def fig_speed_accel(run: RunData, path: Path, agent: str | int | None = None) ->
     return _save_atomic(fig, path)
 
 
-def _trail(pos: F64, k: int, k0: int) -> list[F64]:
-    """Per body, its (east, north) polyline over records k0..k; (T, M, 2) (north, east) in."""
-    seg = pos[k0 : k + 1]
+def _trail(pos: F64, k: int, k0: int, max_points: int = 80) -> list[F64]:
+    """Per body, its (east, north) polyline over records k0..k (at most max_points vertices,
+    the last one at k); (T, M, 2) (north, east) in. Long polylines dominate the draw time."""
+    step = max(1, math.ceil((k - k0 + 1) / max_points))
+    idx = np.arange(k, k0 - 1, -step)[::-1]
+    seg = pos[idx]
     return [seg[:, j, ::-1] for j in range(pos.shape[1])]
 
 

@@ -1,0 +1,243 @@
+"""Figures of a run directory (sim_bridge.figures): every file written, valid, and robust to the
+degenerate runs a simulator can produce (no class B, one agent, one record, no pair in range,
+NaN anywhere)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from sim_bridge.figures import (
+    GIF_NAME,
+    PNG_NAMES,
+    FiguresError,
+    fig_snapshots,
+    fig_speed_accel,
+    load_run,
+    main,
+    write_figures,
+)
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def make_run(
+    d: Path,
+    n_a: int = 3,
+    n_b: int = 2,
+    n_t: int = 200,
+    *,
+    all_inf: bool = False,
+    nan: bool = False,
+    metrics: bool = True,
+) -> Path:
+    """A synthetic run directory in the layout of sim_bridge.batch.save_run: class-A agents
+    swap across a circle of radius 150 m, class-B bodies cross it; records at 10 Hz."""
+    rng = np.random.default_rng(1)
+    t = np.arange(n_t) * 0.1
+    s = np.clip(t / max(t[-1], 1e-9), 0.0, 1.0)[:, None, None] if n_t else np.zeros((0, 1, 1))
+    ang = 2 * np.pi * np.arange(n_a) / max(n_a, 1)
+    start = 150.0 * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    goals = -start
+    pos_a = start[None] + s * (goals - start)[None]
+    pos_b = np.stack([np.linspace(-200, 200, n_t)] * 2, axis=1)[:, :, None] * np.ones((1, 1, n_b))
+    pos_b = np.moveaxis(pos_b, 1, 2)[:, :n_b] if n_b else np.zeros((n_t, 0, 2))
+    r_hat = pos_a + rng.normal(0, 0.3, pos_a.shape)
+    u = np.gradient(pos_a, axis=0) / 0.1 if n_t > 1 else np.zeros_like(pos_a)
+    sep = np.abs(np.linspace(-100, 100, n_t)) + 5.0
+    sep[: n_t // 4] = np.inf
+    if all_inf:
+        sep[:] = np.inf
+    arrays = dict(
+        t_s=t,
+        pos_a_m=pos_a,
+        pos_b_m=pos_b,
+        r_hat_m=r_hat,
+        u_hat_mps=u + 0.1,
+        u_true_mps=u,
+        u_id_mps=u * 1.1,
+        accel_mps2=rng.normal(0, 1.0, pos_a.shape),
+        speed_mps=np.full((n_t, n_a), 5.0),
+        wind_goal_dev_mps=np.full((n_t, n_a), 1.9),
+        min_sep_m=sep,
+        goals_m=goals,
+        agent_ids=np.array([f"a{i}" for i in range(n_a)]),
+        obstacle_ids=np.array([f"b{j}" for j in range(n_b)], dtype=str),
+        d_m=4.0,
+        d_s=29.0,
+        R_c=101.5,
+        Delta_e=0.8824,
+        w_av=np.array([5.86, 2.96]),
+    )
+    if nan:
+        for k in ("pos_a_m", "pos_b_m", "r_hat_m", "u_hat_mps", "accel_mps2", "min_sep_m"):
+            a = arrays[k]
+            if a.size:
+                a.reshape(-1)[:: max(1, a.size // 7)] = np.nan
+        arrays["wind_goal_dev_mps"][:] = np.nan
+        arrays["Delta_e"] = np.nan
+    d.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(d / "trajectories.npz", **arrays)  # type: ignore[arg-type]
+    if metrics:
+        fge = [float(v) for v in np.hypot(*(pos_a[-1] - goals).T)] if n_t else [None] * n_a
+        (d / "metrics.json").write_text(
+            json.dumps({"scenario": "synthetic", "final_goal_error_m": fge})
+        )
+    return d
+
+
+def assert_figures(
+    out: Path, paths: list[Path], gif: bool = True, multi_frame: bool = True
+) -> None:
+    names = list(PNG_NAMES) + ([GIF_NAME] if gif else [])
+    assert [p.name for p in paths] == names
+    for name in PNG_NAMES:
+        p = out / name
+        assert p.read_bytes()[:8] == PNG_SIGNATURE, name
+        with Image.open(p) as im:
+            im.verify()
+        with Image.open(p) as im:
+            assert im.format == "PNG"
+            assert im.size[0] >= 400 and im.size[1] >= 300, (name, im.size)
+    assert not list(out.glob("*.tmp*")), "temporary files left behind"
+    if gif:
+        with Image.open(out / GIF_NAME) as im:
+            assert im.format == "GIF"
+            assert im.n_frames > 1 if multi_frame else im.n_frames >= 1
+
+
+def test_all_figures_written_and_valid(tmp_path: Path) -> None:
+    run = make_run(tmp_path / "run")
+    out = tmp_path / "figs"
+    paths = write_figures(run, out)
+    assert_figures(out, paths)
+    with Image.open(out / GIF_NAME) as im:
+        assert im.n_frames == 150  # 200 records subsampled to max_frames
+
+
+def test_default_out_dir_is_the_run_dir_and_no_gif(tmp_path: Path) -> None:
+    run = make_run(tmp_path / "run", metrics=False)
+    paths = write_figures(run, gif=False)
+    assert_figures(run, paths, gif=False)
+    assert not (run / GIF_NAME).exists()
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(n_a=1, n_b=0),
+        dict(n_t=1),
+        dict(n_t=2, all_inf=True),
+        dict(nan=True),
+        dict(nan=True, n_b=0, all_inf=True),
+    ],
+    ids=["N=1,M=0", "T=1", "T=2,all-inf", "nan", "nan,M=0,all-inf"],
+)
+def test_degenerate_runs_do_not_raise(tmp_path: Path, kw: dict[str, object]) -> None:
+    run = make_run(tmp_path / "run", **kw)  # type: ignore[arg-type]
+    out = tmp_path / "figs"
+    paths = write_figures(run, out, max_frames=6)
+    assert_figures(out, paths, multi_frame=kw.get("n_t", 200) != 1)
+
+
+def test_missing_optional_arrays_are_plotted_as_missing(tmp_path: Path) -> None:
+    d = tmp_path / "run"
+    d.mkdir()
+    pos = np.zeros((5, 2, 2))
+    pos[:, 1, 0] = np.arange(5.0)
+    np.savez(d / "trajectories.npz", pos_a_m=pos)
+    paths = write_figures(d, gif=True, max_frames=5)
+    assert_figures(d, paths)
+
+
+def test_bad_input_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(FiguresError, match=r"trajectories\.npz: no such file"):
+        write_figures(tmp_path)
+    np.savez(tmp_path / "trajectories.npz", pos_a_m=np.zeros((4, 2)))
+    with pytest.raises(FiguresError, match=r"pos_a_m has shape \(4, 2\)"):
+        write_figures(tmp_path)
+    np.savez(tmp_path / "trajectories.npz", pos_a_m=np.zeros((4, 2, 2)), t_s=np.zeros(3))
+    with pytest.raises(FiguresError, match=r"t_s has shape \(3,\), expected \(4,\)"):
+        write_figures(tmp_path)
+
+
+def test_agent_and_snapshot_choices(tmp_path: Path) -> None:
+    run = load_run(make_run(tmp_path / "run", n_t=300))
+    out = tmp_path / "a.png"
+    for agent in ("a2", 1, "0", None):
+        assert fig_speed_accel(run, out, agent) == out
+    with pytest.raises(FiguresError, match="not an agent id"):
+        fig_speed_accel(run, out, "nobody")
+    with pytest.raises(FiguresError, match="out of range"):
+        fig_speed_accel(run, out, 7)
+    for times in ([0.0, 5.0, 10.0, 15.0, 29.9], [12.0], [-5.0, 1e9]):
+        assert fig_snapshots(run, out, times, trail_s=3.0, sensing=True) == out
+    assert out.read_bytes()[:8] == PNG_SIGNATURE
+
+
+def test_large_run_is_fast(tmp_path: Path) -> None:
+    """Scenario 5's size: 48 agents, 720 s at 10 Hz (7200 records), plus 20 class-B bodies."""
+    run = make_run(tmp_path / "run", n_a=48, n_b=20, n_t=7200)
+    t0 = time.perf_counter()
+    paths = write_figures(run, tmp_path / "figs")
+    wall_s = time.perf_counter() - t0
+    assert_figures(tmp_path / "figs", paths)
+    assert wall_s < 30.0, f"figures took {wall_s:.1f} s"  # ~6 s measured; margin for a busy CI
+
+
+def test_real_short_run(tmp_path: Path) -> None:
+    """A real batch run (2 agents head-on plus one crossing class-B body), plotted."""
+    yaml = tmp_path / "tiny.yaml"
+    yaml.write_text(
+        "schema_version: 1\n"
+        "name: tiny\n"
+        "duration_s: 40\n"
+        "agents:\n"
+        "  - {id: a0, start: [-60.0, 0.0], goal: [60.0, 0.0]}\n"
+        "  - {id: a1, start: [60.0, 0.0], goal: [-60.0, 0.0]}\n"
+        "obstacles:\n"
+        "  - {id: b0, motion: constant, start: [0.0, -80.0], velocity: [0.0, 4.0]}\n"
+        "wind: {kind: constant}\n"
+        "sensing: {model: none}\n"
+    )
+    from sim_bridge.batch import run_scenario, save_run
+    from sim_bridge.scenario import load_scenario
+
+    sc, _ = load_scenario(yaml)
+    run = save_run(run_scenario(sc), tmp_path / "run")
+    paths = write_figures(run, max_frames=20)
+    assert_figures(run, paths)
+
+
+def test_cli(tmp_path: Path) -> None:
+    run = make_run(tmp_path / "run", n_t=50)
+    out = tmp_path / "figs"
+    assert main([str(run), "--out", str(out), "--no-gif", "--agent", "a1", "--times", "0,2"]) == 0
+    assert_figures(out, [out / n for n in PNG_NAMES], gif=False)
+    assert main([str(tmp_path / "nowhere")]) == 2
+    assert main([str(run), "--times", "zero"]) == 2
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sim_bridge.figures",
+            str(run),
+            "--out",
+            str(out),
+            "--max-frames",
+            "4",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert (out / GIF_NAME).is_file()
+    assert str(out / GIF_NAME) in proc.stdout
