@@ -13,7 +13,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge.mavsim.config import SimConfig
-from sim_bridge.mavsim.server import SimServer, World, builtin_world
+from sim_bridge.mavsim.server import SimServer, builtin_world
+from sim_bridge.scenario import Scenario
 
 NAN = float("nan")
 VEL_ACC_YAWRATE = 0x0407  # 1031: velocity + acceleration + yaw rate
@@ -53,7 +54,7 @@ def sim_config(dialect: str, n: int, **kw: Any) -> SimConfig:
 
 @contextmanager
 def running_sim(
-    dialect: str, n: int = 1, world: World | None = None, **kw: Any
+    dialect: str, n: int = 1, world: Scenario | None = None, **kw: Any
 ) -> Iterator[SimServer]:
     server = SimServer(world or builtin_world(n, calm=True), sim_config(dialect, n, **kw))
     server.open()

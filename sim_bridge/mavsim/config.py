@@ -81,7 +81,7 @@ class SimConfig:
     """Everything of ``fts-sim`` that is not the scenario (``--set sim.<key>=<value>``)."""
 
     dialect: Dialect = "px4"
-    plant: Literal["paper", "autopilot"] = "paper"
+    plant: Literal["paper", "autopilot"] | None = None  # None: the scenario's plant
     physics_rate_hz: float = 100.0  # fixed physics / scheduler rate (>= every stream rate served)
     bind_host: str = "127.0.0.1"
     remote_host: str = "127.0.0.1"
@@ -139,7 +139,7 @@ class SimConfig:
     def __post_init__(self) -> None:
         if self.dialect not in ("px4", "ardupilot"):
             raise ConfigError("sim.dialect", self.dialect, "must be px4 or ardupilot")
-        if self.plant not in ("paper", "autopilot"):
+        if self.plant not in (None, "paper", "autopilot"):
             raise ConfigError("sim.plant", self.plant, "must be paper or autopilot")
         if not 10.0 <= self.physics_rate_hz <= 1000.0:
             raise ConfigError("sim.physics_rate_hz", self.physics_rate_hz, "must be in [10, 1000]")

@@ -21,7 +21,6 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -31,8 +30,9 @@ from numpy.typing import NDArray
 from guidance.geo import GeoPoint, ned_to_geodetic, origin_offset_ned
 from guidance.params import LawParams
 from guidance.wire import KIND_OBSTACLE, NeighbourState, state_key
+from sim_bridge.metrics import metrics_dict, write_json_atomic, write_npz_atomic
 from sim_bridge.plant import Plant
-from sim_bridge.wind import WindField
+from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec, WindSpec
 
 from .config import SimConfig, stream_rates
 from .dialect_ardupilot import ArduCopterVehicle
@@ -46,50 +46,28 @@ F64 = NDArray[np.float64]
 Transport = Literal["socket", "memory"]
 
 
-@dataclass(frozen=True)
-class AgentSpec:
-    id: str
-    start_m: tuple[float, float]  # fleet frame (north, east)
-    goal_m: tuple[float, float]
-    altitude_m: float = 10.0
+def builtin_world(n: int, radius_m: float = 100.0, calm: bool = False) -> Scenario:
+    """n agents on a circle swapping to the antipodes (the paper's crossing), ids v0..v{n-1}.
 
-
-@dataclass(frozen=True)
-class ObstacleSpec:
-    """A class-B body: constant velocity from start (fleet frame)."""
-
-    id: str
-    start_m: tuple[float, float]
-    vel_mps: tuple[float, float] = (0.0, 0.0)
-    altitude_m: float = 10.0
-
-
-@dataclass(frozen=True)
-class World:
-    """What fts-sim simulates besides firmware: bodies, wind, the law's parameters (for metrics)."""
-
-    name: str
-    agents: tuple[AgentSpec, ...]
-    obstacles: tuple[ObstacleSpec, ...] = ()
-    wind: WindField | None = None
-    law: LawParams = field(default_factory=LawParams)
-    duration_s: float | None = None
-    control_rate_hz: float = 50.0
-    goal_tol_m: float | None = None
-
-
-def builtin_world(n: int, radius_m: float = 100.0, calm: bool = False) -> World:
-    """n agents on a circle swapping to the antipodes (the paper's crossing), ids v0..v{n-1}."""
+    ``calm``: zero mean wind (w_av = 0), for tests of firmware behaviour.
+    """
     if not 1 <= n <= 250:
         raise ValueError(f"--vehicles must be in 1..250, got {n}")
     agents = []
     for i in range(n):
         a = 2.0 * math.pi * i / n
-        s = (radius_m * math.cos(a), radius_m * math.sin(a))
-        agents.append(AgentSpec(f"v{i}", s, (-s[0], -s[1]), 10.0))
+        st = (radius_m * math.cos(a), radius_m * math.sin(a))
+        agents.append(AgentSpec(f"v{i}", st, (-st[0], -st[1]), 10.0))
     law = LawParams(w_av=(0.0, 0.0)) if calm else LawParams()
-    wind = WindField("constant", law.w_av_vec, law.delta_w)
-    return World(f"builtin-{n}", tuple(agents), (), wind, law)
+    return Scenario(
+        name=f"builtin-{n}",
+        duration_s=3600.0,
+        agents=tuple(agents),
+        law=law,
+        wind=WindSpec(kind="constant"),
+        sensing=SensingSpec(model="none"),
+        stop_when_reached=False,
+    )
 
 
 class SimServer:
@@ -97,7 +75,7 @@ class SimServer:
 
     def __init__(
         self,
-        world: World,
+        world: Scenario,
         cfg: SimConfig,
         record_dir: str | Path | None = None,
         transport: Transport = "socket",
@@ -113,7 +91,9 @@ class SimServer:
         self.tick = 0
         self.stats: Counter[str] = Counter()
         self.origin = GeoPoint(cfg.origin_lat_deg, cfg.origin_lon_deg, cfg.origin_alt_m)
-        self.wind = world.wind or WindField("constant", (0.0, 0.0), 0.0)
+        self.wind = world.wind_field()
+        self.obstacles = world.obstacle_set()
+        self.plant_kind = cfg.plant or world.plant
         self.vehicles: list[VehicleBase] = []
         self.links: list[LinkBase] = []
         self._sel: selectors.BaseSelector | None = None
@@ -122,23 +102,19 @@ class SimServer:
         self._rng = random.Random(cfg.seed)
         self._stream_overrides = stream_rates(cfg.streams)
         n = len(world.agents)
-        self.starts = np.array([a.start_m for a in world.agents], dtype=np.float64).reshape(n, 2)
-        self.goals = np.array([a.goal_m for a in world.agents], dtype=np.float64).reshape(n, 2)
+        self.starts = np.array([a.start for a in world.agents], dtype=np.float64).reshape(n, 2)
+        self.goals = np.array([a.goal for a in world.agents], dtype=np.float64).reshape(n, 2)
         self.plant = Plant(
-            cfg.plant,
+            self.plant_kind,
             self.starts.copy(),
             np.zeros((n, 2)),
             w_av_mps=world.law.w_av_vec,
             delta_w_mps=world.law.delta_w,
         )
-        m = len(world.obstacles)
-        self.obs_pos = np.array([o.start_m for o in world.obstacles], dtype=np.float64).reshape(
-            m, 2
-        )
-        self.obs_vel = np.array([o.vel_mps for o in world.obstacles], dtype=np.float64).reshape(
-            m, 2
-        )
-        self.control_every = max(1, round(cfg.physics_rate_hz / world.control_rate_hz))
+        self.obs_pos, self.obs_vel = self.obstacles.state(0.0)
+        # Class-B bodies fly at the fleet's mean altitude (the paper's plane).
+        self.obs_down_m = -float(np.mean([a.altitude_m for a in world.agents]))
+        self.control_every = max(1, round(cfg.physics_rate_hz / world.law.control_rate_hz))
         self._rec: dict[str, list[Any]] = {
             k: [] for k in ("t", "pos", "down", "vel", "armed", "mode", "obs")
         }
@@ -160,11 +136,11 @@ class SimServer:
             self._sel = selectors.DefaultSelector()
         try:
             for i, a in enumerate(self.world.agents):
-                home = ned_to_geodetic(a.start_m[0], a.start_m[1], 0.0, self.origin)
+                home = ned_to_geodetic(a.start[0], a.start[1], 0.0, self.origin)
                 off = origin_offset_ned(home, self.origin)
                 v = cls(i, a.id, cfg, home, (off[0], off[1]), cfg.faults_for(i))
                 # Heading 0, state at home: local position ~ (0, 0).
-                v.pos_ne = (a.start_m[0] - off[0], a.start_m[1] - off[1])
+                v.pos_ne = (a.start[0] - off[0], a.start[1] - off[1])
                 self.vehicles.append(v)
                 for kind in ("offboard", "gcs"):
                     link = self._make_link(v, kind)
@@ -318,7 +294,7 @@ class SimServer:
             grounded = np.array([v.landed for v in vs], dtype=bool)
             wind = self.wind(self.plant.pos_m, t)
             vg = self.plant.ground_velocity() if self.tick else np.zeros((n, 2))
-            if cfg.plant == "paper":
+            if self.plant_kind == "paper":
                 # eq. (1) integrates a; without an acceleration setpoint the firmware's velocity
                 # loop supplies one: a = (v_sp - v_ground) / tau + a_ff.
                 track = (vcmd - vg) / cfg.track_tau_s + acmd
@@ -337,7 +313,7 @@ class SimServer:
                 pos = self.plant.pos_m
                 pos[grounded] = prev[grounded]
                 vel = self.plant.vel_mps
-                vel[grounded] = -wind[grounded] if cfg.plant == "paper" else 0.0
+                vel[grounded] = -wind[grounded] if self.plant_kind == "paper" else 0.0
                 self.plant._last_wind = wind
             gv = self.plant.ground_velocity()
             if grounded.any():
@@ -348,8 +324,8 @@ class SimServer:
                 v.pos_ne = (float(pos[i, 0]) - hn, float(pos[i, 1]) - he)
                 v.vel_ne = (float(gv[i, 0]), float(gv[i, 1]))
             self._gv = gv
-        if len(self.obs_pos):
-            self.obs_pos = self.obs_pos + dt * self.obs_vel
+        if self.obstacles.count:
+            self.obs_pos, self.obs_vel = self.obstacles.state(t + dt)  # exact motion (batch's)
         if self.tick % self.control_every == 0:
             self._record(t)
             self._publish_obstacles()
@@ -375,15 +351,15 @@ class SimServer:
         if not self._zpubs:
             return
         stamp = time.time()
-        for k, (o, pub) in enumerate(zip(self.world.obstacles, self._zpubs, strict=True)):
+        for k, (oid, pub) in enumerate(zip(self.obstacles.ids, self._zpubs, strict=True)):
             st = NeighbourState(
-                o.id,
+                oid,
                 KIND_OBSTACLE,
                 self.tick,
                 stamp,
                 float(self.obs_pos[k, 0]),
                 float(self.obs_pos[k, 1]),
-                -o.altitude_m,
+                self.obs_down_m,
                 float(self.obs_vel[k, 0]),
                 float(self.obs_vel[k, 1]),
             )
@@ -425,87 +401,109 @@ class SimServer:
 
     # ------------------------------------------------------------------ records
     def write_records(self) -> dict[str, Any] | None:
+        """DIR/trajectories.npz (true state of every body) and DIR/metrics.json (fts-scenario keys)."""
         if self.record_dir is None:
             return None
         d = self.record_dir
-        d.mkdir(parents=True, exist_ok=True)
         r = self._rec
         n = len(self.vehicles)
-        m = len(self.obs_pos)
+        m = self.obstacles.count
         t = np.asarray(r["t"], dtype=np.float64)
         pos = np.asarray(r["pos"], dtype=np.float64).reshape(len(t), n, 2)
         obs = np.asarray(r["obs"], dtype=np.float64).reshape(len(t), m, 2)
-        np.savez_compressed(
-            d / "truth.npz",
+        write_npz_atomic(
+            d / "trajectories.npz",
             t_s=t,
-            pos_m=pos,
-            down_m=np.asarray(r["down"], dtype=np.float64).reshape(len(t), n),
-            vel_mps=np.asarray(r["vel"], dtype=np.float64).reshape(len(t), n, 2),
+            pos_a_m=pos,
+            pos_b_m=obs,
+            down_a_m=np.asarray(r["down"], dtype=np.float64).reshape(len(t), n),
+            vel_a_mps=np.asarray(r["vel"], dtype=np.float64).reshape(len(t), n, 2),
             armed=np.asarray(r["armed"], dtype=bool).reshape(len(t), n),
             custom_mode=np.asarray(r["mode"], dtype=np.int64).reshape(len(t), n),
-            obstacles_pos_m=obs,
             goals_m=self.goals,
             starts_m=self.starts,
-            ids=np.array([a.id for a in self.world.agents]),
-            obstacle_ids=np.array([o.id for o in self.world.obstacles]),
+            home_ne_m=np.array([v.home_ne_m for v in self.vehicles]).reshape(n, 2),
+            agent_ids=np.array([a.id for a in self.world.agents], dtype=str),
+            obstacle_ids=np.array(self.obstacles.ids, dtype=str),
+            d_m=self.world.law.d_m,
         )
         metrics = compute_metrics(self.world, t, pos, obs, time.perf_counter() - self._wall0)
-        (d / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+        metrics["dialect"] = self.cfg.dialect
+        metrics["plant"] = self.plant_kind
+        write_json_atomic(d / "metrics.json", metrics)
         counters = {v.id: dict(v.stats) for v in self.vehicles}
         links = {link.name: dict(link.stats) for link in self.links}
-        (d / "counters.json").write_text(
-            json.dumps({"server": dict(self.stats), "vehicles": counters, "links": links}, indent=2)
-            + "\n",
-            encoding="utf-8",
+        write_json_atomic(
+            d / "counters.json", {"server": dict(self.stats), "vehicles": counters, "links": links}
         )
         return metrics
 
 
 def _min_pair(a: F64, b: F64 | None = None) -> float:
-    """Smallest horizontal distance over time: pairs within ``a`` (T, N, 2) or between a and b."""
+    """Smallest horizontal distance over the samples: pairs within ``a`` (T, N, 2), or a-b."""
     if b is None:
-        if a.shape[1] < 2:
+        if a.shape[1] < 2 or a.shape[0] == 0:
             return math.inf
-        d = np.linalg.norm(a[:, :, None, :] - a[:, None, :, :], axis=-1)
         iu = np.triu_indices(a.shape[1], 1)
-        return float(d[:, iu[0], iu[1]].min()) if d.size else math.inf
-    if a.shape[1] == 0 or b.shape[1] == 0:
+        best = math.inf
+        for k in range(0, a.shape[0], 256):  # chunks bound the (T, N, N) temporary
+            c = a[k : k + 256]
+            d = np.linalg.norm(c[:, iu[0], :] - c[:, iu[1], :], axis=-1)
+            best = min(best, float(d.min()))
+        return best
+    if a.shape[1] == 0 or b.shape[1] == 0 or a.shape[0] == 0:
         return math.inf
     d = np.linalg.norm(a[:, :, None, :] - b[:, None, :, :], axis=-1)
     return float(d.min())
 
 
-def compute_metrics(world: World, t: F64, pos: F64, obs: F64, wall_s: float) -> dict[str, Any]:
-    """metrics.json with the keys of ``fts-scenario`` (inf distances are written as null)."""
+def compute_metrics(sc: Scenario, t: F64, pos: F64, obs: F64, wall_s: float) -> dict[str, Any]:
+    """metrics.json as fts-scenario writes it (sim_bridge.metrics), from the recorded truth.
+
+    Separations are sampled at the control rate. An agent has reached its goal when it is within
+    the tolerance at the end and has stayed within for ``hold_s`` (as sim_bridge.batch).
+    """
     n = pos.shape[1]
-    tol = world.goal_tol_m if world.goal_tol_m is not None else max(world.law.Delta_e, 1.0)
-    goals = np.array([a.goal_m for a in world.agents], dtype=np.float64).reshape(n, 2)
+    tol = sc.tolerance_m
+    goals = sc.goals().reshape(n, 2)
     if len(t):
         err = np.linalg.norm(pos - goals[None], axis=-1)  # (T, N)
-        final = float(err[-1].max()) if n else 0.0
-        ok = (err <= tol).all(axis=1)
-        idx = int(np.argmax(ok)) if ok.any() else -1
+        final = err[-1]
+        t_end = float(t[-1])
+        out = err > tol
+        last_out = np.array(
+            [
+                float(t[np.nonzero(out[:, i])[0][-1]]) if out[:, i].any() else -math.inf
+                for i in range(n)
+            ]
+        )
+        reached = (final <= tol) & (t_end - last_out >= min(sc.hold_s, t_end))
+        dt = float(t[1] - t[0]) if len(t) > 1 else 0.0
+        ttg: list[float | None] = [
+            (max(0.0, float(last_out[i]) + dt) if math.isfinite(last_out[i]) else 0.0)
+            if reached[i]
+            else None
+            for i in range(n)
+        ]
     else:
-        final, idx = math.inf, -1
-    aa = _min_pair(pos)
-    ab = _min_pair(pos, obs)
-    allpos = np.concatenate([pos, obs], axis=1) if len(t) else pos
-
-    def fin(x: float) -> float | None:
-        return x if math.isfinite(x) else None
-
-    return {
-        "scenario": world.name,
-        "n_class_a": n,
-        "n_class_b": int(obs.shape[1]) if obs.ndim == 3 else 0,
-        "d_m": world.law.d_m,
-        "min_separation_m": fin(_min_pair(allpos)),
-        "min_separation_aa_m": fin(aa),
-        "min_separation_ab_m": fin(ab),
-        "final_goal_error_m": fin(final),
-        "reached": bool(idx >= 0),
-        "time_to_goal_s": float(t[idx]) if idx >= 0 else None,
-        "sim_time_s": float(t[-1]) if len(t) else 0.0,
-        "wall_time_s": wall_s,
-        "agent_steps": int(n * len(t)),
-    }
+        final = np.full(n, math.inf)
+        reached = np.zeros(n, dtype=bool)
+        ttg = [None] * n
+        t_end = 0.0
+    return metrics_dict(
+        scenario=sc.name,
+        n_class_a=n,
+        n_class_b=int(obs.shape[1]),
+        d_m=sc.law.d_m,
+        Delta_e=sc.law.Delta_e,
+        tolerance_m=tol,
+        min_aa_m=_min_pair(pos),
+        min_ab_m=_min_pair(pos, obs),
+        final_goal_error_m=final,
+        reached=reached,
+        time_to_goal_s=ttg,
+        sim_time_s=t_end,
+        wall_time_s=wall_s,
+        agent_steps=int(n * len(t)),
+        extra={"source": "fts-sim"},
+    )
