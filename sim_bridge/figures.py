@@ -51,6 +51,7 @@ PNG_NAMES = (
 )
 GIF_NAME = "run.gif"
 DPI = 110
+HUGE = 1e12  # [m, m/s, m/s^2]: anything larger is a diverged value, not data
 MAX_LINE_POINTS = 2000  # per curve; longer records are block-reduced (min or max kept)
 BLUE = "tab:blue"
 RED = "tab:red"
@@ -125,6 +126,16 @@ def _array(z: Any, key: str, shape: tuple[int, ...], path: Path) -> F64:
         raise FiguresError(f"{path}: {key} is not numeric ({exc})") from exc
     if a.shape != shape:
         raise FiguresError(f"{path}: {key} has shape {a.shape}, expected {shape}")
+    return _sane(a, key, path)
+
+
+def _sane(a: F64, key: str, path: Path) -> F64:
+    """Values beyond HUGE (a diverged run) become NaN: matplotlib cannot place ticks on them."""
+    with np.errstate(invalid="ignore"):
+        bad = np.abs(a) > HUGE
+    if bad.any():
+        log.warning("%s: %s has %d values beyond %g, not plotted", path, key, int(bad.sum()), HUGE)
+        a = np.where(bad, np.nan, a)
     return a
 
 
@@ -153,6 +164,7 @@ def load_run(run_dir: str | Path) -> RunData:
         pos_a = np.asarray(z["pos_a_m"], dtype=np.float64)
         if pos_a.ndim != 3 or pos_a.shape[2] != 2:
             raise FiguresError(f"{npz}: pos_a_m has shape {pos_a.shape}, expected (T, N, 2)")
+        pos_a = _sane(pos_a, "pos_a_m", npz)
         n_t, n_a = int(pos_a.shape[0]), int(pos_a.shape[1])
         t_s = _array(z, "t_s", (n_t,), npz)
         if not np.all(np.isfinite(t_s)):
@@ -210,7 +222,11 @@ def _final_goal_error(metrics: dict[str, Any], pos_a: F64, goals: F64) -> F64:
     n_a = pos_a.shape[1]
     raw = metrics.get("final_goal_error_m")
     if isinstance(raw, list) and len(raw) == n_a:
-        return np.array([math.nan if v is None else float(v) for v in raw], dtype=np.float64)
+        try:
+            e = np.array([math.nan if v is None else float(v) for v in raw], dtype=np.float64)
+            return np.where(np.abs(e) > HUGE, np.nan, e)
+        except (TypeError, ValueError):
+            log.warning("metrics.json final_goal_error_m is not numeric; computed from the record")
     if pos_a.shape[0] == 0:
         return np.full(n_a, np.nan)
     return np.asarray(np.hypot(*(pos_a[-1] - goals).T), dtype=np.float64)
@@ -253,8 +269,13 @@ def _bounds(*arrays: F64, margin: float = 0.06) -> tuple[float, float, float, fl
         return -1.0, 1.0, -1.0, 1.0
     n0, e0 = allp.min(axis=0)
     n1, e1 = allp.max(axis=0)
-    half = max(n1 - n0, e1 - e0, 2.0) * (0.5 + margin)
-    nc, ec = 0.5 * (n0 + n1), 0.5 * (e0 + e1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        half = max(n1 - n0, e1 - e0, 2.0) * (0.5 + margin)
+        nc, ec = 0.5 * (n0 + n1), 0.5 * (e0 + e1)
+    if not all(
+        math.isfinite(v) for v in (half, nc, ec, ec + half, nc + half, ec - half, nc - half)
+    ):
+        return -1.0, 1.0, -1.0, 1.0  # positions near the float limit: nothing sensible to frame
     return float(ec - half), float(ec + half), float(nc - half), float(nc + half)
 
 

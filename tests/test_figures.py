@@ -157,6 +157,19 @@ def test_missing_optional_arrays_are_plotted_as_missing(tmp_path: Path) -> None:
     assert_figures(d, paths)
 
 
+def test_inf_and_huge_values_do_not_raise(tmp_path: Path) -> None:
+    d = make_run(tmp_path / "run", n_t=20)
+    z = dict(np.load(d / "trajectories.npz"))
+    z["pos_a_m"][3] = np.inf
+    z["pos_a_m"][4, 0] = [1e308, -1e308]
+    z["accel_mps2"][:] = np.inf
+    z["speed_mps"][:] = -np.inf
+    np.savez(d / "trajectories.npz", **z)
+    (d / "metrics.json").write_text(json.dumps({"final_goal_error_m": ["x", None, 1.0]}))
+    paths = write_figures(d, max_frames=4)
+    assert_figures(d, paths)
+
+
 def test_bad_input_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(FiguresError, match=r"trajectories\.npz: no such file"):
         write_figures(tmp_path)
