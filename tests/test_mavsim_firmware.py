@@ -175,7 +175,12 @@ def test_ardupilot_streams_nothing_until_asked_and_announces_origin_once() -> No
         assert sum(x.get_type() == "LOCAL_POSITION_NED" for x in m.out()) == pytest.approx(
             50, abs=1
         )
-        assert m.out(0, 1) == [] or all(x.get_type() != "LOCAL_POSITION_NED" for x in m.out(0, 1))
+        assert all(x.get_type() != "LOCAL_POSITION_NED" for x in m.out(0, 1))  # per link
+        # REQUEST_DATA_STREAM (legacy groups): POSITION at 10 Hz on the GCS link.
+        m.inject(0, m.cli.request_data_stream_encode(1, 1, 6, 10, 1), link=1)
+        m.run(1.0)
+        kinds = [x.get_type() for x in m.out(0, 1)]
+        assert kinds.count("GLOBAL_POSITION_INT") == pytest.approx(10, abs=1)
     finally:
         m.close()
 
@@ -327,3 +332,35 @@ def test_records_and_metrics(tmp_path: Path) -> None:
     assert z["pos_a_m"].shape[1:] == (2, 2) and z["pos_b_m"].shape[1:] == (1, 2)
     assert z["pos_b_m"][-1, 0] == pytest.approx((20.0, 20.0 - 2.98), abs=0.05)
     assert met["min_separation_ab_m"] == pytest.approx(float(np.hypot(20.0, 20.0 - 2.98)), abs=0.05)
+
+
+def test_timesync_command_int_and_message_interval_query() -> None:
+    m = MemSim(dialect="px4")
+    try:
+        m.out()
+        m.inject(0, m.cli.timesync_encode(0, 123456789))
+        ts = [x for x in m.out() if x.get_type() == "TIMESYNC" and x.ts1 == 123456789]
+        assert ts and ts[0].tc1 > 0
+        lpn = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+        m.inject(
+            0,
+            m.cli.command_int_encode(
+                1, 1, 0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0, lpn, 1e6 / 40, 0, 0, 0, 0, 0
+            ),
+        )
+        acks = [x for x in m.out() if x.get_type() == "COMMAND_ACK"]
+        assert acks[-1].command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and acks[-1].result == 0
+        assert m.cmd(0, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, lpn) == 0
+        m.inject(
+            0,
+            m.cli.command_long_encode(
+                1, 1, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, 0, lpn, 0, 0, 0, 0, 0, 0
+            ),
+        )
+        mi = [x for x in m.out() if x.get_type() == "MESSAGE_INTERVAL"][-1]
+        assert mi.message_id == lpn and mi.interval_us == 25000
+        assert (
+            m.cmd(0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 99999, 1000) == mavlink.MAV_RESULT_DENIED
+        )
+    finally:
+        m.close()

@@ -63,6 +63,12 @@ _HOLD_LIKE = ("STABILIZE", "ACRO", "ALT_HOLD", "LOITER", "POSHOLD", "CIRCLE")
 # SRn_* defaults on Copter: 0. HEARTBEAT is not a stream: always 1 Hz.
 STREAMS_DEFAULT = {"HEARTBEAT": 1.0}
 RTL_ALT_M = 15.0  # RTL_ALT 1500 cm
+# REQUEST_DATA_STREAM groups (ArduCopter/GCS_Mavlink.cpp STREAM_*_msgs), simulated messages only.
+DATA_STREAMS: dict[int, tuple[str, ...]] = {
+    2: ("SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE"),  # EXTENDED_STATUS
+    6: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),  # POSITION
+    10: ("ATTITUDE",),  # EXTRA1
+}
 
 
 class ArduCopterVehicle(VehicleBase):
@@ -74,6 +80,16 @@ class ArduCopterVehicle(VehicleBase):
         self.version = parse_version(self.cfg.ardupilot_version)
         self.velaccel_target = False  # the current GUIDED target times out (velocity / accel)
         self._origin_announced = False
+        self._handlers["REQUEST_DATA_STREAM"] = self._on_request_data_stream
+
+    def _on_request_data_stream(self, msg: Any, link: Any, t_s: float) -> None:
+        """Legacy stream groups (MAVProxy, QGC on ArduPilot): set the SRn_* rate of a group."""
+        sid = int(msg.req_stream_id)
+        groups = list(DATA_STREAMS) if sid == 0 else [sid]
+        hz = float(msg.req_message_rate) if msg.start_stop else 0.0
+        for g in groups:
+            for name in DATA_STREAMS.get(g, ()):
+                link.streams.set_rate(name, hz, t_s)
 
     def custom_mode(self) -> int:
         return MODES[self.mode]
