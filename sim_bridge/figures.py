@@ -131,8 +131,7 @@ def _array(z: Any, key: str, shape: tuple[int, ...], path: Path) -> F64:
 
 def _sane(a: F64, key: str, path: Path) -> F64:
     """Values beyond HUGE (a diverged run) become NaN: matplotlib cannot place ticks on them."""
-    with np.errstate(invalid="ignore"):
-        bad = np.abs(a) > HUGE
+    bad = np.isfinite(a) & (np.abs(np.nan_to_num(a, posinf=0.0, neginf=0.0)) > HUGE)
     if bad.any():
         log.warning("%s: %s has %d values beyond %g, not plotted", path, key, int(bad.sum()), HUGE)
         a = np.where(bad, np.nan, a)
@@ -584,7 +583,7 @@ def write_gif(
     path: Path,
     max_frames: int = 150,
     fps: int = 15,
-    dpi: float = 64,
+    dpi: float = 80,
     trail_s: float | None = None,
 ) -> Path:
     """The run animated: <= max_frames frames, trails, class A blue, class B red, time in title.

@@ -5,6 +5,7 @@ NaN anywhere)."""
 from __future__ import annotations
 
 import json
+import logging
 import subprocess
 import sys
 import time
@@ -113,10 +114,12 @@ def assert_figures(
             assert im.n_frames > 1 if multi_frame else im.n_frames >= 1
 
 
-def test_all_figures_written_and_valid(tmp_path: Path) -> None:
+def test_all_figures_written_and_valid(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     run = make_run(tmp_path / "run")
     out = tmp_path / "figs"
-    paths = write_figures(run, out)
+    with caplog.at_level(logging.WARNING, logger="sim_bridge.figures"):
+        paths = write_figures(run, out)
+    assert not caplog.records, "a clean run (inf = no pair in range) warns about nothing"
     assert_figures(out, paths)
     with Image.open(out / GIF_NAME) as im:
         assert im.n_frames == 150  # 200 records subsampled to max_frames
