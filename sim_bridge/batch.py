@@ -68,6 +68,15 @@ class RunResult:
     obstacle_ids: tuple[str, ...] = ()
 
 
+def _goals_clear(pos_b: F64, goals: F64, radius_m: float) -> bool:
+    """No class-B body within radius_m of any goal (a run does not stop while one may come back
+    through the goals: the early stop waits for that)."""
+    if pos_b.shape[0] == 0:
+        return True
+    d = np.linalg.norm(pos_b[:, None, :] - goals[None, :, :], axis=-1)
+    return bool(d.min() > radius_m)
+
+
 class SeparationTracker:
     """Smallest true distance over the pairs (agent ii, body jj) listed at the tick; bodies
     0..n-1 are class-A agents, n.. class-B."""
@@ -201,7 +210,12 @@ def run_scenario(
         if progress is not None and t >= next_progress:
             progress(t)
             next_progress += 1.0
-        if sc.stop_when_reached and t - float(last_out.max()) >= sc.hold_s and t > 0:
+        if (
+            sc.stop_when_reached
+            and t - float(last_out.max()) >= sc.hold_s
+            and t > 0
+            and _goals_clear(pos_b, goals, 2.0 * p.R_c)
+        ):
             break
         if k == ticks:
             break

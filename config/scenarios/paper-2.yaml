@@ -40,4 +40,4 @@ agents:
   - {id: a24, start: [-1079.3, 1563.7], goal: [-153.5, 1050.0], altitude_m: 38.0}
   - {id: a25, start: [-1422.2, 1259.9], goal: [-363.5, 1050.0], altitude_m: 30.0}
 obstacles:
-  - {id: swarm, motion: v_formation, count: 20, start: [0.0, -2300.0], velocity: [0.000, 4.000], spacing_m: 70.0, half_angle_deg: 35.0}
+  - {id: swarm, motion: v_formation, count: 20, start: [0.0, -1200.0], velocity: [0.000, 4.000], spacing_m: 70.0, half_angle_deg: 35.0}
