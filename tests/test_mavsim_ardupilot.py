@@ -102,7 +102,10 @@ def test_setpoints_dropped_outside_guided_and_old_firmware() -> None:
             assert command(c, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 148) == ACCEPTED
             av = wait_msg(c, "AUTOPILOT_VERSION")
             assert av.flight_sw_version >> 8 == (4 << 16) | (0 << 8) | 7
-            # Mis-addressed: counted, ignored.
+            # Mis-addressed: counted, ignored. Garbage on the TCP stream: counted, link survives.
             c.mav.command_long_send(7, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0)
             wait_until(lambda: v.stats["misaddressed"] == 1)
             assert not v.armed
+            c.write(b"\xfd\x05\x00\x00\x00\x01\x01\x4c\x00\x00hello-garbage" + bytes(64))
+            wait_until(lambda: v.links[0].stats["malformed"] >= 1)
+            assert command(c, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 148) == ACCEPTED

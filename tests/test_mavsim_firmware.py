@@ -364,3 +364,14 @@ def test_timesync_command_int_and_message_interval_query() -> None:
         )
     finally:
         m.close()
+
+
+def test_bounded_position_noise_on_reports_only() -> None:
+    m = MemSim(dialect="px4", position_noise_m=0.5, seed=3)
+    try:
+        m.run(2.0)
+        xs = np.array([x.x for x in m.out() if x.get_type() == "LOCAL_POSITION_NED"])
+        assert len(xs) > 40 and np.all(np.abs(xs) <= 0.5) and np.std(xs) > 0.1
+        assert m.v().pos_ne == pytest.approx((0.0, 0.0), abs=1e-6)  # the truth does not move
+    finally:
+        m.close()

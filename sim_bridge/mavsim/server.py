@@ -118,6 +118,7 @@ class SimServer:
         self._rec: dict[str, list[Any]] = {
             k: [] for k in ("t", "pos", "down", "vel", "armed", "mode", "obs")
         }
+        self._gv = np.zeros((n, 2))  # ground velocity of the last tick (fleet frame)
         self._wall0 = 0.0
         self._opened = False
 
@@ -302,7 +303,7 @@ class SimServer:
                 vel_sp = vcmd
             else:
                 acc = acmd
-                vel_sp = np.where(direct[:, None] & ~np.isfinite(vcmd), vg, vcmd)
+                vel_sp = vcmd
             norm = np.hypot(acc[:, 0], acc[:, 1])
             scale = np.minimum(1.0, cfg.accel_max_mps2 / np.maximum(norm, 1e-12))
             acc = acc * scale[:, None]
@@ -314,7 +315,6 @@ class SimServer:
                 pos[grounded] = prev[grounded]
                 vel = self.plant.vel_mps
                 vel[grounded] = -wind[grounded] if self.plant_kind == "paper" else 0.0
-                self.plant._last_wind = wind
             gv = self.plant.ground_velocity()
             if grounded.any():
                 gv[grounded] = 0.0
@@ -342,7 +342,7 @@ class SimServer:
         r["t"].append(t)
         r["pos"].append(self.plant.pos_m.copy())
         r["down"].append([v.z_m for v in self.vehicles])
-        r["vel"].append(getattr(self, "_gv", np.zeros_like(self.plant.pos_m)).copy())
+        r["vel"].append(self._gv.copy())
         r["armed"].append([v.armed for v in self.vehicles])
         r["mode"].append([v.custom_mode() for v in self.vehicles])
         r["obs"].append(self.obs_pos.copy())

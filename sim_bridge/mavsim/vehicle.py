@@ -474,10 +474,8 @@ class VehicleBase:
         b = self.behaviour if self.armed else GROUND
         vz_cmd: float = 0.0
         if b == GROUND:
-            if self.armed and self.landed:
-                v = (0.0, 0.0)
-            else:
-                v = (0.0, 0.0)
+            v = (0.0, 0.0)
+            # Disarmed in the air (a forced disarm): it drops.
             vz_cmd = c.descent_rate_mps * 3.0 if not self.landed else 0.0
         elif b == HOLD:
             v = (k * (self.hold_ne[0] - px), k * (self.hold_ne[1] - py))
