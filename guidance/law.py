@@ -598,11 +598,11 @@ class LawOutput:
     in_range: NDArray[np.int64]
 
 
-def _as2(x: Any, n: int, name: str) -> F64:
-    a = np.ascontiguousarray(x, dtype=np.float64)
-    if a.shape != (n, 2):
-        raise ValueError(f"{name} must have shape ({n}, 2), got {a.shape}")
-    return a
+def _f64(x: Any) -> F64:
+    """x as a C-contiguous float64 array, without a copy when it already is one."""
+    if isinstance(x, np.ndarray) and x.dtype == np.float64 and x.flags.c_contiguous:
+        return x
+    return np.ascontiguousarray(x, dtype=np.float64)
 
 
 class Law:
@@ -628,15 +628,16 @@ class Law:
         dt_s: float,
         memory: ControlMemory,
     ) -> tuple[LawOutput, ControlMemory]:
-        r = np.ascontiguousarray(r_hat_m, dtype=np.float64)
+        r = _f64(r_hat_m)
         n = r.shape[0]
-        r = _as2(r, n, "r_hat_m")
-        u = _as2(u_hat_mps, n, "u_hat_mps")
-        e = _as2(e_m, n, "e_m")
-        g = _as2(goal_m, n, "goal_m")
-        pos = np.ascontiguousarray(neighbours.pos_m, dtype=np.float64)
-        vel = np.ascontiguousarray(neighbours.vel_mps, dtype=np.float64)
-        mask = np.ascontiguousarray(neighbours.mask, dtype=np.bool_)
+        u, e, g = _f64(u_hat_mps), _f64(e_m), _f64(goal_m)
+        for name, arr in (("r_hat_m", r), ("u_hat_mps", u), ("e_m", e), ("goal_m", g)):
+            if arr.shape != (n, 2):
+                raise ValueError(f"{name} must have shape ({n}, 2), got {arr.shape}")
+        pos, vel = _f64(neighbours.pos_m), _f64(neighbours.vel_mps)
+        mask = neighbours.mask
+        if mask.dtype != np.bool_ or not mask.flags.c_contiguous:
+            mask = np.ascontiguousarray(mask, dtype=np.bool_)
         if pos.ndim != 3 or pos.shape[0] != n or pos.shape[2] != 2:
             raise ValueError(f"neighbours.pos_m must have shape ({n}, K, 2), got {pos.shape}")
         if vel.shape != pos.shape or mask.shape != pos.shape[:2]:
@@ -660,8 +661,8 @@ class Law:
             vel,
             mask,
             dt,
-            np.ascontiguousarray(memory.u_id_prev, dtype=np.float64),
-            np.ascontiguousarray(memory.u_id_dot, dtype=np.float64),
+            _f64(memory.u_id_prev),
+            _f64(memory.u_id_dot),
             np.ascontiguousarray(memory.has_prev, dtype=np.bool_),
             speed,
             direction,
@@ -673,7 +674,7 @@ class Law:
             count,
         )
         ok = (flags & FLAG_BRAKE) == 0
-        new_memory = ControlMemory(u_id.copy(), udot.copy(), ok)
+        new_memory = ControlMemory(u_id, udot, ok)  # shared read-only with the output
         return LawOutput(speed, direction, u_id, udot, acc, flags, nearest, count), new_memory
 
 

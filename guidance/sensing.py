@@ -14,10 +14,12 @@ Every draw is clipped to the bound, so |error| <= bound holds exactly (a test ch
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 F64 = NDArray[np.float64]
@@ -36,6 +38,27 @@ def _disc(rng: np.random.Generator, shape: tuple[int, ...], radius: float) -> F6
     out[..., 0] = rad * np.cos(ang)
     out[..., 1] = rad * np.sin(ang)
     return out
+
+
+@njit(cache=True)
+def _disc_kernel(u_ang: F64, u_rad: F64, radius: float, out: F64) -> None:
+    for i in range(u_ang.shape[0]):
+        a = 2.0 * math.pi * u_ang[i]
+        r = radius * math.sqrt(u_rad[i])
+        out[i, 0] = r * math.cos(a)
+        out[i, 1] = r * math.sin(a)
+
+
+def _disc_from(u_ang: F64, u_rad: F64, radius: float) -> F64:
+    """Map two uniform [0, 1) arrays to uniform samples over the disc: shape + (2,)."""
+    out = np.empty((u_ang.size, 2))
+    _disc_kernel(
+        np.ascontiguousarray(u_ang).reshape(-1),
+        np.ascontiguousarray(u_rad).reshape(-1),
+        radius,
+        out,
+    )
+    return out.reshape((*u_ang.shape, 2))
 
 
 def _clip(x: F64, bound: float) -> F64:
@@ -99,9 +122,9 @@ class SensingError:
         if self.model == "none":
             return np.zeros((*shape, 2)), np.zeros((*shape, 2))
         if self.model == "uniform":
-            return (
-                _disc(self._rng, shape, self.pos_bound_m),
-                _disc(self._rng, shape, self.vel_bound_mps),
+            u = self._rng.random((4, *shape))
+            return _disc_from(u[0], u[1], self.pos_bound_m), _disc_from(
+                u[2], u[3], self.vel_bound_mps
             )
         oi = np.broadcast_to(obs[:, None], shape)
         if self.model == "walk":

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from guidance.law import FLAG_NAMES, ControlMemory, make_law, warm_up
@@ -68,6 +69,24 @@ class RunResult:
     obstacle_ids: tuple[str, ...] = ()
 
 
+@njit(cache=True)
+def _pair_minima(
+    pos_a: F64, pos_b: F64, ii: NDArray[np.int64], jj: NDArray[np.int64], n: int
+) -> tuple[float, float]:
+    """Smallest distance over pairs (agent ii[k], body jj[k]): (among agents, agent to class-B)."""
+    aa = math.inf
+    ab = math.inf
+    for k in range(ii.shape[0]):
+        i, j = ii[k], jj[k]
+        if j < n:
+            d = math.hypot(pos_a[i, 0] - pos_a[j, 0], pos_a[i, 1] - pos_a[j, 1])
+            aa = min(aa, d)
+        else:
+            d = math.hypot(pos_a[i, 0] - pos_b[j - n, 0], pos_a[i, 1] - pos_b[j - n, 1])
+            ab = min(ab, d)
+    return aa, ab
+
+
 def _goals_clear(pos_b: F64, goals: F64, radius_m: float) -> bool:
     """No class-B body within radius_m of any goal (a run does not stop while one may come back
     through the goals: the early stop waits for that)."""
@@ -96,19 +115,10 @@ class SeparationTracker:
     def update(self, pos_a: F64, pos_b: F64) -> None:
         if self._ii.size == 0:
             return
-        n = self.n
-        a = pos_a[self._ii]
-        other = pos_a[np.minimum(self._jj, n - 1)]
-        if pos_b.shape[0]:
-            other = np.where(
-                self._aa[:, None], other, pos_b[np.clip(self._jj - n, 0, pos_b.shape[0] - 1)]
-            )
-        d = np.hypot(*(a - other).T)
-        if self._aa.any():
-            self.min_aa = min(self.min_aa, float(d[self._aa].min()))
-        if not self._aa.all():
-            self.min_ab = min(self.min_ab, float(d[~self._aa].min()))
-        self._interval = min(self._interval, float(d.min()))
+        aa, ab = _pair_minima(pos_a, pos_b, self._ii, self._jj, self.n)
+        self.min_aa = min(self.min_aa, aa)
+        self.min_ab = min(self.min_ab, ab)
+        self._interval = min(self._interval, aa, ab)
 
     def take_interval(self) -> float:
         v, self._interval = self._interval, math.inf
@@ -158,8 +168,9 @@ def run_scenario(
         k: [] for k in ("t", "pa", "pb", "rh", "uh", "ut", "uid", "acc", "spd", "wg", "ms")
     }
     flag_bits = np.array(list(FLAG_NAMES), dtype=np.int64)
-    guard_counts = np.zeros(len(flag_bits), np.int64)
-    flags_seen = np.zeros(n, np.int64)
+    flag_hist = np.zeros(
+        2 * int(flag_bits.max()), np.int64
+    )  # ticks per flags value, decoded at the end
     wall0 = time.perf_counter()
     next_progress = 1.0
     t = 0.0
@@ -178,10 +189,7 @@ def run_scenario(
         nb.pos_m[...] += dpos
         nb.vel_mps[...] += dvel
         out, mem = law(obs.r_hat_m, obs.u_hat_mps, obs.e_m, goals, nb, dt, mem)
-        flags_seen |= out.flags
-        if flags_seen.any():
-            bits = (out.flags[:, None] & flag_bits[None, :]) != 0
-            guard_counts += bits.sum(axis=0)
+        flag_hist += np.bincount(out.flags, minlength=flag_hist.size)[: flag_hist.size]
         obs = obs.with_command(out.accel_mps2)
         vel_sp, acc_sp = setpoint_from_state(obs.u_hat_mps, out.accel_mps2, p.w_av_vec)
 
@@ -229,6 +237,8 @@ def run_scenario(
             seps.update(plant.pos_m, pos_b)
 
     wall = time.perf_counter() - wall0
+    values = np.arange(flag_hist.size)
+    guard_counts = [int(flag_hist[(values & bit) != 0].sum()) for bit in flag_bits]
     final_err = np.hypot(*(plant.pos_m - goals).T)
     reached = (final_err <= tol) & (t - last_out >= min(sc.hold_s, t))
     ttg: list[float | None] = [float(last_out[i] + dt) if reached[i] else None for i in range(n)]
