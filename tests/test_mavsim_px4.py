@@ -51,16 +51,16 @@ def test_heartbeat_ports_sysids_and_mode_names() -> None:
 
 
 def test_arm_takeoff_land_and_mode_names() -> None:
-    with running_sim("px4", 1, ekf_delay_s=0.2) as sim:
+    with running_sim("px4", 1, ekf_delay_s=0.2, descent_rate_mps=3.0, disarm_land_s=1.0) as sim:
         with client(sim.endpoints()[0]["offboard"]) as c:
             wait_msg(c, "HEARTBEAT")
             wait_until(lambda: sim.t_s > 0.3)
             assert command(c, 1, ARM, 1) == ACCEPTED
             hb = wait_msg(c, "HEARTBEAT", cond=lambda m: m.base_mode & 128)
             assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-            # NAV_TAKEOFF param7 is AMSL on PX4: home 488 m + 4 m.
+            # NAV_TAKEOFF param7 is AMSL on PX4: home 488 m + 3 m.
             assert (
-                command(c, 1, mavlink.MAV_CMD_NAV_TAKEOFF, *([float("nan")] * 6), 492.0) == ACCEPTED
+                command(c, 1, mavlink.MAV_CMD_NAV_TAKEOFF, *([float("nan")] * 6), 491.0) == ACCEPTED
             )
             wait_msg(
                 c, "HEARTBEAT", cond=lambda m: mavutil.mode_string_v10(m) == "TAKEOFF", timeout_s=2
@@ -69,7 +69,7 @@ def test_arm_takeoff_land_and_mode_names() -> None:
                 c, "HEARTBEAT", cond=lambda m: mavutil.mode_string_v10(m) == "LOITER", timeout_s=8
             )
             lp = wait_msg(c, "LOCAL_POSITION_NED")
-            assert abs(lp.z + 4.0) < 0.2
+            assert abs(lp.z + 3.0) < 0.2
             es = wait_msg(c, "EXTENDED_SYS_STATE")
             assert es.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
             assert command(c, 1, SET_MODE, *px4_mode_params("POSCTL")) == ACCEPTED
