@@ -141,17 +141,17 @@ def scenario_texts() -> dict[str, str]:
 
     out["paper-3"] = (
         HEADER
-        + "# Scenario 3 (Sec. V, Figs. 11-14): as 2, but the swarm flies close together (bodies 20 m\n"
-        + "# apart, < 2 d_s: Assumption 5 violated on purpose), a broad V flying west into the agents\n"
-        + "# that come from the west. They get herded; the paper reports some escaping only after a\n"
-        + "# long time (T ~ 1260 s).\n"
+        + "# Scenario 3 (Sec. V, Figs. 11-14): as 2, but the swarm flies close together (bodies 25 m\n"
+        + "# apart, < 2 d_s: Assumption 5 violated on purpose), a V with its arms forward (a scoop)\n"
+        + "# flying west into the agents that come from the west. Those caught in it are herded; the\n"
+        + "# paper reports some escaping only after a long time (T ~ 1260 s).\n"
         + 'name: paper-3\ndescription: "as paper-2 with a tight swarm (Assumption 5 violated), herding"\n'
-        + "duration_s: 3000.0\n"
+        + "duration_s: 1500.0\n"
         + common
         + "wind: {kind: spatiotemporal}\n"
         + "expect: {min_separation_at_least_d_m: true, all_reach_within_Delta_e: false, note: 'paper: herding, some escape after ~1260 s'}\n"
         + _agents(starts, goals)
-        + v_swarm(20.0, 70.0, (0.0, -1200.0), (0.0, -4.0))
+        + v_swarm(25.0, 110.0, (0.0, -1200.0), (0.0, -4.0))
     )
 
     g4 = np.array([[0.0, 400.0], [210.0, 400.0], [-210.0, 400.0]])
