@@ -245,11 +245,17 @@ class LawConfig:
     law: LawParams = field(default_factory=LawParams)
 
 
-def load_law_config(path: str | Path, overrides: Sequence[str] = ()) -> tuple[LawConfig, list[str]]:
-    """Load, override, build and validate; returns (config, warnings)."""
+def load_file(cls: type[T], path: str | Path, overrides: Sequence[str] = ()) -> tuple[T, Marks]:
+    """Read ``path``, apply ``--set`` overrides, check ``schema_version``, build ``cls`` strictly.
+    Returns the object and the key -> ``file:line`` marks (for errors found later)."""
     data, marks = load_yaml(path)
     apply_overrides(data, overrides, marks)
     check_schema_version(data, marks)
-    cfg = build(LawConfig, data, "", marks)
+    return build(cls, data, "", marks), marks
+
+
+def load_law_config(path: str | Path, overrides: Sequence[str] = ()) -> tuple[LawConfig, list[str]]:
+    """Load, override, build and validate; returns (config, warnings)."""
+    cfg, marks = load_file(LawConfig, path, overrides)
     _, warnings = validated_law(cfg.law, marks)
     return cfg, warnings

@@ -17,7 +17,7 @@ from typing import Literal
 
 import numpy as np
 
-from guidance.config import apply_overrides, build, check_schema_version, load_yaml, validated_law
+from guidance.config import load_file, validated_law
 from guidance.errors import ConfigError
 from guidance.params import LawParams
 
@@ -137,10 +137,7 @@ class Scenario:
 
 def load_scenario(path: str | Path, overrides: Sequence[str] = ()) -> tuple[Scenario, list[str]]:
     """Load a scenario YAML with ``--set`` overrides; returns (scenario, warnings)."""
-    data, marks = load_yaml(path)
-    apply_overrides(data, overrides, marks)
-    check_schema_version(data, marks)
-    sc = build(Scenario, data, "", marks)
+    sc, marks = load_file(Scenario, path, overrides)
     _, warnings = validated_law(sc.law, marks)
     sc.wind_field()  # refuses a wind that breaks its bound, naming the point
     return sc, warnings
