@@ -161,3 +161,16 @@ def test_cli_run_check_and_exit_codes(tmp_path: Path) -> None:
     assert r.returncode == 2 and "law.mu = -1" in r.stderr
     r = _cli("check", str(SCEN / "paper-3.yaml"), cwd=ROOT)
     assert r.returncode == 0 and "Assumption 5 (obstacle spacing)" in r.stdout
+
+
+@pytest.mark.parametrize(
+    "overrides", [["plant=autopilot"], ["plant=autopilot", "law.w_av=[0, 0]", "law.delta_w=0.3"]]
+)
+def test_autopilot_plant_same_law(overrides: list[str]) -> None:
+    """SPEC 12: the same law and mapping fly the autopilot plant (velocity tracking, wind rejected
+    to a residual); with a real autopilot's w_av ~ 0 too."""
+    sc, _ = load_scenario(SCEN / "cross-4.yaml", overrides)
+    res = run_scenario(sc)
+    assert min(res.min_sep_aa_m, res.min_sep_ab_m) >= sc.law.d_m
+    assert res.reached.all()
+    assert (res.final_goal_error_m <= sc.law.Delta_e).all()
