@@ -116,7 +116,10 @@ def test_px4_engage_fly_override_reengage_goal_and_hold(rig_factory: Callable[..
     # streamed > 1 s before the switch (PX4 rejects OFFBOARD otherwise)
     t_mode = next(t for t, c, p in ap.commands if c == 176 and p[1] == 6)
     assert t_mode - ap.setpoints[0][0] >= 1.0
-    assert {msg.type_mask for _, msg in ap.setpoints} == {1031}
+    # before the switch: zero velocity, velocity only; then velocity + acceleration
+    masks = [msg.type_mask for t, msg in ap.setpoints if t < t_mode]
+    assert set(masks) == {3527}
+    wait_for(lambda: ap.setpoints[-1][1].type_mask == 1031, 2.0, "commanding")
     wait_for(lambda: abs(ap.pos[0] - 8.0) < 0.5 and abs(ap.vel[0]) < 0.3, 20.0, "goal (8, 0)")
     assert ap.pos[2] == pytest.approx(-20.0, abs=0.5)
     # a new goal at run time is flown
@@ -156,7 +159,7 @@ def test_ardupilot_old_firmware_velocity_only_and_brake_on_exit(
     wait_for(lambda: svc.active, 15.0, "GUIDED")
     assert ap.mode == 4
     wait_for(lambda: ap.pos[0] > 4.0, 20.0, "flying north")
-    assert ap.setpoints[-1][1].type_mask == 3527
+    assert {msg.type_mask for _, msg in ap.setpoints[-20:]} == {3527}
     svc.stop_event.set()
     rig.thread.join(15.0)
     assert rig.rc == [0] and ap.mode == 17  # BRAKE

@@ -9,7 +9,8 @@ flat-earth frames), the altitude hold and the brake. No I/O, threads or clocks.
 Brake: the law's own D8 brake (u_hat_id = -w_av, eq. 27 tracking it), reached by handing it one
 non-finite neighbour slot, so the velocity setpoint u_hat + w_av ramps down within accel_max and
 stays continuous. Inactive (before engage, after a pilot override): the observer tracks with
-a = 0 and the setpoint is zero velocity.
+a = 0 and the setpoint is zero velocity, velocity only (type_mask 3527: the firmware's velocity
+loop stops the vehicle; a zero acceleration feed-forward would not, on the paper plant).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from numpy.typing import NDArray
 from ..law import FLAG_BRAKE, ControlMemory, Law, Neighbours
 from ..mapping import setpoint_from_state
 from ..observer import ObserverState
-from .link import TYPE_MASK_VEL_ACCEL, LocalSetpoint, PositionSample
+from .link import BRAKE, TYPE_MASK_VEL_ACCEL, TYPE_MASK_VEL_ONLY, LocalSetpoint, PositionSample
 
 F64 = NDArray[np.float64]
 
@@ -170,10 +171,11 @@ class Controller:
                 self.type_mask,
             )
         else:
-            sp = LocalSetpoint((0.0, 0.0, vz), (0.0, 0.0, 0.0), self.type_mask)
+            # velocity only: the firmware's velocity loop holds it (see link.BRAKE)
+            sp = LocalSetpoint((0.0, 0.0, vz), (0.0, 0.0, 0.0), TYPE_MASK_VEL_ONLY)
         if not sp.finite():  # NaN never leaves: the D8 brake already acted; be sure
             self.counters["nonfinite_setpoint"] += 1
-            sp = LocalSetpoint((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), self.type_mask)
+            sp = BRAKE
             flags |= FLAG_BRAKE
         w = self.law.params.w_av_vec
         u_hat = _t2(ob.u_hat_mps[0])

@@ -121,7 +121,10 @@ class LocalSetpoint:
         return all(math.isfinite(x) for x in (*self.vel_ned_mps, *self.acc_ned_mps2))
 
 
-BRAKE = LocalSetpoint((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+# Zero velocity, velocity only: the firmware's own velocity loop stops the vehicle. (A zero
+# acceleration feed-forward would be a command too: on a plant that integrates the commanded
+# acceleration, eq. 1, it would hold the current velocity instead of braking.)
+BRAKE = LocalSetpoint((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), TYPE_MASK_VEL_ONLY)
 
 
 @dataclass(frozen=True)

@@ -374,6 +374,9 @@ class Service:
             "active": self.active,
             "streaming": self.streamer.streaming,
             "position": pos,
+            "velocity_estimate_mps": None
+            if last is None
+            else {"north": last.velocity_estimate_mps[0], "east": last.velocity_estimate_mps[1]},
             "goal": {"north_m": goal[0], "east_m": goal[1]},
             "distance_to_goal_m": dist,
             "nearest_neighbour": nearest,

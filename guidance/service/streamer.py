@@ -4,7 +4,7 @@ The compute thread ``submit``s each new setpoint, which is sent at once (lowest 
 kept as the latest. The streamer thread re-sends the latest at ``rate_hz`` whenever nothing was
 sent for a period (deadline scheduling, next_t += period), so the autopilot sees a steady stream
 (PX4 OFFBOARD needs > 2 Hz; ArduPilot GUIDED stops after GUID_TIMEOUT). A command older than
-``stale_s`` is replaced by the brake setpoint (zero velocity, all three axes), counted. The
+``stale_s`` is replaced by the brake setpoint (zero velocity on all three axes, velocity only), counted. The
 same thread sends our HEARTBEAT at ``heartbeat_hz``. ``pause`` stops the setpoints (the heartbeat
 goes on): that is how the service stops commanding.
 """
@@ -117,7 +117,7 @@ class Streamer:
                     if self._streaming and now - self._last_send_t >= 0.9 * self.period_s:
                         sp = self._latest
                         if now - self._latest_t > self.stale_s:
-                            sp = LocalSetpoint(BRAKE.vel_ned_mps, BRAKE.acc_ned_mps2, sp.type_mask)
+                            sp = BRAKE
                             self.counters["stale_brake"] += 1
                         self._last_send_t = now
                 if sp is not None:
