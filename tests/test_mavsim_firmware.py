@@ -3,6 +3,7 @@ failsafe timings, setpoint rules per dialect, faults, frames, records."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from pathlib import Path
@@ -373,5 +374,20 @@ def test_bounded_position_noise_on_reports_only() -> None:
         xs = np.array([x.x for x in m.out() if x.get_type() == "LOCAL_POSITION_NED"])
         assert len(xs) > 40 and np.all(np.abs(xs) <= 0.5) and np.std(xs) > 0.1
         assert m.v().pos_ne == pytest.approx((0.0, 0.0), abs=1e-6)  # the truth does not move
+    finally:
+        m.close()
+
+
+def test_sequence_numbers_per_link_show_losses_as_gaps() -> None:
+    m = MemSim(2, dialect="px4", faults={"1": VehicleFaults(link=LinkFaults(loss_out=0.3))}, seed=1)
+    try:
+        m.run(2.0)
+        seq0 = [x.get_seq() for x in m.out(0)]
+        assert len(seq0) > 300
+        assert all((b - a) % 256 == 1 for a, b in itertools.pairwise(seq0))
+        seq1 = [x.get_seq() for x in m.out(1)]
+        gaps = sum((b - a) % 256 - 1 for a, b in itertools.pairwise(seq1))
+        lost = m.v(1).links[0].stats["out_lost"]
+        assert abs(gaps - lost) <= 1 and lost > 50
     finally:
         m.close()

@@ -108,7 +108,10 @@ class LinkBase:
 
     # --- outbound ---
     def send_msg(self, msg: Any, now_s: float) -> None:
-        self.send_bytes(msg.pack(self.tx), now_s)
+        data = msg.pack(self.tx)
+        # One sequence per link, as the firmware's channels: a receiver sees lost packets as gaps.
+        self.tx.seq = (self.tx.seq + 1) & 0xFF
+        self.send_bytes(data, now_s)
 
     def send_bytes(self, data: bytes, now_s: float) -> None:
         f = self.faults
