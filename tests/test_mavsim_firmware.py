@@ -391,3 +391,34 @@ def test_sequence_numbers_per_link_show_losses_as_gaps() -> None:
         assert abs(gaps - lost) <= 1 and lost > 50
     finally:
         m.close()
+
+
+@pytest.mark.parametrize("dialect", ["px4", "ardupilot"])
+def test_nan_and_inf_parameters_are_refused_not_fatal(dialect: str) -> None:
+    m = MemSim(dialect=dialect)
+    try:
+        lpn = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+        assert m.cmd(0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, NAN) == mavlink.MAV_RESULT_DENIED
+        assert (
+            m.cmd(0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, NAN, 1000) == mavlink.MAV_RESULT_DENIED
+        )
+        assert m.cmd(0, mavlink.MAV_CMD_DO_SET_MODE, 1, math.inf) == mavlink.MAV_RESULT_DENIED
+        assert m.cmd(0, mavlink.MAV_CMD_REQUEST_MESSAGE, NAN) == mavlink.MAV_RESULT_DENIED
+        if dialect == "px4":
+            huge = lambda: m.sp(0, VEL_XY_ALT, pos=(NAN, NAN, -1e30), vel=(1e30, -1e30, 0.0))  # noqa: E731
+        else:  # ArduPilot: z in VEL_XY_ALT makes the position vector "ignored": velocity only
+            huge = lambda: m.sp(0, VEL_ONLY, vel=(1e30, -1e30, -1e30))  # noqa: E731
+        if dialect == "px4":
+            m.run(0.5, 0.05, huge)
+            assert m.cmd(0, mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0) == 0
+            assert m.cmd(0, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+        else:
+            airborne_guided(m)
+        m.run(3.0, 0.05, huge)
+        v = m.v()
+        assert v.behaviour == "track"
+        assert all(math.isfinite(x) for x in (*v.pos_ne, *v.vel_ne, v.z_m, v.vz_mps))
+        assert math.hypot(*v.vel_ne) <= m.s.cfg.speed_max_mps + 1e-6
+        assert m.cmd(0, mavlink.MAV_CMD_REQUEST_MESSAGE, 148) == 0  # alive
+    finally:
+        m.close()

@@ -343,7 +343,12 @@ class VehicleBase:
         self.stats["commands"] += 1
         fn = self._commands.get(cmd.command)
         self._after_ack = []
-        result = UNSUPPORTED if fn is None else fn(cmd, link, t_s)
+        try:
+            result = UNSUPPORTED if fn is None else fn(cmd, link, t_s)
+        except (ValueError, OverflowError):  # NaN / inf where a number is needed: refused
+            self.stats["bad_params"] += 1
+            self._after_ack = []
+            result = DENIED
         log.debug("%s: command %d %s -> %d", self.id, cmd.command, cmd.params, result)
         self.ack(link, cmd.command, result, cmd.src_system, cmd.src_component, t_s)
         for msg in self._after_ack:  # the requested message follows its COMMAND_ACK
@@ -422,6 +427,8 @@ class VehicleBase:
         if name is None or name not in self._builders:
             return DENIED
         interval_us = cmd.params[1]
+        if not math.isfinite(interval_us):
+            return DENIED
         if interval_us < 0:  # -1: disable
             link.streams.set_rate(name, 0.0, t_s)
         elif interval_us == 0:  # 0: the default rate
