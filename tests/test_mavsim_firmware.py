@@ -422,3 +422,25 @@ def test_nan_and_inf_parameters_are_refused_not_fatal(dialect: str) -> None:
         assert m.cmd(0, mavlink.MAV_CMD_REQUEST_MESSAGE, 148) == 0  # alive
     finally:
         m.close()
+
+
+@pytest.mark.parametrize(
+    ("dialect", "mode", "golden"),
+    [
+        # PX4 OFFBOARD armed: custom_mode 6 << 16, base_mode 0x9d (armed|stabilize|guided|auto|custom)
+        ("px4", "OFFBOARD", "fd09000000010100000000000600020c9d040347c5"),
+        # ArduCopter GUIDED armed: custom_mode 4, base_mode 0xd9 (armed|manual|stabilize|guided|custom)
+        ("ardupilot", "GUIDED", "fd090000000101000000040000000203d90403cd66"),
+    ],
+)
+def test_golden_heartbeat_bytes(dialect: str, mode: str, golden: str) -> None:
+    m = MemSim(dialect=dialect)
+    try:
+        v = m.v()
+        v.mode, v.armed = mode, True
+        codec = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        assert v._heartbeat(0.0).pack(codec).hex() == golden
+        back = codec.parse_buffer(bytes.fromhex(golden))[0]
+        assert mavutil.mode_string_v10(back) == mode
+    finally:
+        m.close()

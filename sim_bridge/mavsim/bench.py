@@ -44,14 +44,14 @@ while True:
             except BlockingIOError:
                 break
             # MAVLink 2: msgid (24 bit, little-endian) at bytes 7..9; LOCAL_POSITION_NED = 32.
-            if len(d) > 10 and d[0] == 0xFD and d[7] == 32 and d[8] == 0 and d[9] == 0:
+            if len(d) > 10 and d[0] == 0xFD and d[7] == 32 and d[8] == 0 and d[9] == 0 and s is not socks[-1]:
                 if t0 is None:
                     t0, end = now, now + window
                 if now < end:
                     count += 1
     if end is not None and now >= end:
         break
-print(count / window / n, flush=True)
+print(count / window / (n - 1), flush=True)
 """
 
 
@@ -86,7 +86,8 @@ def run(quick: bool = False) -> dict[str, Any]:
         ekf_delay_s=0.0,
     )
     sink = subprocess.Popen(
-        [sys.executable, "-c", _SINK, str(base), str(N_VEHICLES), str(window_s)],
+        # N offboard ports + the one GCS port (as a QGC on 14550 would).
+        [sys.executable, "-c", _SINK, str(base), str(N_VEHICLES + 1), str(window_s)],
         stdout=subprocess.PIPE,
         text=True,
     )
