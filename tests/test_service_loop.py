@@ -168,8 +168,7 @@ def test_ardupilot_old_firmware_velocity_only_and_brake_on_exit(
 def test_ardupilot_new_firmware_velocity_and_accel(rig_factory: Callable[..., Rig]) -> None:
     rig = rig_factory("ardupilot", version=(4, 5, 1))
     wait_for(lambda: rig.svc.active, 15.0, "GUIDED")
-    wait_for(lambda: len(rig.ap.setpoints) > 5, 5.0, "setpoints")
-    assert rig.ap.setpoints[-1][1].type_mask == 1031
+    wait_for(lambda: rig.ap.setpoints[-1][1].type_mask == 1031, 5.0, "velocity + acceleration")
 
 
 def test_missing_samples_brake_and_report(rig_factory: Callable[..., Rig]) -> None:
