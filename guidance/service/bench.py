@@ -9,7 +9,8 @@ through the kernel. Each sample is tagged by its altitude (the setpoint's v_down
 altitude error is unique per sample), so re-sends of the streamer are never mistaken for it.
 
 ``loop_cpu_share``: CPU time (user + system, all threads, Zenoh's included) of the process over
-wall time, at 50 Hz with 50 neighbours. 1.0 is one core.
+wall time, at 50 Hz with 50 neighbours. 1.0 is one core. ``loop_latency_us`` is the service's own
+measurement (status ``loop_latency_us``); ``loop_roundtrip_us`` the peer's (see ``run``).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import numpy as np
 import yaml
 
 from ..wire import KIND_VEHICLE, NeighbourState, state_key, status_key
+from .bus import cmd_key
 from .fakeap import DEFAULT_ORIGIN as O
 from .fakeap import MiniAutopilot
 
@@ -80,7 +82,9 @@ def _status(session: Any) -> dict[str, Any]:
     return {}
 
 
-def _case(k: int, n_samples: int, measure_cpu: bool) -> tuple[list[float], float | None]:
+def _case(
+    k: int, n_samples: int, measure_cpu: bool
+) -> tuple[list[float], float | None, dict[str, Any]]:
     udp = _free_port(socket.SOCK_DGRAM)
     endpoint = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
     session = _zenoh(endpoint)
@@ -143,6 +147,8 @@ def _case(k: int, n_samples: int, measure_cpu: bool) -> tuple[list[float], float
                     break
             else:
                 raise RuntimeError(f"fts-guidance did not engage (exit {proc.poll()})")
+            for _reply in session.get(cmd_key("bench", "me"), payload=b'{"cmd": "reset_stats"}'):
+                pass  # the service's own latency window starts here
             sent: dict[int, float] = {}
             lat: list[float] = []
             cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
@@ -161,7 +167,8 @@ def _case(k: int, n_samples: int, measure_cpu: bool) -> tuple[list[float], float
                             lat.append((t_arr - sent.pop(t_tag)) * 1e6)
                             del arrivals[t_tag]
             cpu = (_cpu_s(proc.pid) - cpu0) / (time.monotonic() - wall0) if measure_cpu else None
-            return lat, cpu
+            inside = _status(session).get("loop_latency_us") or {}
+            return lat, cpu, inside
         finally:
             proc.terminate()
             try:
@@ -174,18 +181,25 @@ def _case(k: int, n_samples: int, measure_cpu: bool) -> tuple[list[float], float
 
 
 def run(quick: bool = False) -> dict[str, Any]:
-    """{"loop_latency_us": {"0": {"p50", "p99"}, "10": ..., "50": ...}, "loop_cpu_share": x}."""
+    """{"loop_latency_us": {"0": {"p50", "p99"}, "10": ..., "50": ...}, "loop_cpu_share": x}.
+
+    ``loop_latency_us``: measured by the service itself, from the LOCAL_POSITION_NED's bytes
+    arriving at its socket (select wake-up) to the setpoint's sendto returning.
+    ``loop_roundtrip_us``: seen from the MAVLink peer, send to receive, which adds both
+    pymavlink parsers/packers and the peer's own thread wake-up (a pure pymavlink echo costs
+    about 0.7 ms p50 on the 2-core CI machine).
+    """
     n = 250 if quick else 1500
-    out: dict[str, Any] = {"loop_latency_us": {}}
+    out: dict[str, Any] = {"loop_latency_us": {}, "loop_roundtrip_us": {}}
     for k in (0, 10, 50):
-        lat, cpu = _case(k, n, measure_cpu=(k == 50))
-        if not lat:
+        lat, cpu, inside = _case(k, n, measure_cpu=(k == 50))
+        if not lat or not inside:
             raise RuntimeError(f"no setpoint came back with {k} neighbours")
         a = np.array(lat)
-        out["loop_latency_us"][str(k)] = {
+        out["loop_latency_us"][str(k)] = {"p50": inside["p50"], "p99": inside["p99"]}
+        out["loop_roundtrip_us"][str(k)] = {
             "p50": round(float(np.percentile(a, 50)), 1),
             "p99": round(float(np.percentile(a, 99)), 1),
-            "n": len(lat),
         }
         if cpu is not None:
             out["loop_cpu_share"] = round(cpu, 4)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import math
 import queue
+import select
 import threading
 import time
 from collections import Counter
@@ -72,6 +73,7 @@ class PositionSample:
     north_m: float
     east_m: float
     down_m: float
+    rx_t: float = 0.0  # time.perf_counter() when its bytes arrived (latency accounting)
 
 
 @dataclass(frozen=True)
@@ -191,6 +193,7 @@ class MavlinkLink:
         self.info: AutopilotInfo | None = None
         self.counters: Counter[str] = Counter()
         self._pending: list[Event] = []
+        self.rx_t = 0.0
         self._dispatch: dict[str, Callable[[Any], Event | None]] = {
             "HEARTBEAT": self._on_heartbeat,
             "LOCAL_POSITION_NED": self._on_local_position,
@@ -280,11 +283,24 @@ class MavlinkLink:
 
     # -- inbound --------------------------------------------------------------------------------
     def _raw_recv(self, timeout_s: float) -> Any:
+        """Next parsed message or None. Waits with select on the link's fd so that the arrival
+        time (``rx_t``, perf_counter) is taken when the bytes arrive, before parsing."""
         conn = self._conn
         if conn is None:
             return None
         try:
-            return conn.recv_match(blocking=True, timeout=timeout_s)
+            msg = conn.recv_msg()  # whatever is buffered already
+            if msg is None:
+                fd = getattr(conn, "fd", None)
+                if fd is None:
+                    return conn.recv_match(blocking=True, timeout=timeout_s)
+                if not select.select([fd], [], [], timeout_s)[0]:
+                    return None
+                self.rx_t = time.perf_counter()
+                msg = conn.recv_msg()
+            else:
+                self.rx_t = time.perf_counter()
+            return msg
         except (OSError, ValueError) as exc:
             self.counters["recv_error"] += 1
             log.debug("recv error on %s: %s", self.url, exc)
@@ -343,7 +359,9 @@ class MavlinkLink:
         )
 
     def _on_local_position(self, msg: Any) -> Event | None:
-        return PositionSample(int(msg.time_boot_ms), float(msg.x), float(msg.y), float(msg.z))
+        return PositionSample(
+            int(msg.time_boot_ms), float(msg.x), float(msg.y), float(msg.z), self.rx_t
+        )
 
     def _on_origin(self, msg: Any) -> Event | None:
         return Origin(

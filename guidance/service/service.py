@@ -14,7 +14,7 @@ import math
 import queue
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,7 +64,7 @@ EXIT_SETUP = 4
 EXIT_BUS = 5
 EXIT_INTERNAL = 70
 
-COMMANDS = ("engage", "hold", "arm_takeoff", "brake", "release")
+COMMANDS = ("engage", "hold", "arm_takeoff", "brake", "release", "reset_stats")
 
 
 class SetupError(GuidanceError, RuntimeError):
@@ -151,6 +151,7 @@ class Service:
         self._rx_stop = threading.Event()
         self._reported_lost: set[str] = set()
         self._first_sample: PositionSample | None = None
+        self.latency_us: deque[float] = deque(maxlen=5000)
         self.goal_m: tuple[float, float] = self.vcfg.goal_m
         self.offset_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
@@ -237,8 +238,9 @@ class Service:
         res = ctl.tick(s, self._neighbours_at, self.active, self.brake_requested)
         if res is None:
             return
-        if self.streamer.streaming:
-            self.streamer.submit(res.setpoint)
+        if self.streamer.streaming and self.streamer.submit(res.setpoint) and s.rx_t > 0.0:
+            # sample arrived -> setpoint left (sendto returned): the loop latency
+            self.latency_us.append((time.perf_counter() - s.rx_t) * 1e6)
         self.last = res
         self._publish_state(res)
         if self.record is not None:
@@ -343,6 +345,9 @@ class Service:
             return json.dumps(
                 {"accepted": False, "reason": f"unknown cmd {cmd!r}; known: {', '.join(COMMANDS)}"}
             ).encode()
+        if cmd == "reset_stats":  # no vehicle effect: done here, at once
+            self.latency_us.clear()
+            return json.dumps({"accepted": True, "reason": "done"}).encode()
         self._cmds.put(cmd)
         return json.dumps({"accepted": True, "reason": "queued"}).encode()
 
@@ -387,6 +392,7 @@ class Service:
                 "neighbours": self.table.ages(self.wall()),
             },
             "flags": sorted(self.flags | set(flag_names(last.flags if last else 0))),
+            "loop_latency_us": _percentiles(list(self.latency_us)),
             "counters": dict(counters),
         }
 
@@ -656,6 +662,19 @@ class Service:
             if self.record is not None:
                 self.record.close()
             log.info("%s: stopped; counters %s", self.id, dict(self.status()["counters"]))
+
+
+def _percentiles(xs: list[float]) -> dict[str, float] | None:
+    if not xs:
+        return None
+    xs.sort()
+    n = len(xs)
+    return {
+        "p50": round(xs[n // 2], 1),
+        "p99": round(xs[min(n - 1, int(0.99 * n))], 1),
+        "max": round(xs[-1], 1),
+        "n": n,
+    }
 
 
 def _age(now: float, t: float) -> float | None:
