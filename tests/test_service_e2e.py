@@ -1,10 +1,11 @@
-"""Sim-in-the-loop: the MAVLink simulator (sim_bridge.mavsim, its own process) with 4 vehicles and
-2 obstacles, 4 fts-guidance processes, Zenoh between them. The simulator is the referee: goals
-reached, true minimum separation >= d_m from its ground truth (truth.npz / metrics.json).
+"""Sim-in-the-loop: fts-sim (its own process) with 4 vehicles and 2 obstacles, 4 fts-guidance
+processes, Zenoh between them. The simulator is the referee: goals reached and the true minimum
+separation >= d_m, from its ground truth (trajectories.npz / metrics.json).
 
-Two runs cover both dialects and both plants (PX4 + autopilot plant, ArduPilot + paper plant with
-wind), to keep the suite short: a goal changed mid-run (PX4 run) and a guidance process killed
-mid-run and restarted (ArduPilot run... and PX4's failsafe on the killed one) are part of them.
+All four dialect x plant combinations: PX4 + autopilot plant (with a goal changed mid-run and a
+guidance process killed mid-run: PX4's offboard-loss failsafe takes the vehicle (RTL), a restarted
+process takes over without a jump), ArduPilot + paper plant with wind (kill and restart), and the
+other two in parallel (ArduCopter 4.0.7: velocity-only setpoints).
 """
 
 from __future__ import annotations
@@ -89,12 +90,17 @@ class Fleet:
     procs: dict[str, subprocess.Popen[str]] = field(default_factory=dict)
     sim: subprocess.Popen[str] | None = None
     session: Any = None
+    sim_sets: tuple[str, ...] = ()
     urls: dict[str, str] = field(default_factory=dict)
     gcs: dict[str, str] = field(default_factory=dict)
     sysid: dict[str, int] = field(default_factory=dict)
     zports: dict[str, int] = field(default_factory=dict)
     logs: dict[str, Path] = field(default_factory=dict)
     records: dict[str, list[Path]] = field(default_factory=dict)
+
+    @property
+    def fleet(self) -> str:
+        return f"e2e-{self.dialect}-{self.plant}"
 
     @property
     def ids(self) -> list[str]:
@@ -104,7 +110,8 @@ class Fleet:
         law = {**LAW, "w_av": list(self.w_av), "delta_w": 0.3}
         sim_zenoh = free_port()
         sets = [
-            "sim.zenoh=true", "sim.fleet=e2e", f"sim.zenoh_listen=[tcp/127.0.0.1:{sim_zenoh}]",
+            "sim.zenoh=true", f"sim.fleet={self.fleet}",
+            f"sim.zenoh_listen=[tcp/127.0.0.1:{sim_zenoh}]", *self.sim_sets,
         ]  # fmt: skip
         if self.dialect == "px4":
             base = free_udp_base(5)
@@ -147,7 +154,7 @@ class Fleet:
         self.urls = urls
         cfg = {
             "schema_version": 1,
-            "fleet": {"name": "e2e", "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594,
+            "fleet": {"name": self.fleet, "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594,
                                                  "alt_m": 488.0},
                       "geofence": {"north_min_m": -50, "north_max_m": 50, "east_min_m": -50,
                                    "east_max_m": 50}},
@@ -189,14 +196,14 @@ class Fleet:
         )
 
     def status(self, vid: str) -> dict[str, Any]:
-        for reply in self.session.get(status_key("e2e", vid), timeout=1.0):
+        for reply in self.session.get(status_key(self.fleet, vid), timeout=1.0):
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())  # type: ignore[no-any-return]
         return {}
 
     def goal(self, vid: str, n: float, e: float) -> dict[str, Any]:
         req = json.dumps({"north_m": n, "east_m": e})
-        for reply in self.session.get(goal_key("e2e", vid), payload=req, timeout=2.0):
+        for reply in self.session.get(goal_key(self.fleet, vid), payload=req, timeout=2.0):
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())  # type: ignore[no-any-return]
         return {}
@@ -243,8 +250,10 @@ class Fleet:
 def fleet_factory(tmp_path: Path) -> Iterator[Callable[..., Fleet]]:
     made: list[Fleet] = []
 
-    def make(dialect: str, plant: str, w_av: tuple[float, float]) -> Fleet:
-        f = Fleet(dialect, plant, tmp_path / f"{dialect}-{plant}", w_av)
+    def make(
+        dialect: str, plant: str, w_av: tuple[float, float], sim_sets: tuple[str, ...] = ()
+    ) -> Fleet:
+        f = Fleet(dialect, plant, tmp_path / f"{dialect}-{plant}", w_av, sim_sets=sim_sets)
         f.tmp.mkdir()
         made.append(f)
         f.start()
@@ -358,3 +367,32 @@ def test_ardupilot_paper_plant_wind_kill_restart(fleet_factory: Callable[..., Fl
         assert np.hypot(*(pos[i] - np.array(a["goal"]))) < 1.0
     assert (tr["custom_mode"][-1] == 17).all()  # BRAKE after the clean shutdown
     _no_jump(f.records["v3"][1])
+
+
+def test_other_two_combinations_in_parallel(fleet_factory: Callable[..., Fleet]) -> None:
+    """PX4 on the paper plant with wind, and ArduCopter 4.0 (velocity-only setpoints, the
+    pre-4.1 GUIDED rules) on the autopilot plant: two fleets at once, each to its goals."""
+    fleets = [
+        fleet_factory("px4", "paper", (0.4, 0.2)),
+        fleet_factory("ardupilot", "autopilot", (0.0, 0.0), ("sim.ardupilot_version=4.0.7",)),
+    ]
+    try:
+        for f in fleets:
+            wait_for(lambda f=f: all(f.status(v).get("active") for v in f.ids), 60.0, "engaged")
+        for f in fleets:
+            wait_for(lambda f=f: f.all_near_goals(0.5), 90.0, f"{f.fleet} at its goals")
+        rcs = [f.stop() for f in fleets]
+    except BaseException:
+        for f in fleets:
+            print(f.debug())
+        raise
+    assert all(set(r.values()) == {0} for r in rcs), rcs
+    for f in fleets:
+        metrics, tr = truth(f)
+        assert metrics["min_separation_m"] >= LAW["d_m"], metrics
+        pos = tr["pos_a_m"][-1]
+        for i, a in enumerate(f.agents):
+            assert np.hypot(*(pos[i] - np.array(a["goal"]))) < 1.0, (f.fleet, i, pos[i])
+    rec = load(fleets[1].records["v0"][0])
+    assert rec["active"].any()
+    assert "velocity-only setpoints (type_mask 3527)" in fleets[1].logs["v0"].read_text()
