@@ -35,6 +35,7 @@ from guidance.service.config import ServiceConfig, load_service_config
 log = logging.getLogger(__name__)
 
 SWARM_FILE = "swarm.json"
+CONNECT_WAIT_S = 2.0  # a new Zenoh session: wait this long at most for its first link
 EXIT_BAD_INPUT = 4  # every tool: bad arguments, unreadable or malformed files
 
 
@@ -211,11 +212,20 @@ def open_session(
             conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        return zenoh.open(conf)
+        sess = zenoh.open(conf)
     except zenoh.ZError as exc:
         raise ToolError(
             f"cannot open a Zenoh session (connect={list(connect)}, listen={list(listen)}): {exc}"
         ) from None
+    if connect:
+        # The session is open before it has a link: wait (bounded) until it has one, so a
+        # first query does not go out into an empty network.
+        deadline = time.monotonic() + CONNECT_WAIT_S
+        while time.monotonic() < deadline:
+            if list(sess.info.routers_zid()) or list(sess.info.peers_zid()):
+                break
+            time.sleep(0.02)
+    return sess
 
 
 @contextlib.contextmanager
@@ -230,9 +240,25 @@ def session(
 
 
 def query_json(
+    sess: Any, key: str, payload: dict[str, Any] | None, timeout_s: float, retry: bool = False
+) -> list[tuple[str, dict[str, Any]]]:
+    """All JSON object replies to a get on ``key`` (a wildcard gives one per queryable).
+
+    ``retry``: a get that ends without any reply (Zenoh ends it at once when it knows no
+    matching queryable yet, e.g. just after connecting) is sent again until ``timeout_s``.
+    Only for idempotent requests (a status, setting the same goal again).
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        out = _query_once(sess, key, payload, max(0.05, deadline - time.monotonic()))
+        if out or not retry or time.monotonic() >= deadline:
+            return out
+        time.sleep(0.1)
+
+
+def _query_once(
     sess: Any, key: str, payload: dict[str, Any] | None, timeout_s: float
 ) -> list[tuple[str, dict[str, Any]]]:
-    """All JSON object replies to a get on ``key`` (a wildcard gives one per queryable)."""
     body = None if payload is None else json.dumps(payload, allow_nan=True)
     out: list[tuple[str, dict[str, Any]]] = []
     kwargs: dict[str, Any] = {"timeout": timeout_s}

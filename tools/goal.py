@@ -200,7 +200,7 @@ def _send(
         for p in problems:
             print(f"{vid}: warning: {p}", file=sys.stderr)
         replies = query_json(
-            sess, goal_key(fleet.name, vid), {"north_m": n, "east_m": e}, timeout_s
+            sess, goal_key(fleet.name, vid), {"north_m": n, "east_m": e}, timeout_s, retry=True
         )
         if not replies:
             no_answer += 1

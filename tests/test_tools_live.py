@@ -1,0 +1,340 @@
+"""The ground-station tools as subprocesses against a live fleet: fts-sim + fts-guidance + Zenoh.
+
+- fts-swarm flies a tiny 2-vehicle scenario (PX4); meanwhile fts-fleet --once --json reads the
+  statuses, fts-goal moves v0's goal (flown: the simulator's ground truth ends there), a goal
+  outside the geofence is refused by the service with its reason (exit 2), a spacing violation
+  is refused locally with --strict, NaN / unknown vehicle are bad input (exit 4). The run ends
+  with exit 0, metrics.json, the figures, and no process left.
+- fts-swarm (ArduPilot): one fts-guidance child SIGKILLed -> everything stops, exit 3.
+- fts-swarm: SIGINT -> everything stops, exit 130, no half-written file.
+- fts-preflight on both dialects: arm + take-off to the bands, then land, against fts-sim with
+  fts-guidance processes that wait for an engage command (their status is the witness).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from tools.common import free_tcp_port, free_udp_base, parse_sim_line, pid_alive
+
+ROOT = Path(__file__).resolve().parents[1]
+LAW = {
+    "d_m": 1.0, "eps_s": 0.5, "delta_e": 0.5, "d_s": 3.0, "R_c": 10.0, "d_r": 3.5, "k_1": 4.0,
+    "Delta_e": 0.3, "speed_max": 8.0, "velocity_max": 10.0, "accel_max": 6.0,
+    "w_av": [0.4, 0.2], "delta_w": 0.3,
+}  # fmt: skip
+AGENTS = [
+    {"id": "v0", "start": [-15.0, -5.0], "goal": [15.0, -5.0], "altitude_m": 5.0},
+    {"id": "v1", "start": [15.0, 5.0], "goal": [-15.0, 5.0], "altitude_m": 6.0},
+]
+NEW_GOAL_V0 = (8.0, 18.0)  # 24 m from v1's goal (>= 2 R_c = 20 m), 34 m from v0's start
+
+
+def scenario(tmp: Path, duration_s: float = 90.0) -> Path:
+    sc = {
+        "schema_version": 1, "name": "tools-2", "duration_s": duration_s, "hold_s": 1.0,
+        "agents": AGENTS, "obstacles": [{"id": "o1", "motion": "constant", "start": [0.0, 14.0]}],
+        "wind": {"kind": "constant"}, "sensing": {"model": "uniform"}, "law": LAW,
+    }  # fmt: skip
+    p = tmp / "scenario.yaml"
+    p.write_text(yaml.safe_dump(sc))
+    return p
+
+
+def tool(name: str, *args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", f"tools.{name}", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+
+
+def wait_for(cond: Callable[[], Any], timeout_s: float, what: str, every_s: float = 0.2) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(every_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def processes_mentioning(text: str) -> list[int]:
+    """Live processes whose command line contains ``text`` (from /proc, no psutil)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd and pid_alive(int(d.name)):
+            out.append(int(d.name))
+    return out
+
+
+class SwarmRun:
+    def __init__(self, tmp: Path, *args: str) -> None:
+        self.out = tmp / "out"
+        self.log = (tmp / "swarm.log").open("w")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "tools.swarm", str(scenario(tmp)), "--out", str(self.out), *args],
+            cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        self.tmp = tmp
+
+    def info(self) -> dict[str, Any]:
+        def read() -> dict[str, Any] | None:
+            p = self.out / "swarm.json"
+            if self.proc.poll() is not None:
+                raise AssertionError(f"fts-swarm exited early: {self.text()}")
+            return json.loads(p.read_text()) if p.is_file() else None
+
+        return wait_for(read, 60.0, "swarm.json")  # type: ignore[no-any-return]
+
+    def text(self) -> str:
+        self.log.flush()
+        return (self.tmp / "swarm.log").read_text()
+
+    def wait(self, timeout_s: float) -> int:
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(
+                f"fts-swarm still running after {timeout_s} s: {self.text()}"
+            ) from None
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(40.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5.0)
+        for pid in processes_mentioning(str(self.out)):
+            os.killpg(pid, signal.SIGKILL)
+        self.log.close()
+
+    def assert_nothing_left(self, info: dict[str, Any]) -> None:
+        alive = {n: p for n, p in info["pids"].items() if pid_alive(p)}
+        assert not alive, alive
+        assert processes_mentioning(str(self.out)) == []
+        assert not list(self.out.rglob("*.tmp*")), list(self.out.rglob("*.tmp*"))
+
+
+@pytest.fixture
+def swarm(tmp_path: Path) -> Iterator[Callable[..., SwarmRun]]:
+    runs: list[SwarmRun] = []
+
+    def start(*args: str) -> SwarmRun:
+        r = SwarmRun(tmp_path, *args)
+        runs.append(r)
+        return r
+
+    try:
+        yield start
+    finally:
+        for r in runs:
+            r.close()
+
+
+def fleet_json(out: Path) -> list[dict[str, Any]]:
+    r = tool("fleet", "--swarm", str(out), "--once", "--json", "--timeout", "2")
+    assert r.returncode in (0, 3), r.stderr
+    return json.loads(r.stdout)  # type: ignore[no-any-return]
+
+
+def test_swarm_px4_fleet_json_goals_flown_refused_metrics_figures(
+    swarm: Callable[..., SwarmRun],
+) -> None:
+    run = swarm("--dialect", "px4", "--timeout", "120")
+    info = run.info()
+    out = run.out
+
+    def both_active() -> list[dict[str, Any]] | None:
+        sts = fleet_json(out)
+        return sts if len(sts) == 2 and all(s.get("active") for s in sts) else None
+
+    sts = wait_for(both_active, 60.0, "both vehicles engaged")
+    assert [s["id"] for s in sts] == ["v0", "v1"]
+    for s in sts:
+        assert s["autopilot"] == "px4" and s["mode"] == "OFFBOARD" and s["armed"] is True
+        assert set(s["position"]) == {"north_m", "east_m", "down_m"}
+        assert math.isfinite(s["distance_to_goal_m"]) and "heartbeat" in s["link_age_s"]
+    # the table (no --json) names both vehicles
+    r = tool("fleet", "--swarm", str(out), "--once")
+    assert r.returncode == 0 and "v0" in r.stdout and "OFFBOARD" in r.stdout, r.stdout
+
+    # a goal set: accepted, flown (checked on the ground truth at the end)
+    r = tool("goal", "--swarm", str(out), "--vehicle", "v0", "--goal", *map(str, NEW_GOAL_V0))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "v0: accepted" in r.stdout
+    # refused by the service (local checks skipped): the service's reason, exit 2
+    r = tool("goal", "--swarm", str(out), "--vehicle", "v1", "--goal", "500", "0", "--no-check")
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "refused by the service" in r.stdout and "outside the geofence" in r.stdout
+    # refused here: Assumption 3 with --strict (5 m from v0's new goal < 2 R_c), nothing sent
+    r = tool("goal", "--swarm", str(out), "--vehicle", "v1", "--goal", "8", "13", "--strict")
+    assert r.returncode == 2 and "refused (not sent)" in r.stdout and "Assumption 3" in r.stdout
+    # bad input: NaN, unknown vehicle -> exit 4 naming it
+    r = tool("goal", "--swarm", str(out), "--vehicle", "v1", "--goal", "nan", "0")
+    assert r.returncode == 4 and "not finite" in r.stderr, r.stderr
+    r = tool("goal", "--swarm", str(out), "--vehicle", "v9", "--goal", "1", "0")
+    assert r.returncode == 4 and "'v9'" in r.stderr and "v0, v1" in r.stderr, r.stderr
+
+    rc = run.wait(120.0)
+    text = run.text()
+    assert rc == 0, text
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["swarm"]["all_arrived"] is True and m["swarm"]["exit_code"] == 0
+    assert m["min_separation_m"] >= LAW["d_m"] and m["n_class_a"] == 2
+    tr = np.load(out / "sim" / "trajectories.npz")
+    assert np.hypot(*(tr["pos_a_m"][-1, 0] - np.array(NEW_GOAL_V0))) < 1.0  # flown
+    assert np.hypot(*(tr["pos_a_m"][-1, 1] - np.array(AGENTS[1]["goal"]))) < 1.0
+    for f in ("min_distance.png", "final_goal_error.png", "snapshots.png", "run.gif"):
+        assert (out / f).stat().st_size > 1000, f
+    assert all(rc == 0 for rc in m["swarm"]["child_exit_codes"].values()), m["swarm"]
+    run.assert_nothing_left(info)
+
+
+def test_swarm_ardupilot_child_killed_stops_everything(swarm: Callable[..., SwarmRun]) -> None:
+    run = swarm("--dialect", "ardupilot", "--no-gif")
+    info = run.info()
+    wait_for(lambda: any(s.get("active") for s in fleet_json(run.out)), 60.0, "a vehicle engaged")
+    os.kill(info["pids"]["v1"], signal.SIGKILL)
+    t0 = time.monotonic()
+    rc = run.wait(60.0)
+    assert rc == 3, run.text()
+    assert time.monotonic() - t0 < 45.0
+    assert "v1 (exit code -9)" in run.text()
+    m = json.loads((run.out / "metrics.json").read_text())
+    assert m["swarm"]["failed_children"] == ["v1"] and m["swarm"]["exit_code"] == 3
+    assert m["dialect"] == "ardupilot"  # the simulator's ground truth was written on SIGTERM
+    run.assert_nothing_left(info)
+
+
+def test_swarm_sigint_stops_everything(swarm: Callable[..., SwarmRun]) -> None:
+    run = swarm("--no-gif")
+    info = run.info()
+    run.proc.send_signal(signal.SIGINT)
+    rc = run.wait(45.0)
+    assert rc == 130, run.text()
+    m = json.loads((run.out / "metrics.json").read_text())
+    assert m["swarm"]["reason"] == "interrupted"
+    run.assert_nothing_left(info)
+
+
+# ---------------------------------------------------------------------------------- preflight
+
+
+class Fleet:
+    """fts-sim (2 vehicles) + two fts-guidance --no-engage, peered over Zenoh on 127.0.0.1."""
+
+    def __init__(self, tmp: Path, dialect: str) -> None:
+        self.tmp = tmp
+        self.procs: list[subprocess.Popen[str]] = []
+        sets = []
+        if dialect == "px4":
+            base = free_udp_base(3)
+            sets = [f"sim.px4_offboard_remote_base={base}", f"sim.px4_gcs_remote_port={base + 2}",
+                    "sim.px4_offboard_local_base=0", "sim.px4_gcs_local_base=0"]  # fmt: skip
+        else:
+            sets = ["sim.ap_tcp_base=0"]
+        args = [sys.executable, "-m", "sim_bridge.mavsim.cli", "--scenario", str(scenario(tmp)),
+                "--dialect", dialect, "--set", "sim.ekf_delay_s=0.3"]  # fmt: skip
+        for s in sets:
+            args += ["--set", s]
+        sim = subprocess.Popen(
+            args, cwd=ROOT, stdout=subprocess.PIPE, stderr=(tmp / "sim.log").open("w"), text=True
+        )
+        self.procs.append(sim)
+        assert sim.stdout is not None
+        self.links: dict[str, dict[str, str]] = {}
+        for line in sim.stdout:
+            if line.strip() == "ready":
+                break
+            e = parse_sim_line(line)
+            if e:
+                self.links[e["id"]] = e
+        assert len(self.links) == 2, (tmp / "sim.log").read_text()
+        from sim_bridge.scenario import load_scenario
+        from tools.swarm import fleet_config
+
+        sc, _ = load_scenario(scenario(tmp))
+        ports = [free_tcp_port(), free_tcp_port()]
+        self.zenoh = f"tcp/127.0.0.1:{ports[0]}"
+        cfg = fleet_config(
+            sc, "pf", self.zenoh, {v: int(e["sysid"]) for v, e in self.links.items()}
+        )
+        self.cfg = tmp / "fleet.yaml"
+        self.cfg.write_text(yaml.safe_dump(cfg))
+        for i, vid in enumerate(("v0", "v1")):
+            connect = [] if i == 0 else ["--zenoh", self.zenoh]
+            self.procs.append(subprocess.Popen(
+                [sys.executable, "-m", "guidance.service.cli", "--config", str(self.cfg),
+                 "--vehicle", vid, "--mavlink", self.links[vid]["mavlink"], "--no-engage",
+                 "--listen", f"tcp/127.0.0.1:{ports[i]}", *connect],
+                cwd=ROOT, stdout=subprocess.DEVNULL, stderr=(tmp / f"{vid}.log").open("w"),
+                text=True,
+            ))  # fmt: skip
+
+    def status(self) -> dict[str, dict[str, Any]]:
+        r = tool("fleet", "--config", str(self.cfg), "--zenoh", self.zenoh, "--once", "--json")
+        return {s["id"]: s for s in json.loads(r.stdout)} if r.stdout.strip() else {}
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs:
+            try:
+                p.wait(15.0)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5.0)
+
+
+@pytest.mark.parametrize("dialect", ["px4", "ardupilot"])
+def test_preflight_takeoff_to_bands_and_land(tmp_path: Path, dialect: str) -> None:
+    f = Fleet(tmp_path, dialect)
+    try:
+        sts = wait_for(lambda: (s := f.status()) and len(s) == 2 and s, 40.0, "both statuses")
+        assert not any(s["armed"] for s in sts.values())
+        connect = [f"--connect=v0={f.links['v0']['gcs']}", f"--connect=v1={f.links['v1']['gcs']}"]
+        r = tool("preflight", "takeoff", "--config", str(f.cfg), *connect, "--timeout", "40",
+                 timeout_s=90.0)  # fmt: skip
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "v0: ok: armed, took off" in r.stdout and "v1: ok: armed, took off" in r.stdout
+
+        def at_bands() -> bool:
+            s = f.status()
+            return len(s) == 2 and all(
+                s[v]["armed"] and abs(-s[v]["position"]["down_m"] - band) < 0.6
+                for v, band in (("v0", 5.0), ("v1", 6.0))
+            )
+
+        wait_for(at_bands, 10.0, "both vehicles armed at their bands (status)")
+        r = tool("preflight", "land", "--config", str(f.cfg), *connect, "--timeout", "40",
+                 timeout_s=90.0)  # fmt: skip
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert r.stdout.count("landed, disarmed") == 2, r.stdout
+        wait_for(lambda: not any(s["armed"] for s in f.status().values()), 10.0, "disarmed")
+    finally:
+        f.close()
