@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from guidance.errors import ConfigError
+from guidance.law import bump, make_law
 from sim_bridge.batch import RunResult, result_metrics, run_scenario, save_run
 from sim_bridge.metrics import REQUIRED_KEYS
 from sim_bridge.paper_scenarios import scenario_texts
@@ -174,3 +175,60 @@ def test_autopilot_plant_same_law(overrides: list[str]) -> None:
     assert min(res.min_sep_aa_m, res.min_sep_ab_m) >= sc.law.d_m
     assert res.reached.all()
     assert (res.final_goal_error_m <= sc.law.Delta_e).all()
+
+
+def _trap_scenario(tmp_path: Path, o2: tuple[float, float]) -> Path:
+    """One agent, two static bodies; the e2e test's geometry (tests/test_service_e2e.py)."""
+    text = f"""
+schema_version: 1
+name: trap
+duration_s: 40
+agents: [{{id: v3, start: [4.0, 6.0], goal: [-4.0, 18.0]}}]
+obstacles:
+  - {{id: o1, motion: constant, start: [0.0, -2.0]}}
+  - {{id: o2, motion: constant, start: [{o2[0]}, {o2[1]}]}}
+wind: {{kind: constant}}
+sensing: {{model: none}}
+law: {{d_m: 1.0, eps_s: 0.5, delta_e: 0.5, d_s: 3.0, R_c: 10.0, d_r: 3.5, k_1: 4.0,
+      Delta_e: 0.3, speed_max: 8.0, velocity_max: 10.0, accel_max: 6.0, w_av: [0, 0],
+      delta_w: 0.3}}
+"""
+    path = tmp_path / f"trap-{o2[0]}-{o2[1]}.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_assumption5_trap_is_a_stable_zero(tmp_path: Path) -> None:
+    """D17: a body within R_c + delta_e of a goal (Assumption 5 violated) and a second body in
+    range make a stable zero of the blended field (6) behind the first; the agent stalls there
+    (rule (7) acts only at the zero itself and the field pushes it back). Safe all the same.
+    With the body moved to satisfy Assumption 5, the same agent arrives."""
+    sc, _ = load_scenario(_trap_scenario(tmp_path, (1.0, 12.0)))
+    assert any(v.assumption == "Assumption 5 (goals clear)" for v in check_assumptions(sc))
+    c = make_law(sc.law).c
+    goal = np.array([-4.0, 18.0])
+    bodies = np.array([[0.0, -2.0], [1.0, 12.0]])
+
+    def field(r: np.ndarray) -> np.ndarray:  # eqs. (3)-(6), re-derived here
+        f, prod = np.zeros(2), 1.0
+        for b in bodies:
+            d = float(np.linalg.norm(r - b))
+            s = bump(d, c)
+            f, prod = f + s * (r - b) / d, prod * (1.0 - s)
+        return f + prod * (goal - r) / np.linalg.norm(goal - r)
+
+    z = np.array([4.0, 6.0])
+    for _ in range(30):  # Newton on F(r) = 0
+        jac = np.column_stack([(field(z + h) - field(z - h)) / 2e-6 for h in np.eye(2) * 1e-6])
+        z = z - np.linalg.solve(jac, field(z))
+    assert np.linalg.norm(field(z)) < 1e-9
+    assert (np.linalg.eigvals(jac).real < 0).all()  # a stable node: every nearby F points in
+
+    res = run_scenario(sc)
+    assert not res.reached[0]
+    assert np.linalg.norm(res.pos_a_m[-1, 0] - z) < 0.5  # stalled at the zero
+    assert res.min_sep_ab_m >= sc.law.d_m
+
+    ok, _ = load_scenario(_trap_scenario(tmp_path, (0.5, 8.0)))
+    assert not any(v.assumption.startswith("Assumption 5") for v in check_assumptions(ok))
+    assert run_scenario(ok).reached[0]

@@ -29,19 +29,24 @@ import zenoh
 
 from guidance.service.records import load
 from guidance.wire import goal_key, status_key
+from sim_bridge.scenario import check_assumptions, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 # (id, start, goal, altitude band) in the fleet frame [m]: a head-on pair in lanes 10 m apart and
 # a crossing pair in lanes 8 m apart, through each other's lanes; two static obstacles between
 # the lanes of each pair, within d_s of one lane (each pair is pushed apart, never squeezed: a
 # squeeze between bodies is where this law deadlocks, as the paper's herding scenarios show).
+# Assumption 5 holds: every obstacle >= R_c + delta_e from every goal. An obstacle nearer a goal
+# (o2 at (1, 12), 7.8 m from v3's goal, as an earlier version had it) and a second one in range
+# make a stable zero of the blended field (6) behind it, which rule (7) does not leave: v3 stalled
+# there (see docs/decisions.md D17, test_batch.py::test_assumption5_trap_is_a_stable_zero).
 AGENTS = (
     ("v0", (-15.0, -5.0), (15.0, -5.0), 5.0),
     ("v1", (15.0, 5.0), (-15.0, 5.0), 6.0),
     ("v2", (4.0, 18.0), (4.0, -18.0), 7.0),
     ("v3", (-4.0, -18.0), (-4.0, 18.0), 8.0),
 )
-OBSTACLES = (("o1", (0.0, -2.0)), ("o2", (1.0, 12.0)))
+OBSTACLES = (("o1", (0.0, -2.0)), ("o2", (0.5, 8.0)))
 LAW = {
     "d_m": 1.0, "eps_s": 0.5, "delta_e": 0.5, "d_s": 3.0, "R_c": 10.0, "d_r": 3.5,
     "k_1": 4.0, "Delta_e": 0.3, "speed_max": 8.0, "velocity_max": 10.0, "accel_max": 6.0,
@@ -131,6 +136,8 @@ class Fleet:
         }  # fmt: skip
         scen = self.tmp / "scenario.yaml"
         scen.write_text(yaml.safe_dump(scenario))
+        violations = check_assumptions(load_scenario(scen)[0])
+        assert not [v for v in violations if v.assumption.startswith("Assumption 5")], violations
         args = [sys.executable, "-m", "sim_bridge.mavsim.cli", "--scenario", str(scen),
                 "--dialect", self.dialect, "--plant", self.plant, "--record",
                 str(self.tmp / "sim")]  # fmt: skip
