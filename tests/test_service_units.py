@@ -334,3 +334,30 @@ def test_status_is_json_before_any_sample(svc: Service) -> None:
 
 def test_threads_untouched_by_units() -> None:
     assert threading.active_count() >= 1
+
+
+# --- records -------------------------------------------------------------------------------
+
+
+def test_records_merge_into_a_run_the_plotting_code_reads(tmp_path: Path) -> None:
+    from guidance.service.records import RunRecord, to_run_dir
+    from sim_bridge.figures import fig_min_distance, load_run
+
+    paths = []
+    for i, east in enumerate((0.0, 10.0)):
+        c = make_controller(offset_ned_m=(0.0, east, 0.0), goal_m=(30.0, east))
+        rec = RunRecord(tmp_path / f"v{i}-run.csv")
+        for k in range(200):
+            r = c.tick(PositionSample(1000 + 20 * k, 0.1 * k, 0.0, -20.0), no_neighbours, True)
+            assert r is not None
+            rec.write(r, 1000.0 + 0.02 * k + 0.01 * i, True, c.goal_m)
+        rec.close()
+        paths.append(rec.path)
+    out = to_run_dir(paths, tmp_path / "run", d_m=1.0)
+    run = load_run(out)
+    assert run.agent_ids == ("v0", "v1") and run.pos_a_m.shape[1:] == (2, 2)
+    assert np.allclose(run.goals_m, [[30.0, 0.0], [30.0, 10.0]])
+    assert np.allclose(run.min_sep_m, 10.0, atol=0.05)
+    assert np.isfinite(run.u_hat_mps).all()
+    png = fig_min_distance(run, tmp_path / "min.png")
+    assert png.stat().st_size > 1000

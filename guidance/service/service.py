@@ -244,7 +244,7 @@ class Service:
         self.last = res
         self._publish_state(res)
         if self.record is not None:
-            self.record.write(res, self.wall(), self.active)
+            self.record.write(res, self.wall(), self.active, ctl.goal_m)
 
     def _publish_state(self, r: TickResult) -> None:
         if self.bus is None:
