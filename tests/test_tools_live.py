@@ -205,9 +205,13 @@ def test_swarm_px4_fleet_json_goals_flown_refused_metrics_figures(
     m = json.loads((out / "metrics.json").read_text())
     assert m["swarm"]["all_arrived"] is True and m["swarm"]["exit_code"] == 0
     assert m["min_separation_m"] >= LAW["d_m"] and m["n_class_a"] == 2
-    tr = np.load(out / "sim" / "trajectories.npz")
+    tr = np.load(out / "sim" / "trajectories.npz")  # fts-sim's ground truth
     assert np.hypot(*(tr["pos_a_m"][-1, 0] - np.array(NEW_GOAL_V0))) < 1.0  # flown
     assert np.hypot(*(tr["pos_a_m"][-1, 1] - np.array(AGENTS[1]["goal"]))) < 1.0
+    # scored against the goals flown (the changed one included), like the figures
+    assert m["goals_changed_m"] == {"v0": list(NEW_GOAL_V0)} and m["reached"] == [True, True]
+    assert max(m["final_goal_error_m"]) < LAW["Delta_e"]
+    assert np.load(out / "trajectories.npz")["goals_m"][0].tolist() == list(NEW_GOAL_V0)
     for f in ("min_distance.png", "final_goal_error.png", "snapshots.png", "run.gif"):
         assert (out / f).stat().st_size > 1000, f
     assert all(rc == 0 for rc in m["swarm"]["child_exit_codes"].values()), m["swarm"]

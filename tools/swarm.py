@@ -45,6 +45,7 @@ from pathlib import Path
 from types import FrameType
 from typing import IO, Any
 
+import numpy as np
 import yaml
 
 from guidance.errors import ConfigError
@@ -198,6 +199,7 @@ class Swarm:
         self.info: dict[str, Any] = {}
         self.reason = ""
         self.failed: list[tuple[str, int]] = []
+        self.goals: dict[str, tuple[float, float]] = {a.id: a.goal for a in sc.agents}
 
     # -- setup
     def _sim_args(self, router: str) -> list[str]:
@@ -362,6 +364,7 @@ class Swarm:
             now = time.monotonic()
             status = fleet_status(self.router, self.name, 0.4)
             arr.update(status, now)
+            self._note_goals(status)
             done = arr.arrived(now)
             elapsed = now - t0
             if tty:
@@ -391,6 +394,14 @@ class Swarm:
             self.stop_event.wait(max(0.0, next_t - time.monotonic()))
         self.reason = "interrupted"
         return arr.arrived(time.monotonic())
+
+    def _note_goals(self, status: dict[str, dict[str, Any]]) -> None:
+        """The goals the services fly now (an operator may have changed some with fts-goal)."""
+        for vid, st in status.items():
+            g = st.get("goal") or {}
+            n, e = g.get("north_m"), g.get("east_m")
+            if vid in self.goals and isinstance(n, int | float) and isinstance(e, int | float):
+                self.goals[vid] = (float(n), float(e))
 
     def _stop_children(self) -> None:
         """Services first (each hands its vehicle to a hold mode), then the sim (records)."""
@@ -436,18 +447,49 @@ class Swarm:
             "child_exit_codes": self.info.get("exit_codes", {}),
             "failed_children": [n for n, _ in self.failed],
         }
-        if metrics or mj.parent.is_dir():
+        truth = sim_dir / "trajectories.npz"
+        if metrics and truth.is_file():
+            metrics = self._with_flown_goals(metrics, truth)
+        if metrics or sim_dir.is_dir():
             write_json_atomic(self.out / "metrics.json", {**metrics, "swarm": swarm})
         figures: list[Path] = []
-        if metrics and not interrupted and (sim_dir / "trajectories.npz").is_file():
+        if metrics and not interrupted and (self.out / "trajectories.npz").is_file():
             from sim_bridge.figures import FiguresError, write_figures
 
             try:
-                figures = write_figures(sim_dir, self.out, gif=not self.args.no_gif)
+                figures = write_figures(self.out, self.out, gif=not self.args.no_gif)
             except FiguresError as exc:
                 log.error("figures not written: %s", exc)
         self._summary(code, metrics, swarm, figures)
         return code
+
+    def _with_flown_goals(self, metrics: dict[str, Any], truth: Path) -> dict[str, Any]:
+        """Score the ground truth against the goals flown at the end (fts-sim scores the
+        scenario's), and write it as DIR/trajectories.npz with those goals for the figures."""
+        from sim_bridge.mavsim.server import compute_metrics
+        from sim_bridge.metrics import write_npz_atomic
+
+        with np.load(truth, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        ids = [a.id for a in self.sc.agents]
+        goals = np.array([self.goals[v] for v in ids], dtype=np.float64)
+        changed = {v: list(self.goals[v]) for v, a in zip(ids, self.sc.agents, strict=True)
+                   if tuple(self.goals[v]) != tuple(a.goal)}  # fmt: skip
+        if changed and "pos_a_m" in arrays and "t_s" in arrays:
+            sc = dataclasses.replace(
+                self.sc,
+                agents=tuple(dataclasses.replace(a, goal=self.goals[a.id]) for a in self.sc.agents),
+            )
+            pos_b = arrays.get("pos_b_m", np.zeros((len(arrays["t_s"]), 0, 2)))
+            rescored = compute_metrics(
+                sc, arrays["t_s"], arrays["pos_a_m"], pos_b, float(metrics.get("wall_time_s", 0.0))
+            )
+            for k in ("final_goal_error_m", "reached", "time_to_goal_s"):
+                metrics[k] = rescored[k]
+            metrics["goals_changed_m"] = changed
+            arrays["goals_m"] = goals
+        write_npz_atomic(self.out / "trajectories.npz", **arrays)
+        return metrics
 
     def _summary(
         self, code: int, metrics: dict[str, Any], swarm: dict[str, Any], figures: list[Path]
