@@ -43,12 +43,18 @@ while True:
                 d = s.recv(2048)
             except BlockingIOError:
                 break
-            # MAVLink 2: msgid (24 bit, little-endian) at bytes 7..9; LOCAL_POSITION_NED = 32.
-            if len(d) > 10 and d[0] == 0xFD and d[7] == 32 and d[8] == 0 and d[9] == 0 and s is not socks[-1]:
-                if t0 is None:
-                    t0, end = now, now + window
-                if now < end:
-                    count += 1
+            if s is socks[-1]:
+                continue  # the GCS port: received, not counted
+            # Several MAVLink 2 frames per datagram (as PX4 sends them): walk the frames.
+            # Frame: 0xFD, len, incompat, compat, seq, sys, comp, msgid (3 bytes), payload, crc.
+            i = 0
+            while i + 12 <= len(d) and d[i] == 0xFD:
+                if d[i + 7] == 32 and d[i + 8] == 0 and d[i + 9] == 0:  # LOCAL_POSITION_NED
+                    if t0 is None:
+                        t0, end = now, now + window
+                    if now < end:
+                        count += 1
+                i += 12 + d[i + 1] + (13 if d[i + 2] & 1 else 0)
     if end is not None and now >= end:
         break
 print(count / window / (n - 1), flush=True)
