@@ -6,7 +6,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test lint typecheck bench clean
+.PHONY: setup demo demo-batch test lint typecheck bench clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -17,7 +17,11 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/fts-scenario run config/scenarios/cross-4.yaml --out runs/demo
+	$(BIN)/fts-swarm config/scenarios/demo-6.yaml --out runs/demo
+
+# the batch simulator's quick demo (no MAVLink, no Zenoh)
+demo-batch: $(STAMP)
+	$(BIN)/fts-scenario run config/scenarios/cross-4.yaml --out runs/demo-batch
 
 lint: $(STAMP)
 	$(BIN)/ruff check guidance sim_bridge tests tools

@@ -32,21 +32,20 @@ from guidance.wire import goal_key, status_key
 from sim_bridge.scenario import check_assumptions, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
-# (id, start, goal, altitude band) in the fleet frame [m]: a head-on pair in lanes 10 m apart and
-# a crossing pair in lanes 8 m apart, through each other's lanes; two static obstacles between
-# the lanes of each pair, within d_s of one lane (each pair is pushed apart, never squeezed: a
-# squeeze between bodies is where this law deadlocks, as the paper's herding scenarios show).
-# Assumption 5 holds: every obstacle >= R_c + delta_e from every goal. An obstacle nearer a goal
-# (o2 at (1, 12), 7.8 m from v3's goal, as an earlier version had it) and a second one in range
-# make a stable zero of the blended field (6) behind it, which rule (7) does not leave: v3 stalled
-# there (see docs/decisions.md D17, test_batch.py::test_assumption5_trap_is_a_stable_zero).
+# (id, start, goal, altitude band) in the fleet frame [m]: a head-on pair in lanes 20 m apart and
+# a crossing pair in lanes 16 m apart, through each other's lanes; a static obstacle within d_s of
+# one lane of each pair (2.5 m and 2 m off). Every assumption of the paper holds (checked below:
+# goals >= 2 R_c apart, obstacles > 2 d_s apart and >= R_c + delta_e from every goal). A tighter
+# field (half this size, an obstacle 7.8 m from a goal) stalled vehicles for good at stable zeros
+# of the blended field (6) that two or three bodies in range make, which rule (7) does not leave
+# (docs/decisions.md D17, test_batch.py::test_assumption5_trap_is_a_stable_zero).
 AGENTS = (
-    ("v0", (-15.0, -5.0), (15.0, -5.0), 5.0),
-    ("v1", (15.0, 5.0), (-15.0, 5.0), 6.0),
-    ("v2", (4.0, 18.0), (4.0, -18.0), 7.0),
-    ("v3", (-4.0, -18.0), (-4.0, 18.0), 8.0),
+    ("v0", (-30.0, -10.0), (30.0, -10.0), 5.0),
+    ("v1", (30.0, 10.0), (-30.0, 10.0), 6.0),
+    ("v2", (8.0, 36.0), (8.0, -36.0), 7.0),
+    ("v3", (-8.0, -36.0), (-8.0, 36.0), 8.0),
 )
-OBSTACLES = (("o1", (0.0, -2.0)), ("o2", (0.5, 8.0)))
+OBSTACLES = (("o1", (0.0, -7.5)), ("o2", (1.0, 12.0)))
 LAW = {
     "d_m": 1.0, "eps_s": 0.5, "delta_e": 0.5, "d_s": 3.0, "R_c": 10.0, "d_r": 3.5,
     "k_1": 4.0, "Delta_e": 0.3, "speed_max": 8.0, "velocity_max": 10.0, "accel_max": 6.0,
@@ -136,8 +135,7 @@ class Fleet:
         }  # fmt: skip
         scen = self.tmp / "scenario.yaml"
         scen.write_text(yaml.safe_dump(scenario))
-        violations = check_assumptions(load_scenario(scen)[0])
-        assert not [v for v in violations if v.assumption.startswith("Assumption 5")], violations
+        assert check_assumptions(load_scenario(scen)[0]) == []
         args = [sys.executable, "-m", "sim_bridge.mavsim.cli", "--scenario", str(scen),
                 "--dialect", self.dialect, "--plant", self.plant, "--record",
                 str(self.tmp / "sim")]  # fmt: skip
@@ -163,8 +161,8 @@ class Fleet:
             "schema_version": 1,
             "fleet": {"name": self.fleet, "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594,
                                                  "alt_m": 488.0},
-                      "geofence": {"north_min_m": -50, "north_max_m": 50, "east_min_m": -50,
-                                   "east_max_m": 50}},
+                      "geofence": {"north_min_m": -80, "north_max_m": 80, "east_min_m": -80,
+                                   "east_max_m": 80}},
             "vehicles": [{"id": a["id"], "altitude_m": a["altitude_m"], "goal_m": a["goal"]}
                          for a in agents],
             "neighbours": {"max_speed_mps": 10.0, "latency_s": 0.02},
@@ -303,11 +301,13 @@ def test_px4_autopilot_plant_goal_change_kill_restart(fleet_factory: Callable[..
     try:
         wait_for(lambda: all(f.status(v).get("active") for v in f.ids), 60.0, "all engaged")
         # mid-run: v1 gets a new goal (fleet frame); it flies it
-        new_goal = [-18.0, -10.0]
+        new_goal = [-36.0, -20.0]
         ack = f.goal("v1", *new_goal)
         assert ack.get("accepted") is True, ack
         f.agents[1]["goal"] = new_goal
-        wait_for(lambda: (f.status("v2").get("distance_to_goal_m") or 99) < 30.0, 20.0, "v2 moving")
+        wait_for(
+            lambda: (f.status("v2").get("distance_to_goal_m") or 999) < 60.0, 20.0, "v2 moving"
+        )
         # mid-run: v2's guidance dies; PX4's offboard-loss failsafe (no RC: RTL) takes the vehicle
         f.procs["v2"].kill()
         f.procs["v2"].wait(5.0)
@@ -356,7 +356,9 @@ def test_ardupilot_paper_plant_wind_kill_restart(fleet_factory: Callable[..., Fl
         wait_for(lambda: all(f.status(v).get("active") for v in f.ids), 60.0, "all engaged")
         st = f.status("v0")
         assert st["autopilot"] == "ardupilot" and st["mode"] == "GUIDED"
-        wait_for(lambda: (f.status("v3").get("distance_to_goal_m") or 99) < 32.0, 20.0, "v3 moving")
+        wait_for(
+            lambda: (f.status("v3").get("distance_to_goal_m") or 999) < 64.0, 20.0, "v3 moving"
+        )
         f.procs["v3"].kill()  # mid-run: GUID_TIMEOUT (3 s) brakes the vehicle, still GUIDED
         f.procs["v3"].wait(5.0)
         f.spawn("v3", arm=False)
