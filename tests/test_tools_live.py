@@ -40,7 +40,7 @@ AGENTS = [
     {"id": "v0", "start": [-15.0, -5.0], "goal": [15.0, -5.0], "altitude_m": 5.0},
     {"id": "v1", "start": [15.0, 5.0], "goal": [-15.0, 5.0], "altitude_m": 6.0},
 ]
-NEW_GOAL_V0 = (8.0, 18.0)  # 24 m from v1's goal (>= 2 R_c = 20 m), 34 m from v0's start
+NEW_GOAL_V0 = (12.0, 26.0)  # 34 m from v1's goal (>= 2 R_c), 17 m from o1 (>= R_c + delta_e)
 
 
 def scenario(tmp: Path, duration_s: float = 90.0) -> Path:
