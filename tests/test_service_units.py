@@ -361,3 +361,47 @@ def test_records_merge_into_a_run_the_plotting_code_reads(tmp_path: Path) -> Non
     assert np.isfinite(run.u_hat_mps).all()
     png = fig_min_distance(run, tmp_path / "min.png")
     assert png.stat().st_size > 1000
+
+
+# --- bus: polled subscriptions ---------------------------------------------------------------
+
+
+def test_zenoh_polled_subscription_waits_for_poll() -> None:
+    """A polled subscription runs its handler only in poll(), in the caller's thread; the
+    callback kind runs in Zenoh's. Two real sessions on loopback, scouting off."""
+    import socket
+
+    from guidance.service.bus import ZenohBus
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    a = ZenohBus(listen=[f"tcp/127.0.0.1:{port}"])
+    b = ZenohBus(connect=[f"tcp/127.0.0.1:{port}"])
+    try:
+        got: list[tuple[str, bytes, str]] = []
+        pushed = threading.Event()
+        a.subscribe(
+            "t/polled/*",
+            lambda k, p: got.append((k, p, threading.current_thread().name)),
+            polled=True,
+        )
+        a.subscribe("t/pushed/*", lambda k, p: pushed.set())
+        deadline = time.monotonic() + 10.0
+        while not pushed.is_set() and time.monotonic() < deadline:  # until the link is up
+            b.publish("t/pushed/x", b"1")
+            pushed.wait(0.1)
+        assert pushed.is_set()
+        for i in range(5):
+            b.publish("t/polled/x", bytes([i]))
+        assert got == []  # nothing ran on arrival
+        n = 0
+        while n < 5 and time.monotonic() < deadline:
+            n += a.poll()
+            time.sleep(0.01)
+        assert n == 5 and [p for _, p, _ in got] == [bytes([i]) for i in range(5)]
+        assert {t for _, _, t in got} == {threading.current_thread().name}
+        assert a.poll() == 0
+    finally:
+        b.close()
+        a.close()

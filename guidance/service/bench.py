@@ -184,7 +184,8 @@ def run(quick: bool = False) -> dict[str, Any]:
     """{"loop_latency_us": {"0": {"p50", "p99"}, "10": ..., "50": ...}, "loop_cpu_share": x}.
 
     ``loop_latency_us``: measured by the service itself, from the LOCAL_POSITION_NED's bytes
-    arriving at its socket (select wake-up) to the setpoint's sendto returning.
+    arriving at its socket (select wake-up) to the setpoint handed to the socket write
+    (docs/service.md says why not after ``sendto``).
     ``loop_roundtrip_us``: seen from the MAVLink peer, send to receive, which adds both
     pymavlink parsers/packers and the peer's own thread wake-up (a pure pymavlink echo costs
     about 0.7 ms p50 on the 2-core CI machine).

@@ -2,7 +2,8 @@
 
 What the service needs: publish bytes on a key, subscribe to a key expression with a callback,
 answer queries on a key (request bytes -> reply bytes). Callbacks run on the transport's
-thread and must only decode and store (latest value wins), never block. Keys come from
+thread and must only decode and store (latest value wins), never block; a polled subscription
+queues its samples inside the transport until ``poll()`` (the control tick's thread). Keys come from
 ``guidance.wire``; the command key ``fts/<fleet>/cmd/<id>`` is the service's own (below).
 """
 
@@ -12,6 +13,7 @@ import fnmatch
 import json
 import logging
 import threading
+from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
@@ -22,6 +24,7 @@ log = logging.getLogger(__name__)
 
 SampleHandler = Callable[[str, bytes], None]
 QueryHandler = Callable[[str, bytes], bytes]
+POLL_CAPACITY = 4096  # samples a polled subscription holds between polls (the oldest go first)
 
 
 class BusError(GuidanceError, ConnectionError):
@@ -40,7 +43,9 @@ def goal_wildcard(fleet: str) -> str:
 class Bus(Protocol):
     def publish(self, key: str, payload: bytes) -> None: ...
 
-    def subscribe(self, key_expr: str, handler: SampleHandler) -> None: ...
+    def subscribe(self, key_expr: str, handler: SampleHandler, polled: bool = False) -> None: ...
+
+    def poll(self) -> int: ...
 
     def serve(self, key: str, handler: QueryHandler) -> None: ...
 
@@ -74,6 +79,8 @@ class ZenohBus:
                 f"zenoh: cannot open session (connect={list(connect)}, listen={list(listen)}): {exc}"
             ) from None
         self._keep: list[Any] = []
+        self._polled: list[tuple[str, Any, SampleHandler]] = []
+        self._poll_lock = threading.Lock()
         self._pubs: dict[str, Any] = {}
         self._lock = threading.Lock()
 
@@ -85,7 +92,20 @@ class ZenohBus:
                 self._pubs[key] = pub
         pub.put(payload)
 
-    def subscribe(self, key_expr: str, handler: SampleHandler) -> None:
+    def subscribe(self, key_expr: str, handler: SampleHandler, polled: bool = False) -> None:
+        """``polled=False``: ``handler`` runs in Zenoh's thread on every sample. ``polled=True``:
+        samples wait in a ring channel inside Zenoh (no Python runs on arrival, the oldest is
+        dropped beyond ``POLL_CAPACITY``) and ``poll()`` hands them to ``handler`` in the
+        caller's thread. The control tick polls: 50 neighbours' callbacks taking the GIL in
+        Zenoh's threads were most of its p99 latency."""
+        if polled:
+            sub = self._session.declare_subscriber(
+                key_expr, self._zenoh.handlers.RingChannel(POLL_CAPACITY)
+            )
+            self._keep.append(sub)
+            self._polled.append((key_expr, sub, handler))
+            return
+
         def cb(sample: Any) -> None:
             try:
                 handler(str(sample.key_expr), sample.payload.to_bytes())
@@ -93,6 +113,24 @@ class ZenohBus:
                 log.exception("subscriber %s handler failed", key_expr)
 
         self._keep.append(self._session.declare_subscriber(key_expr, cb))
+
+    def poll(self) -> int:
+        """Hand every waiting sample of the polled subscriptions to its handler, here and now.
+        One poller at a time: a second caller returns 0 at once (never blocks)."""
+        if not self._poll_lock.acquire(blocking=False):
+            return 0
+        n = 0
+        try:
+            for key_expr, sub, handler in self._polled:
+                while (sample := sub.try_recv()) is not None:
+                    n += 1
+                    try:
+                        handler(str(sample.key_expr), sample.payload.to_bytes())
+                    except Exception:
+                        log.exception("subscriber %s handler failed", key_expr)
+        finally:
+            self._poll_lock.release()
+        return n
 
     def serve(self, key: str, handler: QueryHandler) -> None:
         def cb(query: Any) -> None:
@@ -125,7 +163,7 @@ class MemoryHub:
     """Shared in-memory 'network' for ``MemoryBus`` instances (fakes), with drop on demand."""
 
     def __init__(self) -> None:
-        self.subs: list[tuple[str, SampleHandler]] = []
+        self.subs: list[tuple[str, SampleHandler, deque[tuple[str, bytes]] | None]] = []
         self.queryables: dict[str, QueryHandler] = {}
         self.drop = False
         self.lock = threading.Lock()
@@ -137,6 +175,7 @@ class MemoryBus:
     def __init__(self, hub: MemoryHub) -> None:
         self.hub = hub
         self.published: list[tuple[str, bytes]] = []
+        self._polled: list[tuple[SampleHandler, deque[tuple[str, bytes]]]] = []
 
     def publish(self, key: str, payload: bytes) -> None:
         self.published.append((key, payload))
@@ -144,13 +183,28 @@ class MemoryBus:
             return
         with self.hub.lock:
             subs = list(self.hub.subs)
-        for expr, handler in subs:
+        for expr, handler, queue in subs:
             if fnmatch.fnmatchcase(key, expr):
-                handler(key, payload)
+                if queue is None:
+                    handler(key, payload)
+                else:
+                    queue.append((key, payload))  # like Zenoh's ring channel
 
-    def subscribe(self, key_expr: str, handler: SampleHandler) -> None:
+    def subscribe(self, key_expr: str, handler: SampleHandler, polled: bool = False) -> None:
+        queue: deque[tuple[str, bytes]] | None = deque(maxlen=POLL_CAPACITY) if polled else None
         with self.hub.lock:
-            self.hub.subs.append((key_expr, handler))
+            self.hub.subs.append((key_expr, handler, queue))
+        if queue is not None:
+            self._polled.append((handler, queue))
+
+    def poll(self) -> int:
+        n = 0
+        for handler, queue in self._polled:
+            while queue:
+                key, payload = queue.popleft()
+                handler(key, payload)
+                n += 1
+        return n
 
     def serve(self, key: str, handler: QueryHandler) -> None:
         with self.hub.lock:

@@ -140,6 +140,7 @@ class Link(Protocol):
     """What the service needs of an autopilot link (pymavlink below, ``FakeLink`` in tests)."""
 
     url: str
+    tx_t: float  # perf_counter() when the last setpoint was handed to the write (latency)
 
     def open(self, timeout_s: float, cancel: threading.Event | None = None) -> AutopilotInfo:
         """Wait for the autopilot's heartbeat; raise LinkError naming the URL if none (or if
@@ -194,6 +195,7 @@ class MavlinkLink:
         self.counters: Counter[str] = Counter()
         self._pending: list[Event] = []
         self.rx_t = 0.0
+        self.tx_t = 0.0  # perf_counter() when the last setpoint was handed to the write
         self._dispatch: dict[str, Callable[[Any], Event | None]] = {
             "HEARTBEAT": self._on_heartbeat,
             "LOCAL_POSITION_NED": self._on_local_position,
@@ -430,12 +432,19 @@ class MavlinkLink:
         t_ms = int((time.monotonic() - self._boot) * 1000.0) & 0xFFFFFFFF
         vn, ve, vd = sp.vel_ned_mps
         an, ae, ad = sp.acc_ned_mps2
-        self._send(
-            lambda mav: mav.set_position_target_local_ned_send(
+
+        def send(mav: Any) -> None:
+            msg = mav.set_position_target_local_ned_encode(
                 t_ms, ts, tc, MAV_FRAME_LOCAL_NED, sp.type_mask,
                 0.0, 0.0, 0.0, vn, ve, vd, an, ae, ad, 0.0, 0.0,
-            )
-        )  # fmt: skip
+            )  # fmt: skip
+            # the setpoint leaves our code here (pack + sendto follow, ~40 us): taken before the
+            # write because sendto releases the GIL and re-taking it can wait for other threads
+            # long after the bytes are out (the peer's round trip in fts-bench includes all that)
+            self.tx_t = time.perf_counter()
+            mav.send(msg)
+
+        self._send(send)
 
     def _command(self, command: int, *params: float) -> None:
         ts, tc = self._target()
@@ -480,6 +489,7 @@ class FakeLink:
         self.fail_sends = False
         self.drop_sends = False
         self.closed = False
+        self.tx_t = 0.0
         self._lock = threading.Lock()
         self.on_send: Callable[[str, Any], None] | None = None
 
@@ -512,6 +522,7 @@ class FakeLink:
     def send_setpoint(self, sp: LocalSetpoint) -> None:
         if not sp.finite():
             raise ValueError(f"non-finite setpoint {sp} (NaN never leaves)")
+        self.tx_t = time.perf_counter()
         self._record("setpoint", sp)
 
     def send_heartbeat(self) -> None:

@@ -8,6 +8,7 @@ health, shutdown). See docs/service.md for the state machine and the key space.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -235,12 +236,14 @@ class Service:
         if ctl is None:
             self._first_sample = s
             return
+        if self.bus is not None:
+            self.bus.poll()  # neighbour states waiting since the last tick (bus.py)
         res = ctl.tick(s, self._neighbours_at, self.active, self.brake_requested)
         if res is None:
             return
         if self.streamer.streaming and self.streamer.submit(res.setpoint) and s.rx_t > 0.0:
-            # sample arrived -> setpoint left (sendto returned): the loop latency
-            self.latency_us.append((time.perf_counter() - s.rx_t) * 1e6)
+            # sample's bytes arrived -> setpoint handed to the write (link.tx_t): the loop latency
+            self.latency_us.append((max(self.link.tx_t, s.rx_t) - s.rx_t) * 1e6)
         self.last = res
         self._publish_state(res)
         if self.record is not None:
@@ -476,7 +479,7 @@ class Service:
         )
         if self.bus is not None:
             f = self.cfg.fleet.name
-            self.bus.subscribe(state_wildcard(f), self._on_state)
+            self.bus.subscribe(state_wildcard(f), self._on_state, polled=True)
             self.bus.subscribe(goal_wildcard(f), self._on_goal_announcement)
             self.bus.serve(goal_key(f, self.id), self._on_goal_query)
             self.bus.serve(status_key(f, self.id), self._on_status_query)
@@ -619,6 +622,10 @@ class Service:
         """Set up, engage (if asked), serve until stop_event, then shut down. Returns 0."""
         try:
             self.setup()
+            # Everything set up so far (numba, pymavlink, zenoh) is long-lived: move it out of the
+            # collector's reach so a full collection never scans it inside a control tick.
+            gc.collect()
+            gc.freeze()
             if self.stop_event.is_set():
                 return EXIT_OK
             if self.arm_takeoff_requested and not self.stop_event.is_set():
@@ -640,6 +647,8 @@ class Service:
                     and not self.active
                 ):
                     self.engage()
+                if self.bus is not None and self.clock() - self.health.last_sample_s > 0.2:
+                    self.bus.poll()  # no ticks polling: keep the neighbour table current
                 self._check_health()
                 if self.record is not None and self.clock() - last_flush > 1.0:
                     self.record.flush()
