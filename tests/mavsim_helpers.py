@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import socket
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -12,6 +11,7 @@ from typing import Any
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from guidance.ports import free_udp_base
 from sim_bridge.mavsim.config import SimConfig
 from sim_bridge.mavsim.server import SimServer, builtin_world
 from sim_bridge.scenario import Scenario
@@ -20,24 +20,6 @@ NAN = float("nan")
 VEL_ACC_YAWRATE = 0x0407  # 1031: velocity + acceleration + yaw rate
 VEL_ONLY = 3527  # velocity only (no yaw, no yaw rate)
 VEL_XY_ALT = 3555  # vx, vy and z position (altitude), no yaw, no yaw rate
-
-
-def free_udp_base(n: int, start: int = 30000) -> int:
-    """A port base b with b .. b+n-1 free for UDP on 127.0.0.1."""
-    for base in range(start, 60000, n + 7):
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP port range")
 
 
 def sim_config(dialect: str, n: int, **kw: Any) -> SimConfig:

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from guidance.ports import free_port
 from guidance.service.fakeap import MiniAutopilot
 from guidance.wire import goal_key, state_key, status_key
 
@@ -29,12 +30,6 @@ SMALL = [
     "fleet.geofence.east_max_m=100", "fleet.geofence.east_min_m=-100",
     "vehicles=[{id: a, altitude_m: 20, goal_m: [8, 0]}, {id: b, altitude_m: 25, goal_m: [-40, 0]}]",
 ]  # fmt: skip
-
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def cli(*args: str) -> list[str]:
@@ -83,7 +78,7 @@ def test_unreachable_autopilot_exit_3_fast() -> None:
 
 
 def test_silent_autopilot_exit_3_after_timeout() -> None:
-    url = f"udpin:127.0.0.1:{free_port()}"
+    url = f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
     r = run_cli("--config", str(EXAMPLE), "--vehicle", "v0", "--mavlink", url, "--no-zenoh",
                 "--set", "timeouts.heartbeat_s=1", "--set", "records.dir=''")  # fmt: skip
     assert r.returncode == 3 and "no autopilot heartbeat within 1 s" in r.stderr
@@ -128,7 +123,7 @@ def test_full_run_goals_status_bad_payloads_and_sigterm(
     zsession: tuple[zenoh.Session, str], tmp_path: Path
 ) -> None:
     s, endpoint = zsession
-    port = free_port()
+    port = free_port(socket.SOCK_DGRAM)
     ap = MiniAutopilot(f"udpout:127.0.0.1:{port}").start()
     record = tmp_path / "a.csv"
     args = ["--config", str(EXAMPLE), "--vehicle", "a", "--mavlink", f"udpin:127.0.0.1:{port}",
@@ -186,7 +181,7 @@ def port_taken(port: int) -> bool:
 
 
 def test_sigint_while_waiting_for_heartbeat_exits_promptly() -> None:
-    port = free_port()
+    port = free_port(socket.SOCK_DGRAM)
     url = f"udpin:127.0.0.1:{port}"
     proc = subprocess.Popen(
         cli(

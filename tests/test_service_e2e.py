@@ -11,9 +11,7 @@ other two in parallel (ArduCopter 4.0.7: velocity-only setpoints).
 from __future__ import annotations
 
 import json
-import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -27,6 +25,7 @@ import pytest
 import yaml
 import zenoh
 
+from guidance.ports import free_port, free_udp_base
 from guidance.service.records import load
 from guidance.wire import goal_key, status_key
 from sim_bridge.scenario import check_assumptions, load_scenario
@@ -50,30 +49,6 @@ LAW = {
     "d_m": 1.0, "eps_s": 0.5, "delta_e": 0.5, "d_s": 3.0, "R_c": 10.0, "d_r": 3.5,
     "k_1": 4.0, "Delta_e": 0.3, "speed_max": 8.0, "velocity_max": 10.0, "accel_max": 6.0,
 }  # fmt: skip
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def free_udp_base(n: int) -> int:
-    # below Linux's ephemeral range (32768-60999), so no socket bound to port 0 takes it later
-    for base in range(20000 + (os.getpid() * 37) % 10000, 32700, n + 11):
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP port range")
 
 
 def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, every_s: float = 0.1) -> None:

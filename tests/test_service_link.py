@@ -10,6 +10,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from guidance.ports import free_port
 from guidance.service.fakeap import MiniAutopilot
 from guidance.service.link import (
     MSG_ID_AUTOPILOT_VERSION,
@@ -27,12 +28,6 @@ from guidance.service.link import (
 )
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def free_tcp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -41,7 +36,7 @@ def free_tcp_port() -> int:
 
 @pytest.fixture(params=["px4", "ardupilot"])
 def pair(request: pytest.FixtureRequest) -> Iterator[tuple[MiniAutopilot, MavlinkLink]]:
-    port = free_udp_port()
+    port = free_port(socket.SOCK_DGRAM)
     ap = MiniAutopilot(f"udpout:127.0.0.1:{port}", autopilot=request.param, sysid=3).start()
     link = MavlinkLink(f"udpin:127.0.0.1:{port}")
     try:
@@ -153,7 +148,7 @@ def test_unreachable_tcp_is_a_clear_error_fast() -> None:
 
 
 def test_silent_udp_times_out_naming_the_url() -> None:
-    url = f"udpin:127.0.0.1:{free_udp_port()}"
+    url = f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
     t0 = time.monotonic()
     with pytest.raises(LinkError, match=r"no autopilot heartbeat within 0\.5 s") as ei:
         MavlinkLink(url).open(0.5)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from guidance.ports import free_port
 from guidance.service.bus import MemoryBus, MemoryHub, cmd_key
 from guidance.service.config import load_service_config
 from guidance.service.fakeap import MiniAutopilot
@@ -49,12 +50,6 @@ SMALL_LAW = [
 EXAMPLE = Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml"
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def wait_for(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -66,7 +61,7 @@ def wait_for(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
 
 class Rig:
     def __init__(self, autopilot: str, tmp: Path, extra: list[str], version: tuple[int, int, int]):
-        port = free_udp_port()
+        port = free_port(socket.SOCK_DGRAM)
         self.ap = MiniAutopilot(
             f"udpout:127.0.0.1:{port}",
             autopilot=autopilot,

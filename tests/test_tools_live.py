@@ -28,7 +28,8 @@ import numpy as np
 import pytest
 import yaml
 
-from tools.common import free_tcp_port, free_udp_base, parse_sim_line, pid_alive
+from guidance.ports import free_port, free_udp_base
+from tools.common import parse_sim_line, pid_alive
 
 ROOT = Path(__file__).resolve().parents[1]
 LAW = {
@@ -282,7 +283,7 @@ class Fleet:
         from tools.swarm import fleet_config
 
         sc, _ = load_scenario(scenario(tmp))
-        ports = [free_tcp_port(), free_tcp_port()]
+        ports = [free_port(), free_port()]
         self.zenoh = f"tcp/127.0.0.1:{ports[0]}"
         cfg = fleet_config(
             sc, "pf", self.zenoh, {v: int(e["sysid"]) for v, e in self.links.items()}

@@ -21,7 +21,6 @@ import logging
 import math
 import os
 import signal
-import socket
 import subprocess
 import time
 from collections.abc import Iterator, Sequence
@@ -286,32 +285,6 @@ def fleet_status(sess: Any, fleet: str, timeout_s: float = 1.0) -> dict[str, dic
 
 
 # ---------------------------------------------------------------------------------- ports
-
-
-def free_tcp_port(host: str = "127.0.0.1") -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
-def free_udp_base(n: int, host: str = "127.0.0.1") -> int:
-    """A base b with UDP ports b .. b+n-1 free now (probed by binding); starts at a
-    pid-dependent place so parallel runs rarely probe the same range."""
-    start = 20000 + (os.getpid() * 37) % 20000
-    for base in range(start, 60000 - n, n + 3):
-        socks: list[socket.socket] = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind((host, base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise OSError(f"no {n} consecutive free UDP ports on {host}")
 
 
 # ---------------------------------------------------------------------------------- fts-sim

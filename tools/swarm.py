@@ -49,6 +49,7 @@ import numpy as np
 import yaml
 
 from guidance.errors import ConfigError
+from guidance.ports import free_port, free_udp_base
 from sim_bridge.mavsim.config import SimConfig
 from sim_bridge.metrics import write_json_atomic
 from sim_bridge.scenario import Scenario, load_scenario
@@ -60,8 +61,6 @@ from .common import (
     ToolParser,
     fleet_status,
     fmt,
-    free_tcp_port,
-    free_udp_base,
     mavsdk_url,
     open_session,
     parse_sim_line,
@@ -263,7 +262,7 @@ class Swarm:
             args = [
                 sys.executable, "-m", "guidance.service.cli", "--config", str(cfg_path),
                 "--vehicle", vid, "--mavlink", e["mavlink"], "--zenoh", router,
-                "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
+                "--listen", f"tcp/127.0.0.1:{free_port()}",
                 "--record", str(self.out / "vehicles" / f"{vid}.csv"), "--arm-takeoff",
             ]  # fmt: skip
             self.sup.start(vid, args, log_path=self.out / "logs" / f"{vid}.log")
@@ -304,7 +303,7 @@ class Swarm:
             self.out / "sim" / "trajectories.npz",
         ):
             stale.unlink(missing_ok=True)  # a failed run must not leave an old result behind
-        port = free_tcp_port()
+        port = free_port()
         router = f"tcp/127.0.0.1:{port}"
         self.router = open_session(listen=[router], mode="router")
         arrived: list[str] = []

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from ..ports import free_port
 from ..wire import KIND_VEHICLE, NeighbourState, state_key, status_key
 from .bus import cmd_key
 from .fakeap import DEFAULT_ORIGIN as O
@@ -36,12 +37,6 @@ from .fakeap import MiniAutopilot
 
 RATE_HZ = 50.0
 ALT_M = 20.0
-
-
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _config(path: Path) -> None:
@@ -85,8 +80,8 @@ def _status(session: Any) -> dict[str, Any]:
 def _case(
     k: int, n_samples: int, measure_cpu: bool
 ) -> tuple[list[float], float | None, dict[str, Any]]:
-    udp = _free_port(socket.SOCK_DGRAM)
-    endpoint = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+    udp = free_port(socket.SOCK_DGRAM)
+    endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     session = _zenoh(endpoint)
     ap = MiniAutopilot(f"udpout:127.0.0.1:{udp}", rate_hz=RATE_HZ, pos_ned_m=(0.0, 0.0, -ALT_M))
     ap.send_positions = False  # the bench sends them, one at a time, from a fixed position

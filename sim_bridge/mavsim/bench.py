@@ -9,12 +9,13 @@ in a child process (its CPU is not counted) and checks the delivered rate.
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import threading
 import time
 from typing import Any
+
+from guidance.ports import free_udp_base
 
 from .config import SimConfig
 from .server import SimServer, builtin_world
@@ -61,27 +62,10 @@ print(count / window / (n - 1), flush=True)
 """
 
 
-def _free_base(n: int) -> int:
-    for base in range(41000, 60000, n + 3):
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP port range for the benchmark")
-
-
 def run(quick: bool = False) -> dict[str, Any]:
     """Returns {"sim48_cpu_share": fraction of one core, "sim48_lpn_rate_hz": delivered rate}."""
     window_s = 3.0 if quick else 10.0
-    base = _free_base(N_VEHICLES + 1)
+    base = free_udp_base(N_VEHICLES + 1)
     cfg = SimConfig(
         dialect="px4",
         px4_offboard_remote_base=base,
