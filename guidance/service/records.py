@@ -8,7 +8,7 @@ n_neighbours, flags, active, goal_n_m, goal_e_m. ``load`` returns the columns as
 ``to_run_dir`` puts the records of a fleet on one time base (wall clock, linear interpolation)
 and writes ``trajectories.npz`` as the batch simulator does (``pos_a_m``, ``r_hat_m``,
 ``u_hat_mps``, ``u_id_mps``, ``accel_mps2``, ``goals_m``, ``min_sep_m`` ...), so the plotting code
-(``fts-figures``, ``sim_bridge.figures``) draws a live flight like a simulated run:
+(``python -m sim_bridge.figures OUT_DIR``) draws a live flight like a simulated run:
 
     python -m guidance.service.records OUT_DIR runs/service/v0-*.csv runs/service/v1-*.csv
 """
