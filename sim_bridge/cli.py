@@ -5,10 +5,11 @@
     fts-scenario check SCENARIO.yaml [--set key=value ...]
     fts-scenario list
 
-Exit codes: 0 done (and the true minimum separation >= d_m); 2 bad input (config error, named);
-3 refused under --strict (an assumption of the paper is violated); 4 the run finished but the
-true minimum separation fell below d_m (a safety failure, written to metrics.json too);
-130 interrupted (Ctrl-C: nothing half-written is left behind).
+Exit codes (``guidance.exitcodes``, README "Exit codes"): 0 done (and the true minimum separation
+>= d_m); 2 bad input (config error, named); 6 refused under --strict (an assumption of the paper
+is violated); 4 the run finished but the true minimum separation fell below d_m (a safety
+failure, written to metrics.json too); 130 interrupted (Ctrl-C: nothing half-written is left
+behind).
 """
 
 from __future__ import annotations
@@ -20,16 +21,17 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from guidance.errors import ConfigError
+from guidance.exitcodes import ExitCode
 
 from .scenario import check_assumptions, load_scenario
 
 log = logging.getLogger(__name__)
 
-EXIT_OK = 0
-EXIT_CONFIG = 2
-EXIT_STRICT = 3
-EXIT_UNSAFE = 4
-EXIT_INTERRUPTED = 130
+EXIT_OK = ExitCode.OK
+EXIT_CONFIG = ExitCode.BAD_INPUT
+EXIT_STRICT = ExitCode.REFUSED
+EXIT_UNSAFE = ExitCode.UNSAFE
+EXIT_INTERRUPTED = ExitCode.INTERRUPTED
 
 SCENARIO_DIR = Path(__file__).resolve().parents[1] / "config" / "scenarios"
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from guidance.errors import ConfigError
+from guidance.exitcodes import ExitCode
 from guidance.law import bump, make_law
 from sim_bridge.batch import RunResult, result_metrics, run_scenario, save_run
 from sim_bridge.metrics import REQUIRED_KEYS
@@ -148,7 +149,7 @@ def test_cli_run_check_and_exit_codes(tmp_path: Path) -> None:
     assert "2/2 reached" in r.stdout
     assert json.loads((out / "metrics.json").read_text())["reached"] == [True, True]
     r = _cli("run", str(SCEN / "paper-4.yaml"), "--out", str(tmp_path / "x"), "--strict", cwd=ROOT)
-    assert r.returncode == 3 and "Assumption 5" in r.stderr
+    assert r.returncode == ExitCode.REFUSED == 6 and "Assumption 5" in r.stderr
     assert not (tmp_path / "x").exists()
     r = _cli(
         "run",
@@ -159,7 +160,7 @@ def test_cli_run_check_and_exit_codes(tmp_path: Path) -> None:
         "law.mu=-1",
         cwd=ROOT,
     )
-    assert r.returncode == 2 and "law.mu = -1" in r.stderr
+    assert r.returncode == ExitCode.BAD_INPUT == 2 and "law.mu = -1" in r.stderr
     r = _cli("check", str(SCEN / "paper-3.yaml"), cwd=ROOT)
     assert r.returncode == 0 and "Assumption 5 (obstacle spacing)" in r.stdout
 

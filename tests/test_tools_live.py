@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 import yaml
 
+from guidance.exitcodes import ExitCode
 from guidance.ports import free_port, free_udp_base
 from tools.common import parse_sim_line, pid_alive
 
@@ -158,7 +159,7 @@ def swarm(tmp_path: Path) -> Iterator[Callable[..., SwarmRun]]:
 
 def fleet_json(out: Path) -> list[dict[str, Any]]:
     r = tool("fleet", "--swarm", str(out), "--once", "--json", "--timeout", "2")
-    assert r.returncode in (0, 3), r.stderr
+    assert r.returncode in (ExitCode.OK, ExitCode.UNREACHABLE), r.stderr
     return json.loads(r.stdout)  # type: ignore[no-any-return]
 
 
@@ -187,18 +188,21 @@ def test_swarm_px4_fleet_json_goals_flown_refused_metrics_figures(
     r = tool("goal", "--swarm", str(out), "--vehicle", "v0", "--goal", *map(str, NEW_GOAL_V0))
     assert r.returncode == 0, r.stdout + r.stderr
     assert "v0: accepted" in r.stdout
-    # refused by the service (local checks skipped): the service's reason, exit 2
+    # refused by the service (local checks skipped): the service's reason, exit 6 (REFUSED)
     r = tool("goal", "--swarm", str(out), "--vehicle", "v1", "--goal", "500", "0", "--no-check")
-    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.returncode == ExitCode.REFUSED == 6, r.stdout + r.stderr
     assert "refused by the service" in r.stdout and "outside the geofence" in r.stdout
     # refused here: Assumption 3 with --strict (5 m from v0's new goal < 2 R_c), nothing sent
     r = tool("goal", "--swarm", str(out), "--vehicle", "v1", "--goal", "8", "13", "--strict")
-    assert r.returncode == 2 and "refused (not sent)" in r.stdout and "Assumption 3" in r.stdout
-    # bad input: NaN, unknown vehicle -> exit 4 naming it
+    assert r.returncode == ExitCode.REFUSED and "refused (not sent)" in r.stdout
+    assert "Assumption 3" in r.stdout
+    # bad input: NaN, unknown vehicle -> exit 2 (BAD_INPUT) naming it
     r = tool("goal", "--swarm", str(out), "--vehicle", "v1", "--goal", "nan", "0")
-    assert r.returncode == 4 and "not finite" in r.stderr, r.stderr
+    assert r.returncode == ExitCode.BAD_INPUT == 2 and "not finite" in r.stderr, r.stderr
     r = tool("goal", "--swarm", str(out), "--vehicle", "v9", "--goal", "1", "0")
-    assert r.returncode == 4 and "'v9'" in r.stderr and "v0, v1" in r.stderr, r.stderr
+    assert r.returncode == ExitCode.BAD_INPUT and "'v9'" in r.stderr and "v0, v1" in r.stderr, (
+        r.stderr
+    )
 
     rc = run.wait(120.0)
     text = run.text()
@@ -226,11 +230,13 @@ def test_swarm_ardupilot_child_killed_stops_everything(swarm: Callable[..., Swar
     os.kill(info["pids"]["v1"], signal.SIGKILL)
     t0 = time.monotonic()
     rc = run.wait(60.0)
-    assert rc == 3, run.text()
+    assert rc == ExitCode.CHILD_FAILED == 8, run.text()
     assert time.monotonic() - t0 < 45.0
     assert "v1 (exit code -9)" in run.text()
     m = json.loads((run.out / "metrics.json").read_text())
-    assert m["swarm"]["failed_children"] == ["v1"] and m["swarm"]["exit_code"] == 3
+    assert (
+        m["swarm"]["failed_children"] == ["v1"] and m["swarm"]["exit_code"] == ExitCode.CHILD_FAILED
+    )
     assert m["dialect"] == "ardupilot"  # the simulator's ground truth was written on SIGTERM
     run.assert_nothing_left(info)
 
@@ -240,7 +246,7 @@ def test_swarm_sigint_stops_everything(swarm: Callable[..., SwarmRun]) -> None:
     info = run.info()
     run.proc.send_signal(signal.SIGINT)
     rc = run.wait(45.0)
-    assert rc == 130, run.text()
+    assert rc == ExitCode.INTERRUPTED == 130, run.text()
     m = json.loads((run.out / "metrics.json").read_text())
     assert m["swarm"]["reason"] == "interrupted"
     run.assert_nothing_left(info)

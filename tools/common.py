@@ -29,13 +29,14 @@ from pathlib import Path
 from typing import IO, Any, NoReturn
 
 from guidance.errors import ConfigError
+from guidance.exitcodes import ExitCode
 from guidance.service.config import ServiceConfig, load_service_config
 
 log = logging.getLogger(__name__)
 
 SWARM_FILE = "swarm.json"
 CONNECT_WAIT_S = 2.0  # a new Zenoh session: wait this long at most for its first link
-EXIT_BAD_INPUT = 4  # every tool: bad arguments, unreadable or malformed files
+EXIT_BAD_INPUT = ExitCode.BAD_INPUT  # every tool: bad arguments, unreadable or malformed files
 
 
 class ToolError(Exception):
@@ -43,7 +44,7 @@ class ToolError(Exception):
 
 
 class ToolParser(argparse.ArgumentParser):
-    """argparse with the tools' bad-input exit code (argparse's own 2 means 'refused' here)."""
+    """argparse whose bad-argument exit is the shared ``ExitCode.BAD_INPUT`` (argparse's 2)."""
 
     def error(self, message: str) -> NoReturn:
         self.print_usage()

@@ -9,8 +9,9 @@ goal [m], distance to goal [m], nearest neighbour (id @ distance) [m], link ages
 heartbeat, position sample, oldest neighbour), flags. A vehicle of the config that does not
 answer is shown as ``no answer``.
 
-Exit codes: 0 ok (with ``--once``: every vehicle answered), 3 some vehicle did not answer
-(``--once``), 4 bad input (no fleet, unknown file, malformed config).
+Exit codes (``guidance.exitcodes``, README "Exit codes"): 0 ok (with ``--once``: every vehicle
+answered), 3 some vehicle did not answer (``--once``), 2 bad input (no fleet, unknown file,
+malformed config).
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ import threading
 import time
 from collections.abc import Sequence
 from typing import Any
+
+from guidance.exitcodes import ExitCode
 
 from .common import (
     EXIT_BAD_INPUT,
@@ -36,7 +39,7 @@ from .common import (
 
 log = logging.getLogger(__name__)
 
-EXIT_OK, EXIT_MISSING = 0, 3
+EXIT_OK, EXIT_MISSING = ExitCode.OK, ExitCode.UNREACHABLE
 HEADER = (
     f"{'id':<6} {'autopilot':<9} {'mode':<9} {'armed':<5} {'act':<3} "
     f"{'north':>7} {'east':>7} {'alt':>5}  {'goal (N, E)':<15} {'to goal':>7}  "

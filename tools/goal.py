@@ -15,9 +15,9 @@ goals the other vehicles report now): a warning, or a refusal with ``--strict``.
 then sent (``--no-check``: sent even if a local check fails) to the vehicle's goal queryable (``fts/<fleet>/goal/<id>``) and its reply printed;
 the service checks again (its own config decides strictness there).
 
-Exit codes: 0 every goal accepted, 2 some goal refused (here or by its service, the reason is
-printed), 3 some vehicle did not answer within ``--timeout``, 4 bad input (NaN, unknown
-vehicle, malformed file, no fleet).
+Exit codes (``guidance.exitcodes``, README "Exit codes"): 0 every goal accepted, 6 some goal
+refused (here or by its service, the reason is printed), 3 some vehicle did not answer within
+``--timeout``, 2 bad input (NaN, unknown vehicle, malformed file, no fleet).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from typing import Any
 
 import yaml
 
+from guidance.exitcodes import ExitCode
 from guidance.service.config import goal_spacing_problems
 from guidance.wire import goal_key
 
@@ -48,7 +49,7 @@ from .common import (
 
 log = logging.getLogger(__name__)
 
-EXIT_OK, EXIT_REFUSED, EXIT_NO_ANSWER = 0, 2, 3
+EXIT_OK, EXIT_REFUSED, EXIT_NO_ANSWER = ExitCode.OK, ExitCode.REFUSED, ExitCode.UNREACHABLE
 Goal = tuple[float, float]
 
 

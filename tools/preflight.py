@@ -24,8 +24,8 @@ The band: ``vehicles[].altitude_m`` is the height above the fleet origin; above 
 
 land: ``land()`` for every vehicle, then wait until each is disarmed (touchdown / auto-disarm).
 
-Exit codes: 0 every vehicle done, 1 some vehicle failed (the reason is printed), 3 some vehicle
-not found on its link, 4 bad input.
+Exit codes (``guidance.exitcodes``, README "Exit codes"): 0 every vehicle done, 1 some vehicle
+failed (the reason is printed), 3 some vehicle not found on its link, 2 bad input.
 """
 
 from __future__ import annotations
@@ -39,6 +39,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from guidance.exitcodes import ExitCode
+
 from .common import (
     EXIT_BAD_INPUT,
     FleetView,
@@ -51,7 +53,7 @@ from .common import (
 
 log = logging.getLogger(__name__)
 
-EXIT_OK, EXIT_FAILED, EXIT_NOT_FOUND = 0, 1, 3
+EXIT_OK, EXIT_FAILED, EXIT_NOT_FOUND = ExitCode.OK, ExitCode.NOT_DONE, ExitCode.UNREACHABLE
 ALT_TOL_M = 0.5  # [m] the take-off is done within this of the band
 
 

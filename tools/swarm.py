@@ -21,10 +21,10 @@
 
 Ctrl-C (SIGINT) or SIGTERM, or any child exiting on its own, stops everything the same way.
 
-Exit codes: 0 every vehicle arrived and the true minimum separation >= d_m; 1 timeout (not every
-vehicle arrived); 2 the minimum separation fell below d_m (takes precedence over 1); 3 a child
-failed (the simulator did not start, or a process exited on its own); 4 bad input (scenario file,
-arguments); 130 interrupted (SIGINT / SIGTERM).
+Exit codes (``guidance.exitcodes``, README "Exit codes"): 0 every vehicle arrived and the true
+minimum separation >= d_m; 1 timeout (not every vehicle arrived); 4 the minimum separation fell
+below d_m (takes precedence over 1); 8 a child failed (the simulator did not start, or a process
+exited on its own); 2 bad input (scenario file, arguments); 130 interrupted (SIGINT / SIGTERM).
 """
 
 from __future__ import annotations
@@ -49,6 +49,7 @@ import numpy as np
 import yaml
 
 from guidance.errors import ConfigError
+from guidance.exitcodes import ExitCode
 from guidance.ports import free_port, free_udp_base
 from sim_bridge.mavsim.config import SimConfig
 from sim_bridge.metrics import write_json_atomic
@@ -69,8 +70,9 @@ from .fleet import render_table
 
 log = logging.getLogger(__name__)
 
-EXIT_OK, EXIT_TIMEOUT, EXIT_SEPARATION, EXIT_CHILD, EXIT_BAD_INPUT = 0, 1, 2, 3, 4
-EXIT_INTERRUPTED = 130
+EXIT_OK, EXIT_TIMEOUT, EXIT_BAD_INPUT = ExitCode.OK, ExitCode.NOT_DONE, ExitCode.BAD_INPUT
+EXIT_SEPARATION, EXIT_CHILD = ExitCode.UNSAFE, ExitCode.CHILD_FAILED
+EXIT_INTERRUPTED = ExitCode.INTERRUPTED
 DEFAULT_SCENARIO = "config/scenarios/demo-6.yaml"
 GEOFENCE_MARGIN_M = 200.0
 SIM_READY_S = 60.0  # fts-sim prints its endpoints within this

@@ -3,12 +3,12 @@
     fts-guidance --config FILE --vehicle ID --mavlink URL [--zenoh ENDPOINTS] [--listen EP]
                  [--set key=value ...] [--arm-takeoff] [--no-engage] [--record FILE]
 
-Exit codes (scripts rely on them):
+Exit codes (``guidance.exitcodes.ExitCode``, the README's table; scripts rely on them):
     0  clean shutdown (SIGINT / SIGTERM: brake, hold mode, stop streaming)
     2  configuration error (bad file, unknown key, value out of range, unknown vehicle)
     3  autopilot unreachable (cannot open the URL, or no heartbeat within timeouts.heartbeat_s)
-    4  setup failed (no origin, no position samples)
     5  Zenoh session could not be opened
+    7  setup failed (no origin, no position samples)
     70 internal error (a bug: please report with the log)
 """
 
@@ -25,10 +25,11 @@ from pathlib import Path
 from types import FrameType
 
 from ..errors import ConfigError
+from ..exitcodes import ExitCode
 from .bus import BusError, ZenohBus
 from .config import load_service_config
 from .link import LinkError, MavlinkLink
-from .service import EXIT_BUS, EXIT_CONFIG, EXIT_LINK, EXIT_OK, EXIT_SETUP, Service, SetupError
+from .service import Service, SetupError
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +38,8 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="fts-guidance",
         description="Fly the finite-time observer + robust collision-avoidance law on one vehicle.",
-        epilog="Exit codes: 0 ok, 2 config, 3 autopilot unreachable, 4 setup, 5 zenoh.",
+        epilog="Exit codes: 0 ok, 2 config, 3 autopilot unreachable, 5 zenoh, 7 setup, "
+        "70 internal (the README's table).",
     )
     p.add_argument("--config", required=True, help="fleet YAML (config/fleet-example.yaml)")
     p.add_argument("--vehicle", required=True, help="vehicle id in the config's vehicles list")
@@ -88,7 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg.vehicle(args.vehicle)
     except ConfigError as exc:
         log.error("config error: %s", exc)
-        return EXIT_CONFIG
+        return ExitCode.BAD_INPUT
     for w in warnings:
         log.warning("config: %s", w)
     record: Path | None
@@ -112,7 +114,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         except BusError as exc:
             log.error("%s", exc)
-            return EXIT_BUS
+            return ExitCode.BUS
     link = MavlinkLink(args.mavlink, cfg.vehicle(args.vehicle).target_system)
     svc = Service(
         cfg,
@@ -128,16 +130,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         return svc.run()
     except LinkError as exc:
         if stop.is_set():
-            return EXIT_OK
+            return ExitCode.OK
         log.error("autopilot unreachable: %s", exc)
-        return EXIT_LINK
+        return ExitCode.UNREACHABLE
     except SetupError as exc:
         log.error("setup failed: %s", exc)
-        return EXIT_SETUP
+        return ExitCode.SETUP_FAILED
+    except Exception:  # a bug: say so with the traceback, and an exit code that says it
+        log.exception("internal error (please report with this log)")
+        return ExitCode.INTERNAL
     finally:
         if bus is not None:
             bus.close()
-    return EXIT_OK
 
 
 if __name__ == "__main__":

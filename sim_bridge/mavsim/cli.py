@@ -13,7 +13,8 @@ At start one line per vehicle on stdout, then ``ready``:
         mavsdk udpin://127.0.0.1:14540 home 47.3977420,8.5455940,488.00
 
 Runs until SIGINT / SIGTERM (or ``--duration`` simulated seconds), then writes the records.
-Exit codes: 0 clean, 2 configuration error, 3 a port cannot be bound, 5 Zenoh cannot be opened.
+Exit codes (``guidance.exitcodes``, README "Exit codes"): 0 clean, 2 configuration error, 3 a port
+cannot be bound, 5 Zenoh cannot be opened.
 """
 
 from __future__ import annotations
@@ -28,13 +29,15 @@ from typing import Any
 
 from guidance.config import apply_overrides, build
 from guidance.errors import ConfigError
+from guidance.exitcodes import ExitCode
 
 from .config import SimConfig
 from .server import SimServer, builtin_world
 
 log = logging.getLogger(__name__)
 
-EXIT_OK, EXIT_CONFIG, EXIT_PORT, EXIT_ZENOH = 0, 2, 3, 5
+EXIT_OK, EXIT_CONFIG = ExitCode.OK, ExitCode.BAD_INPUT
+EXIT_PORT, EXIT_ZENOH = ExitCode.UNREACHABLE, ExitCode.BUS
 
 
 def _parser() -> argparse.ArgumentParser:
