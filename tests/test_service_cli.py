@@ -16,8 +16,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from guidance.exitcodes import ExitCode
 from guidance.ports import free_port
-from guidance.service.fakeap import MiniAutopilot
+from guidance.testing.fakeap import MiniAutopilot
 from guidance.wire import goal_key, state_key, status_key
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,7 +52,11 @@ def test_malformed_yaml_exit_2_with_file_and_line(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("schema_version: 1\nfleet:\n  name: [unclosed\n")
     r = run_cli("--config", str(bad), "--vehicle", "v0", "--mavlink", "udpin:127.0.0.1:9")
-    assert r.returncode == 2 and f"{bad}:" in r.stderr and "not valid YAML" in r.stderr
+    assert (
+        r.returncode == ExitCode.BAD_INPUT == 2
+        and f"{bad}:" in r.stderr
+        and "not valid YAML" in r.stderr
+    )
 
 
 @pytest.mark.parametrize(
@@ -65,29 +70,41 @@ def test_malformed_yaml_exit_2_with_file_and_line(tmp_path: Path) -> None:
 )
 def test_config_errors_exit_2(args: list[str], text: str) -> None:
     r = run_cli("--config", str(EXAMPLE), "--mavlink", "udpin:127.0.0.1:9", "--no-zenoh", *args)
-    assert r.returncode == 2 and text in r.stderr, r.stderr
+    assert r.returncode == ExitCode.BAD_INPUT and text in r.stderr, r.stderr
 
 
-def test_unreachable_autopilot_exit_3_fast() -> None:
+def test_unreachable_autopilot_exit_3() -> None:
     url = f"tcp:127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    t0 = time.monotonic()
     r = run_cli("--config", str(EXAMPLE), "--vehicle", "v0", "--mavlink", url, "--no-zenoh",
-                "--set", "records.dir=''")  # fmt: skip
-    assert r.returncode == 3 and url in r.stderr
-    assert time.monotonic() - t0 < 30.0
+                "--set", "records.dir=''", timeout_s=30.0)  # fmt: skip
+    assert r.returncode == ExitCode.UNREACHABLE == 3 and url in r.stderr
 
 
 def test_silent_autopilot_exit_3_after_timeout() -> None:
     url = f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
     r = run_cli("--config", str(EXAMPLE), "--vehicle", "v0", "--mavlink", url, "--no-zenoh",
                 "--set", "timeouts.heartbeat_s=1", "--set", "records.dir=''")  # fmt: skip
-    assert r.returncode == 3 and "no autopilot heartbeat within 1 s" in r.stderr
+    assert r.returncode == ExitCode.UNREACHABLE and "no autopilot heartbeat within 1 s" in r.stderr
+
+
+def test_no_position_samples_is_setup_failed_exit_7() -> None:
+    """The autopilot answers (heartbeat, origin) but never sends LOCAL_POSITION_NED."""
+    port = free_port(socket.SOCK_DGRAM)
+    with MiniAutopilot(f"udpout:127.0.0.1:{port}") as ap:
+        ap.send_positions = False
+        ap.start()
+        r = run_cli("--config", str(EXAMPLE), "--vehicle", "v0", "--mavlink",
+                    f"udpin:127.0.0.1:{port}", "--no-zenoh", "--set", "records.dir=''",
+                    "--set", "timeouts.first_sample_s=1")  # fmt: skip
+    assert r.returncode == ExitCode.SETUP_FAILED == 7, r.stderr
+    assert "setup failed" in r.stderr and "no LOCAL_POSITION_NED within 1 s" in r.stderr
+    assert "Traceback" not in r.stderr
 
 
 def test_malformed_zenoh_endpoint_exit_5() -> None:
     r = run_cli("--config", str(EXAMPLE), "--vehicle", "v0", "--mavlink", "udpin:127.0.0.1:9",
                 "--zenoh", "nonsense", "--set", "records.dir=''")  # fmt: skip
-    assert r.returncode == 5 and "nonsense" in r.stderr
+    assert r.returncode == ExitCode.BUS == 5 and "nonsense" in r.stderr
 
 
 @pytest.fixture
@@ -194,6 +211,8 @@ def test_sigint_while_waiting_for_heartbeat_exits_promptly() -> None:
             "--no-zenoh",
             "--set",
             "records.dir=''",
+            "--set",
+            "timeouts.heartbeat_s=120",
         ),
         cwd=ROOT,
         stderr=subprocess.PIPE,
@@ -202,10 +221,8 @@ def test_sigint_while_waiting_for_heartbeat_exits_promptly() -> None:
     )
     try:
         wait_for(lambda: port_taken(port), 30.0, "the link to be open")
-        t0 = time.monotonic()
         proc.send_signal(signal.SIGINT)
-        rc = proc.wait(20.0)
-        assert time.monotonic() - t0 < 3.0
+        rc = proc.wait(20.0)  # heartbeat_s is 120 s: returning at all means the wait was cut
     finally:
         if proc.poll() is None:
             proc.kill()

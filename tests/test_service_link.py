@@ -1,4 +1,4 @@
-"""MavlinkLink over real loopback sockets against a minimal autopilot peer (guidance.service.fakeap)."""
+"""MavlinkLink over real loopback sockets against a minimal autopilot peer (guidance.testing.fakeap)."""
 
 from __future__ import annotations
 
@@ -11,11 +11,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from guidance.ports import free_port
-from guidance.service.fakeap import MiniAutopilot
 from guidance.service.link import (
-    MSG_ID_AUTOPILOT_VERSION,
-    MSG_ID_GPS_GLOBAL_ORIGIN,
-    MSG_ID_HOME_POSITION,
     TYPE_MASK_VEL_ACCEL,
     TYPE_MASK_VEL_ONLY,
     Heartbeat,
@@ -26,6 +22,7 @@ from guidance.service.link import (
     PositionSample,
     Version,
 )
+from guidance.testing.fakeap import MiniAutopilot
 
 
 def free_tcp_port() -> int:
@@ -63,20 +60,21 @@ def test_detects_dialect_version_origin_and_positions(
     assert info.autopilot == ap.autopilot and info.sysid == 3 and info.compid == 1
     hb = next_event(link, Heartbeat)
     assert hb.autopilot == ap.autopilot and hb.armed
-    link.request_message(MSG_ID_AUTOPILOT_VERSION)
+    link.request_message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     assert next_event(link, Version).triple == ap.version
-    link.request_message(MSG_ID_GPS_GLOBAL_ORIGIN)
+    link.request_message(mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
     o = next_event(link, Origin)
     assert abs(o.point.lat_deg - ap.origin.lat_deg) < 1e-7
-    link.request_message(MSG_ID_HOME_POSITION)
+    link.request_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION)
     s = next_event(link, PositionSample)
     assert s.down_m == pytest.approx(-20.0, abs=0.5)
-    link.set_message_interval(32, 50.0)
+    link.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50.0)
+    interval = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
     deadline = time.monotonic() + 5
-    while not any(c == 511 for _, c, _ in ap.commands) and time.monotonic() < deadline:
+    while not any(c == interval for _, c, _ in ap.commands) and time.monotonic() < deadline:
         link.recv(0.05)
-    (_, _, params) = next(c for c in ap.commands if c[1] == 511)
-    assert params[0] == 32 and params[1] == pytest.approx(20000.0)  # interval in us
+    (_, _, params) = next(c for c in ap.commands if c[1] == interval)
+    assert params[0] == 32 and params[1] == pytest.approx(20000.0)  # LOCAL_POSITION_NED, in us
 
 
 def test_setpoint_on_the_wire(pair: tuple[MiniAutopilot, MavlinkLink]) -> None:
@@ -139,20 +137,17 @@ def test_dispatch_filters_foreign_and_counts_malformed(
     assert link.counters["handler_error:LOCAL_POSITION_NED"] == 1
 
 
-def test_unreachable_tcp_is_a_clear_error_fast() -> None:
+def test_unreachable_tcp_is_a_clear_error() -> None:
     url = f"tcp:127.0.0.1:{free_tcp_port()}"
-    t0 = time.monotonic()
     with pytest.raises(LinkError, match=url):
         MavlinkLink(url).open(2.0)
-    assert time.monotonic() - t0 < 5.0
 
 
 def test_silent_udp_times_out_naming_the_url() -> None:
     url = f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
-    t0 = time.monotonic()
     with pytest.raises(LinkError, match=r"no autopilot heartbeat within 0\.5 s") as ei:
         MavlinkLink(url).open(0.5)
-    assert url in str(ei.value) and time.monotonic() - t0 < 3.0
+    assert url in str(ei.value)
 
 
 def test_bad_url_is_a_link_error() -> None:

@@ -1,7 +1,9 @@
 """The service end to end against a minimal autopilot over real UDP (in-process, MemoryBus).
 
 Engage after streaming, fly to the goal, pilot override (stop commanding, report, re-engage only
-on command), missing samples (brake), shutdown to the hold mode, both dialects.
+on command), missing samples (brake), shutdown to the hold mode, both dialects; and the failure
+paths with the autopilot refusing (engage refused, arm refused, hold not confirmed, link lost):
+each ends in the state, status flags, log line and exit code docs/service.md gives.
 """
 
 from __future__ import annotations
@@ -12,17 +14,19 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
+from guidance.exitcodes import ExitCode
 from guidance.ports import free_port
 from guidance.service.bus import MemoryBus, MemoryHub, cmd_key
 from guidance.service.config import load_service_config
-from guidance.service.fakeap import MiniAutopilot
 from guidance.service.link import MavlinkLink
 from guidance.service.modes import PX4_MAIN_POSCTL, px4_mode
 from guidance.service.records import load
-from guidance.service.service import Service
+from guidance.service.service import Service, State
+from guidance.testing.fakeap import MiniAutopilot
 from guidance.wire import NeighbourState, goal_key, state_key, status_key
 
 SMALL_LAW = [
@@ -60,19 +64,37 @@ def wait_for(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
 
 
 class Rig:
-    def __init__(self, autopilot: str, tmp: Path, extra: list[str], version: tuple[int, int, int]):
+    def __init__(
+        self,
+        autopilot: str,
+        tmp: Path,
+        extra: list[str],
+        version: tuple[int, int, int],
+        ap_armed: bool = True,
+        ap_setup: Callable[[MiniAutopilot], None] | None = None,
+        arm_takeoff: bool = False,
+    ):
         port = free_port(socket.SOCK_DGRAM)
         self.ap = MiniAutopilot(
             f"udpout:127.0.0.1:{port}",
-            autopilot=autopilot,
-            version=version,  # type: ignore[arg-type]
-        ).start()
+            autopilot=autopilot,  # type: ignore[arg-type]
+            version=version,
+            armed=ap_armed,
+        )
+        if ap_setup is not None:
+            ap_setup(self.ap)
+        self.ap.start()
         cfg, _ = load_service_config(EXAMPLE, [*SMALL_LAW, *extra])
         self.hub = MemoryHub()
         self.bus = MemoryBus(self.hub)
         self.record = tmp / "run.csv"
         self.svc = Service(
-            cfg, "a", MavlinkLink(f"udpin:127.0.0.1:{port}"), self.bus, record_path=self.record
+            cfg,
+            "a",
+            MavlinkLink(f"udpin:127.0.0.1:{port}"),
+            self.bus,
+            record_path=self.record,
+            arm_takeoff=arm_takeoff,
         )
         self.rc: list[int] = []
         self.thread = threading.Thread(target=lambda: self.rc.append(self.svc.run()), daemon=True)
@@ -81,6 +103,19 @@ class Rig:
     def query(self, key: str, req: dict[str, object]) -> dict[str, object]:
         (reply,) = self.bus.query(key, json.dumps(req).encode(), 1.0)
         return json.loads(reply)  # type: ignore[no-any-return]
+
+    def status(self) -> dict[str, Any]:
+        """The status over the bus; before setup has joined the bus, no answer: no flags."""
+        replies = self.bus.query(status_key("demo", "a"), b"{}", 1.0)
+        return json.loads(replies[0]) if replies else {"flags": [], "state": None}  # type: ignore[no-any-return]
+
+    def finish(self) -> int:
+        """Stop the service as SIGTERM does in the CLI; its return code."""
+        self.svc.stop_event.set()
+        self.thread.join(15.0)
+        assert not self.thread.is_alive()
+        (rc,) = self.rc
+        return rc
 
     def stop(self) -> None:
         self.svc.stop_event.set()
@@ -92,8 +127,10 @@ class Rig:
 def rig_factory(tmp_path: Path) -> Iterator[Callable[..., Rig]]:
     rigs: list[Rig] = []
 
-    def make(autopilot: str = "px4", extra: tuple[str, ...] = (), version=(1, 14, 0)) -> Rig:  # type: ignore[no-untyped-def]
-        r = Rig(autopilot, tmp_path, list(extra), version)
+    def make(  # type: ignore[no-untyped-def]
+        autopilot: str = "px4", extra: tuple[str, ...] = (), version=(1, 14, 0), **kw
+    ) -> Rig:
+        r = Rig(autopilot, tmp_path, list(extra), version, **kw)
         rigs.append(r)
         return r
 
@@ -211,3 +248,103 @@ def test_neighbour_ahead_keeps_distance_and_malformed_payload_is_counted(
     finally:
         stop.set()
         th.join(2.0)
+
+
+# --- failure paths: the autopilot refuses ----------------------------------------------------
+
+FAST_ACK = ("timeouts.mode_ack_s=0.6",)
+OFFBOARD = px4_mode(6)
+AUTO_LOITER = (4 << 16) | (3 << 24)
+
+
+def mode_commands(ap: MiniAutopilot, custom_mode: int) -> int:
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    return sum(1 for _, c, p in ap.commands if c == 176 and (p[1], p[2]) == (main, sub))
+
+
+def test_engage_refused_waits_for_a_command_and_streams_nothing(
+    rig_factory: Callable[..., Rig], caplog: pytest.LogCaptureFixture
+) -> None:
+    def refuse(ap: MiniAutopilot) -> None:
+        ap.refuse_modes = True
+
+    rig = rig_factory("px4", extra=FAST_ACK, ap_setup=refuse)
+    ap = rig.ap
+    wait_for(lambda: "engage_failed" in rig.status()["flags"], 20.0, "engage refused")
+    st = rig.status()
+    assert st["state"] == State.WAITING_ENGAGE.value and st["active"] is False
+    assert st["streaming"] is False and st["mode"] == "POSCTL"
+    assert mode_commands(ap, OFFBOARD) == 3  # three tries within timeouts.mode_ack_s
+    assert "the vehicle did not switch to OFFBOARD" in caplog.text
+    n = len(ap.setpoints)
+    ap.poll(0.3)  # a quiet link is the assertion: nothing may be sent after the refusal
+    assert len(ap.setpoints) <= n + 1
+    # once the autopilot accepts, the command engage takes over
+    ap.refuse_modes = False
+    assert rig.query(cmd_key("demo", "a"), {"cmd": "engage"})["accepted"] is True
+    wait_for(lambda: rig.status()["state"] == State.ENGAGED.value, 10.0, "engaged on command")
+    assert "engage_failed" not in rig.status()["flags"] and ap.mode == OFFBOARD
+    assert rig.finish() == ExitCode.OK
+
+
+def test_arm_refused_never_engages(
+    rig_factory: Callable[..., Rig], caplog: pytest.LogCaptureFixture
+) -> None:
+    def refuse(ap: MiniAutopilot) -> None:
+        ap.refuse_arm = True
+
+    rig = rig_factory(
+        "px4", extra=(*FAST_ACK, "timeouts.arm_s=1.5"), ap_armed=False, ap_setup=refuse,
+        arm_takeoff=True,
+    )  # fmt: skip
+    ap = rig.ap
+    wait_for(lambda: "arm_failed" in rig.status()["flags"], 20.0, "arm refused")
+    wait_for(lambda: "waiting_for_arm" in rig.status()["flags"], 5.0, "waiting for arm")
+    st = rig.status()
+    assert st["state"] == State.WAITING_ENGAGE.value and st["armed"] is False
+    assert st["active"] is False and st["streaming"] is False
+    assert "the vehicle did not arm" in caplog.text
+    assert any(c == 400 for _, c, _ in ap.commands)  # it asked ...
+    assert mode_commands(ap, OFFBOARD) == 0 and not any(c == 22 for _, c, _ in ap.commands)
+    assert ap.setpoints == [] and ap.armed is False  # ... and never took off nor commanded
+    assert rig.finish() == ExitCode.OK
+
+
+def test_hold_not_confirmed_at_shutdown_is_logged_and_streaming_stops(
+    rig_factory: Callable[..., Rig], caplog: pytest.LogCaptureFixture
+) -> None:
+    rig = rig_factory("px4", extra=FAST_ACK)
+    ap, svc = rig.ap, rig.svc
+    wait_for(lambda: svc.state is State.ENGAGED, 15.0, "OFFBOARD")
+    ap.refuse_modes = True  # the autopilot will not leave OFFBOARD
+    assert rig.finish() == ExitCode.OK
+    assert mode_commands(ap, AUTO_LOITER) == 3 and ap.mode == OFFBOARD
+    assert "hold mode not confirmed; the autopilot failsafe will act" in caplog.text
+    assert svc.state is State.STOPPED and not svc.streamer.streaming
+    n = len(ap.setpoints)
+    ap.poll(0.3)  # stopped means stopped: the autopilot's offboard-loss failsafe takes it
+    assert len(ap.setpoints) == n
+
+
+def test_link_lost_is_reported_the_stream_brakes_and_shutdown_ends(
+    rig_factory: Callable[..., Rig], caplog: pytest.LogCaptureFixture
+) -> None:
+    rig = rig_factory("px4", extra=(*FAST_ACK, "timeouts.link_lost_s=0.5"))
+    ap, svc = rig.ap, rig.svc
+    wait_for(lambda: svc.state is State.ENGAGED and ap.vel[0] > 0.5, 20.0, "flying")
+    ap.send_heartbeats = False  # the autopilot falls silent: no heartbeat, no position
+    ap.send_positions = False
+    wait_for(lambda: {"link_lost", "no_position"} <= set(rig.status()["flags"]), 5.0, "link lost")
+    assert "no autopilot heartbeat for > 0.5 s" in caplog.text
+    assert rig.status()["state"] == State.ENGAGED.value  # still ours: nobody changed the mode
+    wait_for(lambda: svc.streamer.counters["stale_brake"] > 3, 5.0, "stale brake")
+    last = ap.setpoints[-1][1]
+    assert (last.vx, last.vy, last.vz) == (0.0, 0.0, 0.0)
+    # the link comes back: reported clear
+    ap.send_heartbeats = True
+    ap.send_positions = True
+    wait_for(lambda: "link_lost" not in rig.status()["flags"], 5.0, "link back")
+    # lost again at shutdown: the hold cannot be confirmed (the mode change is not heard)
+    ap.send_heartbeats = False
+    assert rig.finish() == ExitCode.OK
+    assert "hold mode not confirmed" in caplog.text and svc.state is State.STOPPED

@@ -1,8 +1,10 @@
-"""fts-guidance building blocks: modes, config, controller, neighbour table, streamer, goals."""
+"""fts-guidance building blocks: modes, config, controller, neighbour table, streamer, the
+request/status API (pure: no sockets), and the package boundary of the test doubles."""
 
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import threading
 import time
@@ -15,14 +17,15 @@ from guidance.errors import ConfigError
 from guidance.law import FLAG_BRAKE, Neighbours, make_law
 from guidance.params import LawParams
 from guidance.sensing import SensingError
-from guidance.service import modes
+from guidance.service import api, modes
 from guidance.service.bus import MemoryBus, MemoryHub
 from guidance.service.config import eps_s_warnings, load_service_config
 from guidance.service.controller import FLAG_INACTIVE, FLAG_RESTARTED, Controller
-from guidance.service.link import TYPE_MASK_VEL_ACCEL, FakeLink, LocalSetpoint, PositionSample
+from guidance.service.link import TYPE_MASK_VEL_ACCEL, LocalSetpoint, PositionSample
 from guidance.service.neighbours import NeighbourTable, StaleRule
-from guidance.service.service import Service
+from guidance.service.service import Service, State
 from guidance.service.streamer import Streamer
+from guidance.testing.fakelink import FakeLink
 from guidance.wire import NeighbourState
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml"
@@ -278,13 +281,13 @@ def test_streamer_resends_then_brakes_when_stale() -> None:
     assert s._thread is not None and not s._thread.is_alive()
 
 
-# --- goals ---------------------------------------------------------------------------------
+# --- the request/status API (pure) ----------------------------------------------------------
 
 
 @pytest.fixture
-def svc() -> Service:
+def goals() -> api.Goals:
     cfg, _ = load_service_config(EXAMPLE, ["records.dir=''"])
-    return Service(cfg, "v0", FakeLink(), MemoryBus(MemoryHub()), law=LAW)
+    return api.Goals(cfg, "v0")
 
 
 @pytest.mark.parametrize(
@@ -298,42 +301,85 @@ def svc() -> Service:
         (b"[1, 2]", "bad request"),
     ],
 )
-def test_bad_goals_refused_with_reason(svc: Service, payload: bytes, reason: str) -> None:
-    import json
+def test_bad_goals_refused_with_reason(goals: api.Goals, payload: bytes, reason: str) -> None:
+    reply, changed = goals.request(payload)
+    ack = json.loads(reply.encode())
+    assert ack["accepted"] is False and reason in ack["reason"] and not changed
+    assert goals.goal_m == (250.0, 0.0) and goals.counters["goal_refused"] == 1
 
-    ack = json.loads(svc._on_goal_query("k", payload))
-    assert ack["accepted"] is False and reason in ack["reason"]
-    assert svc.goal_m == (250.0, 0.0)
 
-
-def test_goal_spacing_warns_or_refuses(svc: Service) -> None:
-    import json
-
-    ack = json.loads(svc._on_goal_query("k", b'{"north_m": 10, "east_m": 240}'))
-    assert ack["accepted"] and "Assumption 3" in ack["reason"]  # near v1's goal: warn
-    assert svc.goal_m == (10.0, 240.0)
+def test_goal_spacing_warns_or_refuses(goals: api.Goals) -> None:
+    reply, changed = goals.request(b'{"north_m": 10, "east_m": 240}')
+    assert reply.accepted and changed and "Assumption 3" in reply.reason  # near v1's goal: warn
+    assert goals.goal_m == (10.0, 240.0)
+    assert json.loads(goals.announcement()) == {"north_m": 10.0, "east_m": 240.0}
     cfg, _ = load_service_config(EXAMPLE, ["fleet.strict_goal_spacing=true", "records.dir=''"])
-    strict = Service(cfg, "v0", FakeLink(), None, law=LAW)
-    ack = json.loads(strict._on_goal_query("k", b'{"north_m": 10, "east_m": 240}'))
-    assert not ack["accepted"] and "v1" in ack["reason"]
+    strict = api.Goals(cfg, "v0")
+    reply, changed = strict.request(b'{"north_m": 10, "east_m": 240}')
+    assert not reply.accepted and not changed and "v1" in reply.reason
 
 
-def test_goal_announcements_update_spacing(svc: Service) -> None:
-    svc._on_goal_announcement("fts/demo/goal/v9", b'{"north_m": 100, "east_m": 100}')
-    svc._on_goal_announcement("fts/demo/goal/v8", b"garbage")
-    assert svc.other_goals["v9"] == (100.0, 100.0)
-    assert svc.counters["goal_announcement_rejected"] == 1
+def test_goal_announcements_update_spacing(goals: api.Goals) -> None:
+    goals.on_announcement("fts/demo/goal/v9", b'{"north_m": 100, "east_m": 100}')
+    goals.on_announcement("fts/demo/goal/v8", b"garbage")
+    goals.on_announcement("fts/demo/goal/v0", b'{"north_m": 1, "east_m": 1}')  # our own: ignored
+    assert goals.other_goals["v9"] == (100.0, 100.0) and "v0" not in goals.other_goals
+    assert goals.counters["goal_announcement_rejected"] == 1
+    reply, _ = goals.request(b'{"north_m": 110, "east_m": 100}')
+    assert reply.accepted and "v9" in reply.reason  # the announced goal counts for Assumption 3
 
 
-def test_status_is_json_before_any_sample(svc: Service) -> None:
-    import json
+@pytest.mark.parametrize(
+    ("payload", "accepted", "cmd", "reason"),
+    [
+        (b'{"cmd": "engage"}', True, "engage", "queued"),
+        (b'{"cmd": "reset_stats"}', True, "reset_stats", "done"),
+        (b'{"cmd": "land"}', False, None, "unknown cmd 'land'"),
+        (b'{"command": "engage"}', False, None, "bad request"),
+        (b"{", False, None, "bad request"),
+    ],
+)
+def test_command_requests(payload: bytes, accepted: bool, cmd: str | None, reason: str) -> None:
+    reply, action = api.command_request(payload)
+    assert (reply.accepted, action) == (accepted, cmd) and reason in reply.reason
 
-    st = json.loads(svc._on_status_query("k", b""))
+
+def test_status_is_json_before_any_sample() -> None:
+    cfg, _ = load_service_config(EXAMPLE, ["records.dir=''"])
+    svc = Service(cfg, "v0", FakeLink(), MemoryBus(MemoryHub()), law=LAW)
+    st = json.loads(json.dumps(svc.status(), allow_nan=False))
     assert st["id"] == "v0" and st["position"] is None and st["goal"]["north_m"] == 250.0
+    assert st["state"] == State.SETUP.value == "setup" and st["active"] is False
+    assert st["loop_latency_us"] is None and st["link_age_s"]["heartbeat"] is None
 
 
-def test_threads_untouched_by_units() -> None:
-    assert threading.active_count() >= 1
+def test_percentiles() -> None:
+    p = api.percentiles([float(x) for x in range(100, 0, -1)])
+    assert p == {"p50": 51.0, "p99": 100.0, "max": 100.0, "n": 100}
+
+
+def test_production_code_does_not_import_the_test_doubles() -> None:
+    """guidance.testing is for tests and the loop benchmark only (deliverable: no test doubles
+    in production code): no other module of the packages imports it."""
+    import ast
+
+    root = Path(__file__).resolve().parents[1]
+    offenders = []
+    for pkg in ("guidance", "sim_bridge", "tools"):
+        for f in sorted((root / pkg).rglob("*.py")):
+            rel = f.relative_to(root).as_posix()
+            if rel.startswith("guidance/testing/") or rel == "guidance/service/bench.py":
+                continue
+            for node in ast.walk(ast.parse(f.read_text())):
+                names: list[str] = []
+                if isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                elif isinstance(node, ast.ImportFrom):
+                    names = [("." * node.level) + (node.module or "")]
+                if any("testing" in n.split(".") or n.endswith("fakeap") for n in names):
+                    offenders.append(f"{rel}: {names}")
+    assert offenders == []
+    assert (root / "guidance" / "service" / "bench.py").read_text().count("testing.fakeap") >= 1
 
 
 # --- records -------------------------------------------------------------------------------

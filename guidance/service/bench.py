@@ -1,7 +1,7 @@
 """Suite ``loop`` of fts-bench: sample-to-setpoint latency and CPU share of one fts-guidance process.
 
 A real ``fts-guidance`` process (``python -m guidance.service.cli``) flies against an in-bench
-MAVLink peer (``fakeap.MiniAutopilot``, UDP loopback) and a Zenoh session that publishes K
+MAVLink peer (``guidance.testing.fakeap.MiniAutopilot``, UDP loopback) and a Zenoh session that publishes K
 neighbour states (inside R_c) at the control rate. The bench sends LOCAL_POSITION_NED at 50 Hz
 and times each one until its SET_POSITION_TARGET_LOCAL_NED arrives back: the whole path (socket,
 pymavlink parse, observer, neighbour snapshot, law, mapping, pack, socket), both directions
@@ -30,10 +30,10 @@ import numpy as np
 import yaml
 
 from ..ports import free_port
+from ..testing.fakeap import DEFAULT_ORIGIN as O
+from ..testing.fakeap import MiniAutopilot
 from ..wire import KIND_VEHICLE, NeighbourState, state_key, status_key
 from .bus import cmd_key
-from .fakeap import DEFAULT_ORIGIN as O
-from .fakeap import MiniAutopilot
 
 RATE_HZ = 50.0
 ALT_M = 20.0

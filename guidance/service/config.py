@@ -95,13 +95,18 @@ class Rates:
 
 @dataclass(frozen=True)
 class Timeouts:
+    """Every wait and staleness limit of the service [s], in one place (docs/service.md)."""
+
     heartbeat_s: float = 10.0  # wait for the autopilot's heartbeat
     origin_s: float = 10.0  # wait for GPS_GLOBAL_ORIGIN / HOME_POSITION
+    version_s: float = 1.5  # ArduPilot: wait for AUTOPILOT_VERSION (else velocity-only setpoints)
     first_sample_s: float = 10.0  # wait for the first LOCAL_POSITION_NED
     sample_s: float = 0.5  # no sample for this long: brake and report
     command_stale_s: float = 0.25  # streamer: command older than this -> brake setpoint
     engage_stream_s: float = 1.2  # stream this long before the mode switch (PX4 wants > 1 s)
     mode_ack_s: float = 3.0  # wait for the heartbeat to show the requested mode
+    arm_s: float = 15.0  # --arm-takeoff: keep sending ARM this long (an EKF may need a moment)
+    takeoff_s: float = 60.0  # --arm-takeoff: wait this long for the altitude band
     link_lost_s: float = 3.0  # no heartbeat for this long: report link lost
 
 

@@ -1,24 +1,24 @@
-"""The autopilot link: a narrow ``Link`` port, its pymavlink implementation and a fake.
+"""The autopilot link: a narrow ``Link`` port and its pymavlink implementation.
 
 Inbound MAVLink goes through a dispatch table (one handler per message type, explicit no-ops,
 filtered by the autopilot's sysid/compid first, one try per handler so a bad message never
 kills the loop) and comes out as typed events. Outbound: HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER),
 SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED), COMMAND_LONG (set mode, arm, take off,
-SET_MESSAGE_INTERVAL 511, REQUEST_MESSAGE 512). Sends are serialised by a lock: the streamer,
+SET_MESSAGE_INTERVAL, REQUEST_MESSAGE). Sends are serialised by a lock: the streamer,
 the heartbeat and the control thread share one connection.
 
 Type masks (SET_POSITION_TARGET_LOCAL_NED): ``TYPE_MASK_VEL_ACCEL`` = 1031 (0x0407: ignore
 x, y, z position and yaw; use velocity, acceleration and yaw rate = 0) where the firmware takes
 it (PX4; ArduCopter >= 4.1); ``TYPE_MASK_VEL_ONLY`` = 3527 for ArduCopter < 4.1, which drops a
 velocity + acceleration setpoint silently. All three velocity axes are always present (PX4
-ignores a mask that leaves vy or vz out).
+ignores a mask that leaves vy or vz out). Every MAVLink number here is pymavlink's name
+(``mavlink.MAV_CMD_...``, ``MAVLINK_MSG_ID_...``); the in-memory fake is ``guidance.testing``.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import queue
 import select
 import threading
 import time
@@ -27,33 +27,34 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from pymavlink.dialects.v20 import common as mavlink
+
 from ..errors import GuidanceError
 from ..geo import GeoPoint
 from .modes import Autopilot, do_set_mode_params
 
 log = logging.getLogger(__name__)
 
-TYPE_MASK_VEL_ACCEL = 1031  # 0x0407
-TYPE_MASK_VEL_ONLY = 3527  # 0x0DC7
-MAV_FRAME_LOCAL_NED = 1
-MAV_COMP_ID_AUTOPILOT1 = 1
-MAV_COMP_ID_ONBOARD_COMPUTER = 191
-MAV_TYPE_ONBOARD_CONTROLLER = 18
-MAV_TYPE_GCS = 6
-MAV_AUTOPILOT_INVALID = 8
-MAV_AUTOPILOT_PX4 = 12
-MAV_AUTOPILOT_ARDUPILOTMEGA = 3
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-MAV_STATE_ACTIVE = 4
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MAV_CMD_REQUEST_MESSAGE = 512
-MSG_ID_LOCAL_POSITION_NED = 32
-MSG_ID_GPS_GLOBAL_ORIGIN = 49
-MSG_ID_AUTOPILOT_VERSION = 148
-MSG_ID_HOME_POSITION = 242
+# SET_POSITION_TARGET_LOCAL_NED type masks, from pymavlink's POSITION_TARGET_TYPEMASK bits.
+_IGNORE_POSITION = (
+    mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
+)
+_IGNORE_ACCEL = (
+    mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+)
+# velocity + acceleration, yaw rate 0: 1031 (0x0407)
+TYPE_MASK_VEL_ACCEL: int = _IGNORE_POSITION | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+# velocity only, yaw rate ignored too: 3527 (0x0DC7)
+TYPE_MASK_VEL_ONLY: int = (
+    _IGNORE_POSITION
+    | _IGNORE_ACCEL
+    | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+)
 
 
 class LinkError(GuidanceError, ConnectionError):
@@ -137,7 +138,8 @@ class AutopilotInfo:
 
 
 class Link(Protocol):
-    """What the service needs of an autopilot link (pymavlink below, ``FakeLink`` in tests)."""
+    """What the service needs of an autopilot link (pymavlink below; ``guidance.testing.fakelink.FakeLink``
+    in tests)."""
 
     url: str
     tx_t: float  # perf_counter() when the last setpoint was handed to the write (latency)
@@ -169,9 +171,9 @@ class Link(Protocol):
 
 
 def autopilot_kind(code: int) -> Autopilot:
-    if code == MAV_AUTOPILOT_PX4:
+    if code == mavlink.MAV_AUTOPILOT_PX4:
         return "px4"
-    if code == MAV_AUTOPILOT_ARDUPILOTMEGA:
+    if code == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
         return "ardupilot"
     return "other"
 
@@ -231,7 +233,7 @@ class MavlinkLink:
             self._conn = mavutil.mavlink_connection(
                 self.url,
                 source_system=self._source_system or 1,
-                source_component=MAV_COMP_ID_ONBOARD_COMPUTER,
+                source_component=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
                 autoreconnect=False,
                 retries=0,
             )
@@ -251,9 +253,9 @@ class MavlinkLink:
             if msg is None or msg.get_type() != "HEARTBEAT":
                 continue
             sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
-            if msg.autopilot == MAV_AUTOPILOT_INVALID or msg.type in (
-                MAV_TYPE_GCS,
-                MAV_TYPE_ONBOARD_CONTROLLER,
+            if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID or msg.type in (
+                mavlink.MAV_TYPE_GCS,
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
             ):
                 continue
             if self._target_system and sysid != self._target_system:
@@ -356,7 +358,7 @@ class MavlinkLink:
         return Heartbeat(
             autopilot_kind(msg.autopilot),
             int(msg.custom_mode),
-            bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED),
+            bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
             int(msg.system_status),
         )
 
@@ -407,7 +409,11 @@ class MavlinkLink:
         try:
             self._send(
                 lambda mav: mav.heartbeat_send(
-                    MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE
+                    mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                    mavlink.MAV_AUTOPILOT_INVALID,
+                    0,
+                    0,
+                    mavlink.MAV_STATE_ACTIVE,
                 )
             )
         except LinkError:
@@ -416,7 +422,11 @@ class MavlinkLink:
     def send_heartbeat(self) -> None:
         self._send(
             lambda mav: mav.heartbeat_send(
-                MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                mavlink.MAV_AUTOPILOT_INVALID,
+                0,
+                0,
+                mavlink.MAV_STATE_ACTIVE,
             )
         )
 
@@ -435,7 +445,7 @@ class MavlinkLink:
 
         def send(mav: Any) -> None:
             msg = mav.set_position_target_local_ned_encode(
-                t_ms, ts, tc, MAV_FRAME_LOCAL_NED, sp.type_mask,
+                t_ms, ts, tc, mavlink.MAV_FRAME_LOCAL_NED, sp.type_mask,
                 0.0, 0.0, 0.0, vn, ve, vd, an, ae, ad, 0.0, 0.0,
             )  # fmt: skip
             # the setpoint leaves our code here (pack + sendto follow, ~40 us): taken before the
@@ -453,95 +463,20 @@ class MavlinkLink:
 
     def set_mode(self, custom_mode: int) -> None:
         assert self.info is not None  # _target() checked it
-        self._command(MAV_CMD_DO_SET_MODE, *do_set_mode_params(self.info.autopilot, custom_mode))
+        self._command(
+            mavlink.MAV_CMD_DO_SET_MODE, *do_set_mode_params(self.info.autopilot, custom_mode)
+        )
 
     def arm(self) -> None:
-        self._command(MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
 
     def takeoff(self, altitude_m: float) -> None:
-        self._command(MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, altitude_m)
+        self._command(
+            mavlink.MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, altitude_m
+        )
 
     def request_message(self, msg_id: int) -> None:
-        self._command(MAV_CMD_REQUEST_MESSAGE, float(msg_id))
+        self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, float(msg_id))
 
     def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
-        self._command(MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / rate_hz)
-
-
-# --------------------------------------------------------------------------------------------
-# In-memory fake
-# --------------------------------------------------------------------------------------------
-
-
-class FakeLink:
-    """An honest in-memory ``Link``: tests push inbound events and read what was sent.
-
-    Failure on demand: ``no_heartbeat`` (open times out), ``fail_sends`` (every send raises
-    LinkError), ``drop_sends`` (sends vanish). Thread-safe like the real link.
-    """
-
-    def __init__(self, autopilot: Autopilot = "px4", url: str = "fake:") -> None:
-        self.url = url
-        self.autopilot: Autopilot = autopilot
-        self.inbound: queue.Queue[Event] = queue.Queue()
-        self.sent: list[tuple[float, str, Any]] = []
-        self.no_heartbeat = False
-        self.fail_sends = False
-        self.drop_sends = False
-        self.closed = False
-        self.tx_t = 0.0
-        self._lock = threading.Lock()
-        self.on_send: Callable[[str, Any], None] | None = None
-
-    def open(self, timeout_s: float, cancel: threading.Event | None = None) -> AutopilotInfo:
-        if self.no_heartbeat:
-            time.sleep(min(timeout_s, 0.05))
-            raise LinkError(f"{self.url}: no autopilot heartbeat within {timeout_s:g} s")
-        return AutopilotInfo(1, 1, self.autopilot)
-
-    def recv(self, timeout_s: float) -> Event | None:
-        try:
-            return self.inbound.get(timeout=max(timeout_s, 0.0))
-        except queue.Empty:
-            return None
-
-    def _record(self, kind: str, payload: Any) -> None:
-        if self.fail_sends:
-            raise LinkError(f"{self.url}: send failed (injected)")
-        if self.drop_sends:
-            return
-        with self._lock:
-            self.sent.append((time.monotonic(), kind, payload))
-        if self.on_send is not None:
-            self.on_send(kind, payload)
-
-    def sent_of(self, kind: str) -> list[Any]:
-        with self._lock:
-            return [p for _, k, p in self.sent if k == kind]
-
-    def send_setpoint(self, sp: LocalSetpoint) -> None:
-        if not sp.finite():
-            raise ValueError(f"non-finite setpoint {sp} (NaN never leaves)")
-        self.tx_t = time.perf_counter()
-        self._record("setpoint", sp)
-
-    def send_heartbeat(self) -> None:
-        self._record("heartbeat", None)
-
-    def set_mode(self, custom_mode: int) -> None:
-        self._record("mode", custom_mode)
-
-    def arm(self) -> None:
-        self._record("arm", None)
-
-    def takeoff(self, altitude_m: float) -> None:
-        self._record("takeoff", altitude_m)
-
-    def request_message(self, msg_id: int) -> None:
-        self._record("request", msg_id)
-
-    def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
-        self._record("interval", (msg_id, rate_hz))
-
-    def close(self) -> None:
-        self.closed = True
+        self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / rate_hz)

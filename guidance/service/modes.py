@@ -2,52 +2,57 @@
 
 PX4 packs its mode as custom_mode = main << 16 | sub << 24 (px4_custom_mode.h):
 OFFBOARD is main 6, AUTO.LOITER (Hold) is main 4 sub 3. ArduCopter's custom_mode is the mode
-number itself: GUIDED 4, LOITER 5, BRAKE 17. Pure: no I/O.
+number itself: GUIDED 4, LOITER 5, BRAKE 17. The numbers are pymavlink's names (mavutil's
+``PX4_CUSTOM_*``, the ardupilotmega dialect's ``COPTER_MODE_*``). Pure: no I/O.
 """
 
 from __future__ import annotations
 
 from typing import Literal
 
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as apm
+
 Autopilot = Literal["px4", "ardupilot", "other"]
 
-PX4_MAIN_MANUAL = 1
-PX4_MAIN_ALTCTL = 2
-PX4_MAIN_POSCTL = 3
-PX4_MAIN_AUTO = 4
-PX4_MAIN_OFFBOARD = 6
-PX4_SUB_AUTO_LOITER = 3
-PX4_SUB_AUTO_RTL = 5
+PX4_MAIN_MANUAL: int = mavutil.PX4_CUSTOM_MAIN_MODE_MANUAL
+PX4_MAIN_ALTCTL: int = mavutil.PX4_CUSTOM_MAIN_MODE_ALTCTL
+PX4_MAIN_POSCTL: int = mavutil.PX4_CUSTOM_MAIN_MODE_POSCTL
+PX4_MAIN_AUTO: int = mavutil.PX4_CUSTOM_MAIN_MODE_AUTO
+PX4_MAIN_OFFBOARD: int = mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD
+PX4_MAIN_STABILIZED: int = mavutil.PX4_CUSTOM_MAIN_MODE_STABILIZED
+PX4_SUB_AUTO_LOITER: int = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LOITER
+PX4_SUB_AUTO_RTL: int = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_RTL
 
-APM_GUIDED = 4
-APM_LOITER = 5
-APM_RTL = 6
-APM_LAND = 9
-APM_BRAKE = 17
+APM_GUIDED: int = apm.COPTER_MODE_GUIDED
+APM_LOITER: int = apm.COPTER_MODE_LOITER
+APM_RTL: int = apm.COPTER_MODE_RTL
+APM_LAND: int = apm.COPTER_MODE_LAND
+APM_BRAKE: int = apm.COPTER_MODE_BRAKE
 
 _PX4_NAMES = {
-    (1, 0): "MANUAL",
-    (2, 0): "ALTCTL",
-    (3, 0): "POSCTL",
-    (4, 1): "AUTO.READY",
-    (4, 2): "AUTO.TAKEOFF",
-    (4, 3): "AUTO.LOITER",
-    (4, 4): "AUTO.MISSION",
-    (4, 5): "AUTO.RTL",
-    (4, 6): "AUTO.LAND",
-    (6, 0): "OFFBOARD",
-    (7, 0): "STABILIZED",
+    (PX4_MAIN_MANUAL, 0): "MANUAL",
+    (PX4_MAIN_ALTCTL, 0): "ALTCTL",
+    (PX4_MAIN_POSCTL, 0): "POSCTL",
+    (PX4_MAIN_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_READY): "AUTO.READY",
+    (PX4_MAIN_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_TAKEOFF): "AUTO.TAKEOFF",
+    (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER): "AUTO.LOITER",
+    (PX4_MAIN_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_MISSION): "AUTO.MISSION",
+    (PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL): "AUTO.RTL",
+    (PX4_MAIN_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LAND): "AUTO.LAND",
+    (PX4_MAIN_OFFBOARD, 0): "OFFBOARD",
+    (PX4_MAIN_STABILIZED, 0): "STABILIZED",
 }
 _APM_NAMES = {
-    0: "STABILIZE",
-    2: "ALT_HOLD",
-    3: "AUTO",
-    4: "GUIDED",
-    5: "LOITER",
-    6: "RTL",
-    9: "LAND",
-    16: "POSHOLD",
-    17: "BRAKE",
+    apm.COPTER_MODE_STABILIZE: "STABILIZE",
+    apm.COPTER_MODE_ALT_HOLD: "ALT_HOLD",
+    apm.COPTER_MODE_AUTO: "AUTO",
+    APM_GUIDED: "GUIDED",
+    APM_LOITER: "LOITER",
+    APM_RTL: "RTL",
+    APM_LAND: "LAND",
+    apm.COPTER_MODE_POSHOLD: "POSHOLD",
+    APM_BRAKE: "BRAKE",
 }
 
 
@@ -95,8 +100,8 @@ def mode_name(autopilot: Autopilot, custom_mode: int) -> str:
 
 
 def do_set_mode_params(autopilot: Autopilot, custom_mode: int) -> tuple[float, float, float]:
-    """param1..3 of MAV_CMD_DO_SET_MODE (176): base flags, custom main mode, custom sub mode."""
-    custom_enabled = 1.0  # MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    """param1..3 of MAV_CMD_DO_SET_MODE: base flags, custom main mode, custom sub mode."""
+    custom_enabled = float(apm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
     if autopilot == "px4":
         main, sub = px4_split(custom_mode)
         return custom_enabled, float(main), float(sub)

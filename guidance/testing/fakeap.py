@@ -6,6 +6,10 @@ services the guidance service uses (DO_SET_MODE, ARM, TAKEOFF, SET_MESSAGE_INTER
 REQUEST_MESSAGE for AUTOPILOT_VERSION / GPS_GLOBAL_ORIGIN / HOME_POSITION). It follows
 setpoints only in OFFBOARD / GUIDED, and holds position otherwise. ``step_once`` lets a test or
 benchmark drive it by hand; ``start`` runs it in a thread at ``rate_hz``.
+
+Failure on demand: ``refuse_modes`` (DO_SET_MODE answered DENIED, the mode unchanged),
+``refuse_arm`` (ARM answered DENIED), ``send_heartbeats`` / ``send_positions`` False (silent).
+A test double (``guidance.testing``): the service never imports it.
 """
 
 from __future__ import annotations
@@ -15,8 +19,17 @@ import threading
 import time
 from typing import Any
 
+from pymavlink.dialects.v20 import common as mavlink
+
 from ..geo import GeoPoint
-from .modes import APM_GUIDED, APM_LOITER, PX4_MAIN_POSCTL, Autopilot, engage_mode, px4_mode
+from ..service.modes import (
+    APM_GUIDED,
+    APM_LOITER,
+    PX4_MAIN_POSCTL,
+    Autopilot,
+    engage_mode,
+    px4_mode,
+)
 
 DEFAULT_ORIGIN = GeoPoint(47.397742, 8.545594, 488.0)
 
@@ -54,19 +67,31 @@ class MiniAutopilot:
         self.setpoints: list[tuple[float, Any]] = []
         self.commands: list[tuple[float, int, tuple[float, ...]]] = []
         self.send_positions = True
+        self.send_heartbeats = True
         self.t_ms = 1000
         self.lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self.refuse_modes = False
+        self.refuse_arm = False
         self.on_setpoint: Any = None
 
     # -- MAVLink out -------------------------------------------------------------------------
     def heartbeat(self) -> None:
-        code = 12 if self.autopilot == "px4" else 3
-        base = 1 | (128 if self.armed else 0)
+        if not self.send_heartbeats:
+            return
+        code = (
+            mavlink.MAV_AUTOPILOT_PX4
+            if self.autopilot == "px4"
+            else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+        )
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
+            mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0
+        )
         with self.lock:
-            self.mav.heartbeat_send(2, code, base, self.mode, 4)
+            self.mav.heartbeat_send(
+                mavlink.MAV_TYPE_QUADROTOR, code, base, self.mode, mavlink.MAV_STATE_ACTIVE
+            )
 
     def send_position(self) -> None:
         with self.lock:
@@ -75,16 +100,16 @@ class MiniAutopilot:
     def _send_message(self, msg_id: int) -> None:
         o = self.origin
         with self.lock:
-            if msg_id == 49:
+            if msg_id == mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
                 self.mav.gps_global_origin_send(
                     int(o.lat_deg * 1e7), int(o.lon_deg * 1e7), int(o.alt_m * 1e3), 0
                 )
-            elif msg_id == 242:
+            elif msg_id == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
                 self.mav.home_position_send(
                     int(o.lat_deg * 1e7), int(o.lon_deg * 1e7), int(o.alt_m * 1e3),
                     0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
                 )  # fmt: skip
-            elif msg_id == 148:
+            elif msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
                 major, minor, patch = self.version
                 v = (major << 24) | (minor << 16) | (patch << 8) | 255
                 self.mav.autopilot_version_send(
@@ -115,24 +140,27 @@ class MiniAutopilot:
             params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
                       msg.param7)  # fmt: skip
             self.commands.append((time.monotonic(), msg.command, params))
-            result = 0
-            if msg.command == 176:
+            result = mavlink.MAV_RESULT_ACCEPTED
+            if msg.command == mavlink.MAV_CMD_DO_SET_MODE:
                 if self.refuse_modes:
-                    result = 4
+                    result = mavlink.MAV_RESULT_DENIED
                 elif self.autopilot == "px4":
                     self.mode = px4_mode(int(msg.param2), int(msg.param3))
                 else:
                     self.mode = int(msg.param2)
-            elif msg.command == 400:
-                self.armed = msg.param1 > 0.5
-            elif msg.command == 22:  # PX4: param7 AMSL; ArduPilot: above home
+            elif msg.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+                if self.refuse_arm:
+                    result = mavlink.MAV_RESULT_DENIED
+                else:
+                    self.armed = msg.param1 > 0.5
+            elif msg.command == mavlink.MAV_CMD_NAV_TAKEOFF:  # PX4: param7 AMSL; ArduPilot: home
                 alt = float(msg.param7)
                 self.pos[2] = -(alt - self.origin.alt_m if self.autopilot == "px4" else alt)
-            elif msg.command == 512:
+            elif msg.command == mavlink.MAV_CMD_REQUEST_MESSAGE:
                 self._send_message(int(msg.param1))
             with self.lock:
                 self.mav.command_ack_send(msg.command, result)
-            if msg.command == 176:
+            if msg.command == mavlink.MAV_CMD_DO_SET_MODE:
                 self.heartbeat()
 
     # -- physics -------------------------------------------------------------------------------

@@ -1,0 +1,197 @@
+"""The service's request/status API, pure: parse a request, decide, return the reply and the action.
+
+No sockets, threads or clocks: ``service.Service`` serves these on the bus (``fts/<fleet>/goal/<id>``,
+``cmd/<id>``, ``status/<id>``) and carries out the action they return; a test calls them directly.
+
+- ``Goals``: this vehicle's goal and the other vehicles' (from the config and their
+  announcements), the goal rules (finite, geofence, Assumption 3) and the goal request.
+- ``command_request``: ``{"cmd": ...}`` -> the reply and the command to carry out.
+- ``status_document``: the status JSON object from the service's parts.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any
+
+from .config import ServiceConfig, goal_spacing_problems
+from .controller import TickResult
+from .neighbours import Snapshot
+
+log = logging.getLogger(__name__)
+
+COMMANDS = ("engage", "hold", "arm_takeoff", "brake", "release", "reset_stats")
+IMMEDIATE = ("reset_stats",)  # no vehicle effect: done at once, in the bus thread
+
+
+@dataclass(frozen=True)
+class Reply:
+    """The answer to a goal or command request: ``{"accepted": bool, "reason": str}``."""
+
+    accepted: bool
+    reason: str
+
+    def encode(self) -> bytes:
+        return json.dumps({"accepted": self.accepted, "reason": self.reason}).encode()
+
+
+class Goals:
+    """This vehicle's goal (fleet frame, north/east [m]) and the goals of the others."""
+
+    def __init__(self, cfg: ServiceConfig, vehicle_id: str) -> None:
+        self.cfg = cfg
+        self.id = vehicle_id
+        self.goal_m: tuple[float, float] = cfg.vehicle(vehicle_id).goal_m
+        self.other_goals: dict[str, tuple[float, float]] = {
+            v.id: v.goal_m for v in cfg.vehicles if v.id != vehicle_id
+        }
+        self.counters: Counter[str] = Counter()
+
+    def validate_goal(self, north_m: float, east_m: float) -> tuple[bool, str]:
+        if not (math.isfinite(north_m) and math.isfinite(east_m)):
+            return False, f"goal ({north_m}, {east_m}) is not finite"
+        if not self.cfg.fleet.geofence.contains(north_m, east_m):
+            g = self.cfg.fleet.geofence
+            return False, (
+                f"goal ({north_m:g}, {east_m:g}) is outside the geofence north "
+                f"[{g.north_min_m:g}, {g.north_max_m:g}] east [{g.east_min_m:g}, {g.east_max_m:g}]"
+            )
+        problems = goal_spacing_problems(
+            (north_m, east_m), dict(self.other_goals), self.cfg.law.R_c
+        )
+        if problems and self.cfg.fleet.strict_goal_spacing:
+            return False, "; ".join(problems)
+        return True, ("warning: " + "; ".join(problems)) if problems else "ok"
+
+    def set_goal(self, north_m: float, east_m: float) -> tuple[bool, str]:
+        """Check and, if accepted, take the goal; the caller flies and announces it."""
+        ok, reason = self.validate_goal(north_m, east_m)
+        if not ok:
+            self.counters["goal_refused"] += 1
+            log.warning("%s: goal refused: %s", self.id, reason)
+            return ok, reason
+        self.goal_m = (north_m, east_m)
+        self.counters["goal_accepted"] += 1
+        log.info("%s: new goal (%g, %g) m: %s", self.id, north_m, east_m, reason)
+        return ok, reason
+
+    def request(self, payload: bytes) -> tuple[Reply, bool]:
+        """A goal request ``{"north_m", "east_m"}``: the reply, and whether the goal changed."""
+        try:
+            req = json.loads(payload)
+            if not isinstance(req, dict):
+                raise TypeError("request must be a JSON object")
+            n, e = float(req["north_m"]), float(req["east_m"])
+        except (ValueError, KeyError, TypeError) as exc:
+            self.counters["goal_refused"] += 1
+            return Reply(False, f'bad request ({exc}): want {{"north_m", "east_m"}}'), False
+        ok, reason = self.set_goal(n, e)
+        return Reply(ok, reason), ok
+
+    def announcement(self) -> bytes:
+        """What this service puts on its own goal key (at start and on change)."""
+        n, e = self.goal_m
+        return json.dumps({"north_m": n, "east_m": e}).encode()
+
+    def on_announcement(self, key: str, payload: bytes) -> None:
+        """Another vehicle's accepted goal, put on ``fts/<fleet>/goal/<its id>``."""
+        vid = key.rsplit("/", 1)[-1]
+        if vid == self.id:
+            return
+        try:
+            req = json.loads(payload)
+            n, e = float(req["north_m"]), float(req["east_m"])
+        except (ValueError, KeyError, TypeError):
+            self.counters["goal_announcement_rejected"] += 1
+            return
+        if math.isfinite(n) and math.isfinite(e):
+            self.other_goals[vid] = (n, e)
+
+
+def command_request(payload: bytes) -> tuple[Reply, str | None]:
+    """A command request ``{"cmd": ...}``: the reply, and the command to carry out (or None)."""
+    try:
+        req = json.loads(payload)
+        cmd = str(req["cmd"])
+    except (ValueError, KeyError, TypeError) as exc:
+        return Reply(False, f"bad request ({exc})"), None
+    if cmd not in COMMANDS:
+        return Reply(False, f"unknown cmd {cmd!r}; known: {', '.join(COMMANDS)}"), None
+    return Reply(True, "done" if cmd in IMMEDIATE else "queued"), cmd
+
+
+def status_document(
+    *,
+    vehicle_id: str,
+    state: str,
+    autopilot: str,
+    version: tuple[int, int, int] | None,
+    mode: str | None,
+    armed: bool,
+    active: bool,
+    streaming: bool,
+    last: TickResult | None,
+    snapshot: Snapshot | None,
+    goal_m: tuple[float, float],
+    heartbeat_age_s: float | None,
+    position_age_s: float | None,
+    neighbour_ages_s: dict[str, float],
+    flags: list[str],
+    latency_us: list[float],
+    counters: dict[str, int],
+) -> dict[str, Any]:
+    """The status JSON object (docs/service.md); every value JSON-serialisable."""
+    goal = goal_m
+    pos = None if last is None else {"north_m": last.y_m[0], "east_m": last.y_m[1],
+                                      "down_m": last.down_m}  # fmt: skip
+    dist = None if last is None else math.hypot(last.y_m[0] - goal[0], last.y_m[1] - goal[1])
+    nearest = None
+    if snapshot is not None and snapshot.nearest_id is not None:
+        nearest = {"id": snapshot.nearest_id, "distance_m": snapshot.nearest_m}
+    return {
+        "id": vehicle_id,
+        "state": state,
+        "autopilot": autopilot,
+        "version": None if version is None else ".".join(map(str, version)),
+        "mode": mode,
+        "armed": armed,
+        "active": active,
+        "streaming": streaming,
+        "position": pos,
+        "velocity_estimate_mps": None
+        if last is None
+        else {"north": last.velocity_estimate_mps[0], "east": last.velocity_estimate_mps[1]},
+        "goal": {"north_m": goal[0], "east_m": goal[1]},
+        "distance_to_goal_m": dist,
+        "nearest_neighbour": nearest,
+        "neighbours_in_range": 0 if snapshot is None else len(snapshot.ids),
+        "link_age_s": {
+            "heartbeat": heartbeat_age_s,
+            "position": position_age_s,
+            "neighbours": neighbour_ages_s,
+        },
+        "flags": flags,
+        "loop_latency_us": percentiles(latency_us),
+        "counters": counters,
+    }
+
+
+def percentiles(xs: list[float]) -> dict[str, float] | None:
+    if not xs:
+        return None
+    xs = sorted(xs)
+    n = len(xs)
+    return {
+        "p50": round(xs[n // 2], 1),
+        "p99": round(xs[min(n - 1, int(0.99 * n))], 1),
+        "max": round(xs[-1], 1),
+        "n": n,
+    }
+
+
+def age_s(now_s: float, t_s: float) -> float | None:
+    return None if not math.isfinite(t_s) else round(now_s - t_s, 3)
