@@ -15,6 +15,8 @@ import threading
 import time
 from typing import Any
 
+from pymavlink.dialects.v20 import common as mavlink
+
 from guidance.ports import free_udp_base
 
 from .config import SimConfig
@@ -26,6 +28,7 @@ LPN_HZ = 50.0
 _SINK = r"""
 import select, socket, sys, time
 base, n, window = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+msg_id, v2_marker, iflag_signed = int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6])
 socks = []
 for k in range(n):
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -49,13 +52,13 @@ while True:
             # Several MAVLink 2 frames per datagram (as PX4 sends them): walk the frames.
             # Frame: 0xFD, len, incompat, compat, seq, sys, comp, msgid (3 bytes), payload, crc.
             i = 0
-            while i + 12 <= len(d) and d[i] == 0xFD:
-                if d[i + 7] == 32 and d[i + 8] == 0 and d[i + 9] == 0:  # LOCAL_POSITION_NED
+            while i + 12 <= len(d) and d[i] == v2_marker:
+                if d[i + 7] | d[i + 8] << 8 | d[i + 9] << 16 == msg_id:
                     if t0 is None:
                         t0, end = now, now + window
                     if now < end:
                         count += 1
-                i += 12 + d[i + 1] + (13 if d[i + 2] & 1 else 0)
+                i += 12 + d[i + 1] + (13 if d[i + 2] & iflag_signed else 0)
     if end is not None and now >= end:
         break
 print(count / window / (n - 1), flush=True)
@@ -77,7 +80,18 @@ def run(quick: bool = False) -> dict[str, Any]:
     )
     sink = subprocess.Popen(
         # N offboard ports + the one GCS port (as a QGC on 14550 would).
-        [sys.executable, "-c", _SINK, str(base), str(N_VEHICLES + 1), str(window_s)],
+        # the sink parses frames without pymavlink: these three numbers are all it needs
+        [
+            sys.executable,
+            "-c",
+            _SINK,
+            str(base),
+            str(N_VEHICLES + 1),
+            str(window_s),
+            str(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+            str(mavlink.PROTOCOL_MARKER_V2),
+            str(mavlink.MAVLINK_IFLAG_SIGNED),
+        ],
         stdout=subprocess.PIPE,
         text=True,
     )

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common as mavlink
 
 from .config import parse_version
@@ -44,17 +45,17 @@ from .vehicle import (
 )
 
 MODES: dict[str, int] = {
-    "STABILIZE": 0,
-    "ACRO": 1,
-    "ALT_HOLD": 2,
-    "AUTO": 3,
-    "GUIDED": 4,
-    "LOITER": 5,
-    "RTL": 6,
-    "CIRCLE": 7,
-    "LAND": 9,
-    "POSHOLD": 16,
-    "BRAKE": 17,
+    "STABILIZE": apm.COPTER_MODE_STABILIZE,
+    "ACRO": apm.COPTER_MODE_ACRO,
+    "ALT_HOLD": apm.COPTER_MODE_ALT_HOLD,
+    "AUTO": apm.COPTER_MODE_AUTO,
+    "GUIDED": apm.COPTER_MODE_GUIDED,
+    "LOITER": apm.COPTER_MODE_LOITER,
+    "RTL": apm.COPTER_MODE_RTL,
+    "CIRCLE": apm.COPTER_MODE_CIRCLE,
+    "LAND": apm.COPTER_MODE_LAND,
+    "POSHOLD": apm.COPTER_MODE_POSHOLD,
+    "BRAKE": apm.COPTER_MODE_BRAKE,
 }
 _BY_NUMBER = {v: k for k, v in MODES.items()}
 _NEEDS_POSITION = ("AUTO", "GUIDED", "LOITER", "RTL", "CIRCLE", "POSHOLD", "BRAKE")
@@ -65,9 +66,9 @@ STREAMS_DEFAULT = {"HEARTBEAT": 1.0}
 RTL_ALT_M = 15.0  # RTL_ALT 1500 cm
 # REQUEST_DATA_STREAM groups (ArduCopter/GCS_Mavlink.cpp STREAM_*_msgs), simulated messages only.
 DATA_STREAMS: dict[int, tuple[str, ...]] = {
-    2: ("SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE"),  # EXTENDED_STATUS
-    6: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),  # POSITION
-    10: ("ATTITUDE",),  # EXTRA1
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE"),
+    mavlink.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),
+    mavlink.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
 }
 
 

@@ -18,6 +18,7 @@ import itertools
 import math
 from typing import Any
 
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from .config import parse_version
@@ -29,6 +30,9 @@ from .vehicle import (
     RTL,
     TAKEOFF,
     TEMP_REJECTED,
+    TM_AX,
+    TM_AY,
+    TM_AZ,
     TM_FORCE,
     TM_VX,
     TM_VY,
@@ -45,17 +49,19 @@ from .vehicle import (
     sw_version,
 )
 
-# px4_custom_mode.h
-MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = (
-    1,
-    2,
-    3,
-    4,
-    5,
-    6,
-    7,
-)
-SUB_TAKEOFF, SUB_LOITER, SUB_MISSION, SUB_RTL, SUB_LAND = 2, 3, 4, 5, 6
+# px4_custom_mode.h, as pymavlink's mavutil names them
+MAIN_MANUAL: int = mavutil.PX4_CUSTOM_MAIN_MODE_MANUAL
+MAIN_ALTCTL: int = mavutil.PX4_CUSTOM_MAIN_MODE_ALTCTL
+MAIN_POSCTL: int = mavutil.PX4_CUSTOM_MAIN_MODE_POSCTL
+MAIN_AUTO: int = mavutil.PX4_CUSTOM_MAIN_MODE_AUTO
+MAIN_ACRO: int = mavutil.PX4_CUSTOM_MAIN_MODE_ACRO
+MAIN_OFFBOARD: int = mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD
+MAIN_STABILIZED: int = mavutil.PX4_CUSTOM_MAIN_MODE_STABILIZED
+SUB_TAKEOFF: int = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_TAKEOFF
+SUB_LOITER: int = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LOITER
+SUB_MISSION: int = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_MISSION
+SUB_RTL: int = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_RTL
+SUB_LAND: int = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LAND
 
 # Names are pymavlink mavutil's (interpret_px4_mode): AUTO.LOITER is "LOITER".
 MODES: dict[str, tuple[int, int]] = {
@@ -244,9 +250,9 @@ class Px4Vehicle(VehicleBase):
 
         px, py, pz = val(TM_X, msg.x), val(TM_Y, msg.y), val(TM_Z, msg.z)
         vx, vy, vz = val(TM_VX, msg.vx), val(TM_VY, msg.vy), val(TM_VZ, msg.vz)
-        ax = val(64, msg.afx)
-        ay = val(128, msg.afy)
-        az = val(256, msg.afz)
+        ax = val(TM_AX, msg.afx)
+        ay = val(TM_AY, msg.afy)
+        az = val(TM_AZ, msg.afz)
         if frame == mavlink.MAV_FRAME_BODY_NED:
             # Body frame: velocity and acceleration rotated by the heading; no position.
             px = py = pz = None
