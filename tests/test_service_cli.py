@@ -101,6 +101,30 @@ def test_no_position_samples_is_setup_failed_exit_7() -> None:
     assert "Traceback" not in r.stderr
 
 
+def test_unexpected_error_is_internal_exit_70(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A bug (here: one injected into Service.run) is logged with its traceback and exits 70,
+    not Python's 1 (which means 'not done' in the shared table)."""
+    from guidance.service import cli as service_cli
+
+    def bug(self: object) -> int:
+        raise RuntimeError("injected bug")
+
+    monkeypatch.setattr(service_cli.Service, "run", bug)
+    switch = sys.getswitchinterval()
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        rc = service_cli.main(["--config", str(EXAMPLE), "--vehicle", "v0", "--mavlink",
+                               "udpin:127.0.0.1:9", "--no-zenoh", "--set", "records.dir=''"])  # fmt: skip
+    finally:
+        sys.setswitchinterval(switch)
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    assert rc == ExitCode.INTERNAL == 70
+    assert "internal error" in caplog.text and "injected bug" in caplog.text
+
+
 def test_malformed_zenoh_endpoint_exit_5() -> None:
     r = run_cli("--config", str(EXAMPLE), "--vehicle", "v0", "--mavlink", "udpin:127.0.0.1:9",
                 "--zenoh", "nonsense", "--set", "records.dir=''")  # fmt: skip
