@@ -138,13 +138,14 @@ class Client:
     """One MAVSDK instance per distinct URL; systems found by sysid."""
 
     def __init__(self) -> None:
-        from mavsdk import ComponentType, Configuration, Mavsdk
-
-        self._mk = lambda: Mavsdk(
-            Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-        )
         self.instances: dict[str, Any] = {}
         self._lock = threading.Lock()
+
+    @staticmethod
+    def _mk() -> Any:
+        from mavsdk import ComponentType, Configuration, Mavsdk
+
+        return Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
 
     def connect(self, url: str) -> Any:
         with self._lock:

@@ -1,0 +1,81 @@
+"""``fts-bench [SUITE ...] [--json] [--quick]``: benchmarks that print figures (never timed tests).
+
+Suites (each a function returning a flat dict of figures, merged under its JSON keys):
+
+- ``core``: one vehicle's law + observer step with K = 0, 10, 50, 200 neighbours
+  (``vehicle_step_us``: K -> median microseconds) and a fleet step, neighbour search included,
+  for N = 48 and N = 1000 agents (``batch_agent_steps_per_s``: N -> figure).
+- ``scenario``: paper scenario 5 (``scenario5_wall_s``, ``scenario5_agent_steps_per_s``).
+- ``sim``: fts-sim with 48 vehicles at 50 Hz (``sim48_cpu_share``).
+- ``loop``: the service's sample-to-setpoint latency and CPU share (``loop_latency_us``, ``loop_cpu_share``).
+
+The dispatcher lives here, above every package it times: the core (``guidance.bench``), the
+simulators (``sim_bridge``) and the service (``guidance.service.bench``) each hold their own suite
+and import nothing above them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+Suite = Callable[[bool], dict[str, Any]]
+
+# suite name -> "module:function" (imported lazily so one suite's dependencies don't load others)
+SUITES: dict[str, str] = {
+    "core": "guidance.bench:run_core",
+    "scenario": "sim_bridge.bench:run_scenario_suite",
+    "sim": "sim_bridge.mavsim.bench:run",
+    "loop": "guidance.service.bench:run",
+}
+
+
+def _load(name: str) -> Suite:
+    target = SUITES[name]
+    module, _, func = target.partition(":")
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as exc:
+        raise SystemExit(f"fts-bench: suite {name!r} is not available ({exc})") from None
+    fn: Suite = getattr(mod, func)
+    return fn
+
+
+def _print_table(results: dict[str, Any]) -> None:
+    for key, value in results.items():
+        if isinstance(value, dict):
+            for sub, v in value.items():
+                print(f"{key}[{sub}] = {v}")
+        else:
+            print(f"{key} = {value}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="fts-bench", description=__doc__.split("\n\n")[0])
+    ap.add_argument("suites", nargs="*", help=f"suites to run (default: all): {', '.join(SUITES)}")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--quick", action="store_true", help="shorter runs (smoke check, noisier)")
+    args = ap.parse_args(argv)
+    names = args.suites or list(SUITES)
+    for name in names:
+        if name not in SUITES:
+            ap.error(f"unknown suite {name!r}; known: {', '.join(SUITES)}")
+    results: dict[str, Any] = {
+        "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},
+    }
+    for name in names:
+        results.update(_load(name)(args.quick))
+    if args.json:
+        print(json.dumps(results))
+    else:
+        _print_table(results)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
