@@ -1,10 +1,13 @@
-"""The fleet's Zenoh key space and payload schema, defined once (service and simulator import it).
+"""The fleet's Zenoh key space and payload schema, defined once (service, simulator, tools and
+benchmarks import it; sessions are opened by ``guidance.zenoh_session``).
 
 Key space, per fleet name F (a single Zenoh key chunk, no '/', '*', '$', '?', '#'):
 
     fts/F/state/<id>     NeighbourState, published by every vehicle and every simulated obstacle
-    fts/F/goal/<id>      goal requests (JSON, see guidance.service) - queried or put
-    fts/F/status/<id>    status (JSON)
+    fts/F/goal/<id>      goal requests (JSON {"north_m", "east_m"}) - queried; the service also
+                         puts its accepted goal there (the others' Assumption 3 check)
+    fts/F/status/<id>    status (JSON) - queried
+    fts/F/cmd/<id>       operator commands (JSON {"cmd": "engage" | "hold" | ...}) - queried
 
 NeighbourState payload, little-endian, version 1 (``STATE_STRUCT`` then the id bytes):
 
@@ -62,8 +65,21 @@ def goal_key(fleet: str, vehicle_id: str) -> str:
     return f"fts/{check_chunk('fleet', fleet)}/goal/{check_chunk('id', vehicle_id)}"
 
 
+def goal_wildcard(fleet: str) -> str:
+    return f"fts/{check_chunk('fleet', fleet)}/goal/*"
+
+
 def status_key(fleet: str, vehicle_id: str) -> str:
     return f"fts/{check_chunk('fleet', fleet)}/status/{check_chunk('id', vehicle_id)}"
+
+
+def status_wildcard(fleet: str) -> str:
+    return f"fts/{check_chunk('fleet', fleet)}/status/*"
+
+
+def cmd_key(fleet: str, vehicle_id: str) -> str:
+    """Operator commands to one vehicle's service: JSON {"cmd": "engage" | "hold" | ...}."""
+    return f"fts/{check_chunk('fleet', fleet)}/cmd/{check_chunk('id', vehicle_id)}"
 
 
 @dataclass(frozen=True)

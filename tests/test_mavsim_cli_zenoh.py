@@ -16,7 +16,9 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from guidance.service.bus import ZenohBus
 from guidance.wire import KIND_OBSTACLE, NeighbourState, state_wildcard
+from guidance.zenoh_session import ZenohConfig
 from sim_bridge.metrics import REQUIRED_KEYS
 
 from .mavsim_helpers import client, command, free_udp_base, wait_msg
@@ -127,7 +129,6 @@ def test_cli_exit_codes(tmp_path: Path) -> None:
 
 
 def test_obstacles_over_zenoh_and_scenario_file(tmp_path: Path) -> None:
-    zenoh = pytest.importorskip("zenoh")
     port = free_tcp_port()
     scen = tmp_path / "obs.yaml"
     scen.write_text(
@@ -162,19 +163,11 @@ def test_obstacles_over_zenoh_and_scenario_file(tmp_path: Path) -> None:
     got: list[NeighbourState] = []
     try:
         read_lines_until_ready(p)
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-        with zenoh.open(conf) as session:
-            sub = session.declare_subscriber(
-                state_wildcard("t1"),
-                lambda s: got.append(NeighbourState.decode(bytes(s.payload.to_bytes()))),
-            )
+        with ZenohBus(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+            bus.subscribe(state_wildcard("t1"), lambda k, p: got.append(NeighbourState.decode(p)))
             deadline = time.monotonic() + 10
             while len(got) < 30 and time.monotonic() < deadline:
                 time.sleep(0.05)
-            sub.undeclare()
     finally:
         rc = stop(p)
     assert rc == 0

@@ -14,11 +14,12 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-import zenoh
 
 from guidance.ports import free_port
+from guidance.service.bus import ZenohBus
 from guidance.service.fakeap import MiniAutopilot
 from guidance.wire import goal_key, state_key, status_key
+from guidance.zenoh_session import ZenohConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "config" / "fleet-example.yaml"
@@ -91,22 +92,15 @@ def test_malformed_zenoh_endpoint_exit_5() -> None:
 
 
 @pytest.fixture
-def zsession() -> Iterator[tuple[zenoh.Session, str]]:
-    port = free_port(socket.SOCK_STREAM)
-    conf = zenoh.Config()
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    s = zenoh.open(conf)
-    try:
-        yield s, f"tcp/127.0.0.1:{port}"
-    finally:
-        s.close()
+def zsession() -> Iterator[tuple[ZenohBus, str]]:
+    endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    with ZenohBus(ZenohConfig(listen=(endpoint,))) as bus:
+        yield bus, endpoint
 
 
-def zquery(s: zenoh.Session, key: str, req: object, timeout_s: float = 2.0) -> dict[str, object]:
-    for reply in s.get(key, payload=json.dumps(req), timeout=timeout_s):
-        if reply.ok is not None:
-            return json.loads(reply.ok.payload.to_bytes())  # type: ignore[no-any-return]
+def zquery(bus: ZenohBus, key: str, req: object, timeout_s: float = 2.0) -> dict[str, object]:
+    for reply in bus.query(key, json.dumps(req).encode(), timeout_s):
+        return json.loads(reply)  # type: ignore[no-any-return]
     return {}
 
 
@@ -120,7 +114,7 @@ def wait_for(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
 
 
 def test_full_run_goals_status_bad_payloads_and_sigterm(
-    zsession: tuple[zenoh.Session, str], tmp_path: Path
+    zsession: tuple[ZenohBus, str], tmp_path: Path
 ) -> None:
     s, endpoint = zsession
     port = free_port(socket.SOCK_DGRAM)
@@ -141,9 +135,8 @@ def test_full_run_goals_status_bad_payloads_and_sigterm(
         ):
             ack = zquery(s, goal_key("demo", "a"), bad)
             assert ack["accepted"] is False and reason in str(ack["reason"])
-        pub = s.declare_publisher(state_key("demo", "junk"))
         for junk in (b"", b"\x01\x00", b"\x07" * 40):
-            pub.put(junk)
+            s.publish(state_key("demo", "junk"), junk)
         ack = zquery(s, goal_key("demo", "a"), {"north_m": -3.0, "east_m": 2.0})
         assert ack["accepted"] is True
         wait_for(

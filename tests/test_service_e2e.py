@@ -23,11 +23,12 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-import zenoh
 
 from guidance.ports import free_port, free_udp_base
+from guidance.service.bus import ZenohBus
 from guidance.service.records import load
 from guidance.wire import goal_key, status_key
+from guidance.zenoh_session import ZenohConfig
 from sim_bridge.scenario import check_assumptions, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,7 +69,7 @@ class Fleet:
     w_av: tuple[float, float]
     procs: dict[str, subprocess.Popen[str]] = field(default_factory=dict)
     sim: subprocess.Popen[str] | None = None
-    session: Any = None
+    bus: ZenohBus | None = None
     sim_sets: tuple[str, ...] = ()
     urls: dict[str, str] = field(default_factory=dict)
     gcs: dict[str, str] = field(default_factory=dict)
@@ -152,10 +153,7 @@ class Fleet:
             self.zports[vid] = free_port()
         for vid in self.ids:
             self.spawn(vid, arm=True)
-        conf = zenoh.Config()
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("connect/endpoints", json.dumps([self.sim_endpoint]))
-        self.session = zenoh.open(conf)
+        self.bus = ZenohBus(ZenohConfig(connect=(self.sim_endpoint,)))
 
     def spawn(self, vid: str, arm: bool) -> None:
         i = self.ids.index(vid)
@@ -176,16 +174,16 @@ class Fleet:
         )
 
     def status(self, vid: str) -> dict[str, Any]:
-        for reply in self.session.get(status_key(self.fleet, vid), timeout=1.0):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())  # type: ignore[no-any-return]
+        assert self.bus is not None
+        for reply in self.bus.query(status_key(self.fleet, vid), b"", 1.0):
+            return json.loads(reply)  # type: ignore[no-any-return]
         return {}
 
     def goal(self, vid: str, n: float, e: float) -> dict[str, Any]:
-        req = json.dumps({"north_m": n, "east_m": e})
-        for reply in self.session.get(goal_key(self.fleet, vid), payload=req, timeout=2.0):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())  # type: ignore[no-any-return]
+        assert self.bus is not None
+        req = json.dumps({"north_m": n, "east_m": e}).encode()
+        for reply in self.bus.query(goal_key(self.fleet, vid), req, 2.0):
+            return json.loads(reply)  # type: ignore[no-any-return]
         return {}
 
     def stop(self) -> dict[str, Any]:
@@ -209,9 +207,9 @@ class Fleet:
             if p is not None and p.poll() is None:
                 p.kill()
                 p.wait(5.0)
-        if self.session is not None:
-            self.session.close()
-            self.session = None
+        if self.bus is not None:
+            self.bus.close()
+            self.bus = None
 
     def all_near_goals(self, tol_m: float) -> bool:
         for vid in self.ids:

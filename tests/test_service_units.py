@@ -372,12 +372,13 @@ def test_zenoh_polled_subscription_waits_for_poll() -> None:
     import socket
 
     from guidance.service.bus import ZenohBus
+    from guidance.zenoh_session import ZenohConfig
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    a = ZenohBus(listen=[f"tcp/127.0.0.1:{port}"])
-    b = ZenohBus(connect=[f"tcp/127.0.0.1:{port}"])
+    a = ZenohBus(ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",)))
+    b = ZenohBus(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)))
     try:
         got: list[tuple[str, bytes, str]] = []
         pushed = threading.Event()

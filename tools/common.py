@@ -1,5 +1,5 @@
-"""Shared pieces of the ground-station tools: the fleet description, Zenoh sessions, queries,
-free ports, the simulator's endpoint lines and a process supervisor.
+"""Shared pieces of the ground-station tools: the fleet description, the bus and JSON queries on
+it, the simulator's endpoint lines and a process supervisor.
 
 Where a tool learns the fleet from (``FleetView``):
 
@@ -8,7 +8,8 @@ Where a tool learns the fleet from (``FleetView``):
 - ``--config FLEET.yaml [--zenoh EP[,EP]]``: a service fleet config (``config/fleet-example.yaml``);
   the endpoints default to its ``zenoh.connect``.
 
-Zenoh sessions are opened with explicit endpoints and multicast scouting off, always.
+The tools talk over ``guidance.service.bus.ZenohBus`` (the service's own bus class); every key
+comes from ``guidance.wire``.
 """
 
 from __future__ import annotations
@@ -23,13 +24,16 @@ import os
 import signal
 import subprocess
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, NoReturn
 
 from guidance.errors import ConfigError
+from guidance.service.bus import Bus, BusError, ZenohBus
 from guidance.service.config import ServiceConfig, load_service_config
+from guidance.wire import status_wildcard
+from guidance.zenoh_session import Mode, ZenohConfig
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +85,12 @@ class FleetView:
     @property
     def ids(self) -> list[str]:
         return [v.id for v in self.cfg.vehicles]
+
+    @property
+    def zenoh(self) -> ZenohConfig:
+        """The fleet config's ``zenoh`` section with the tool's endpoints: it connects and
+        never takes the services' listen endpoints."""
+        return ZenohConfig(self.connect, (), self.cfg.zenoh.multicast_scouting)
 
     def check_vehicle(self, vid: str) -> str:
         if vid not in self.ids:
@@ -195,92 +205,52 @@ def mavsdk_url(url: str) -> str:
 # ---------------------------------------------------------------------------------- zenoh
 
 
-def open_session(
-    connect: Sequence[str] = (), listen: Sequence[str] = (), mode: str = "peer"
-) -> Any:
-    """A Zenoh session with explicit endpoints and multicast scouting off."""
-    import zenoh
-
-    if not connect and not listen:
+def open_bus(zc: ZenohConfig, mode: Mode = "peer") -> ZenohBus:
+    """The service's own bus class over the one session opener (``guidance.zenoh_session``):
+    explicit endpoints, multicast scouting off, a loopback listener unless ``zc.listen`` names
+    one. Waits up to ``CONNECT_WAIT_S`` for a first link when it connects."""
+    if not zc.connect and not zc.listen:
         raise ToolError("no Zenoh endpoint: give --zenoh tcp/127.0.0.1:PORT (or --swarm DIR)")
-    conf = zenoh.Config()
     try:
-        conf.insert_json5("mode", json.dumps(mode))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        if connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        if listen:
-            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        sess = zenoh.open(conf)
-    except zenoh.ZError as exc:
-        raise ToolError(
-            f"cannot open a Zenoh session (connect={list(connect)}, listen={list(listen)}): {exc}"
-        ) from None
-    if connect:
-        # The session is open before it has a link: wait (bounded) until it has one, so a
-        # first query does not go out into an empty network.
-        deadline = time.monotonic() + CONNECT_WAIT_S
-        while time.monotonic() < deadline:
-            if list(sess.info.routers_zid()) or list(sess.info.peers_zid()):
-                break
-            time.sleep(0.02)
-    return sess
-
-
-@contextlib.contextmanager
-def session(
-    connect: Sequence[str], listen: Sequence[str] = (), mode: str = "peer"
-) -> Iterator[Any]:
-    s = open_session(connect, listen, mode)
-    try:
-        yield s
-    finally:
-        s.close()
+        return ZenohBus(zc, mode, link_wait_s=CONNECT_WAIT_S)
+    except BusError as exc:
+        raise ToolError(str(exc)) from None
 
 
 def query_json(
-    sess: Any, key: str, payload: dict[str, Any] | None, timeout_s: float, retry: bool = False
-) -> list[tuple[str, dict[str, Any]]]:
-    """All JSON object replies to a get on ``key`` (a wildcard gives one per queryable).
+    bus: Bus, key: str, payload: dict[str, Any] | None, timeout_s: float, retry: bool = False
+) -> list[dict[str, Any]]:
+    """All JSON object replies to a query on ``key`` (a wildcard gives one per queryable).
 
-    ``retry``: a get that ends without any reply (Zenoh ends it at once when it knows no
+    ``retry``: a query that ends without any reply (Zenoh ends it at once when it knows no
     matching queryable yet, e.g. just after connecting) is sent again until ``timeout_s``.
     Only for idempotent requests (a status, setting the same goal again).
     """
+    body = b"" if payload is None else json.dumps(payload, allow_nan=True).encode()
     deadline = time.monotonic() + timeout_s
     while True:
-        out = _query_once(sess, key, payload, max(0.05, deadline - time.monotonic()))
+        out = []
+        for raw in bus.query(key, body, max(0.05, deadline - time.monotonic())):
+            try:
+                obj = json.loads(raw)
+            except (ValueError, UnicodeDecodeError):
+                log.warning("%s: a reply that is not JSON was ignored", key)
+                continue
+            if isinstance(obj, dict):
+                out.append(obj)
         if out or not retry or time.monotonic() >= deadline:
             return out
         time.sleep(0.1)
 
 
-def _query_once(
-    sess: Any, key: str, payload: dict[str, Any] | None, timeout_s: float
-) -> list[tuple[str, dict[str, Any]]]:
-    body = None if payload is None else json.dumps(payload, allow_nan=True)
-    out: list[tuple[str, dict[str, Any]]] = []
-    kwargs: dict[str, Any] = {"timeout": timeout_s}
-    if body is not None:
-        kwargs["payload"] = body
-    for reply in sess.get(key, **kwargs):
-        if reply.ok is None:
-            continue
-        try:
-            obj = json.loads(reply.ok.payload.to_bytes())
-        except (ValueError, UnicodeDecodeError):
-            log.warning("%s: a reply that is not JSON was ignored", key)
-            continue
-        if isinstance(obj, dict):
-            out.append((str(reply.ok.key_expr), obj))
-    return out
-
-
-def fleet_status(sess: Any, fleet: str, timeout_s: float = 1.0) -> dict[str, dict[str, Any]]:
+def fleet_status(bus: Bus, fleet: str, timeout_s: float = 1.0) -> dict[str, dict[str, Any]]:
     """Status of every vehicle that answers ``fts/<fleet>/status/*``, by id."""
     out = {}
-    for key, st in query_json(sess, f"fts/{fleet}/status/*", None, timeout_s):
-        out[str(st.get("id") or key.rsplit("/", 1)[-1])] = st
+    for st in query_json(bus, status_wildcard(fleet), None, timeout_s):
+        if isinstance(st.get("id"), str):
+            out[st["id"]] = st
+        else:
+            log.warning("a status without an id was ignored: %.200s", st)
     return out
 
 

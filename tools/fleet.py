@@ -23,6 +23,8 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+from guidance.service.bus import Bus
+
 from .common import (
     EXIT_BAD_INPUT,
     ToolError,
@@ -31,7 +33,7 @@ from .common import (
     fleet_from_args,
     fleet_status,
     fmt,
-    open_session,
+    open_bus,
 )
 
 log = logging.getLogger(__name__)
@@ -101,24 +103,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     try:
         fleet = fleet_from_args(args)
-        sess = open_session(fleet.connect)
+        bus = open_bus(fleet.zenoh)
     except ToolError as exc:
         print(f"fts-fleet: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
         if args.once:
-            return _once(sess, fleet.name, fleet.ids, args.json, args.timeout)
-        return _live(sess, fleet.name, fleet.ids, args.rate_hz, args.timeout)
+            return _once(bus, fleet.name, fleet.ids, args.json, args.timeout)
+        return _live(bus, fleet.name, fleet.ids, args.rate_hz, args.timeout)
     finally:
-        sess.close()
+        bus.close()
 
 
-def _once(sess: Any, name: str, ids: list[str], as_json: bool, timeout_s: float) -> int:
+def _once(bus: Bus, name: str, ids: list[str], as_json: bool, timeout_s: float) -> int:
     # A vehicle that is still starting may miss one query: ask again until all answered.
     deadline = time.monotonic() + timeout_s
-    status = fleet_status(sess, name, timeout_s)
+    status = fleet_status(bus, name, timeout_s)
     while set(ids) - set(status) and time.monotonic() < deadline:
-        status.update(fleet_status(sess, name, max(0.1, deadline - time.monotonic())))
+        status.update(fleet_status(bus, name, max(0.1, deadline - time.monotonic())))
     missing = [v for v in ids if v not in status]
     if as_json:
         ordered = [status[v] for v in ids if v in status] + [
@@ -133,14 +135,14 @@ def _once(sess: Any, name: str, ids: list[str], as_json: bool, timeout_s: float)
     return EXIT_OK
 
 
-def _live(sess: Any, name: str, ids: list[str], rate_hz: float, timeout_s: float) -> int:
+def _live(bus: Bus, name: str, ids: list[str], rate_hz: float, timeout_s: float) -> int:
     stop = threading.Event()
     period = 1.0 / rate_hz
     tty = sys.stdout.isatty()
     next_t = time.monotonic()
     try:
         while not stop.is_set():
-            status = fleet_status(sess, name, min(timeout_s, period))
+            status = fleet_status(bus, name, min(timeout_s, period))
             stamp = time.strftime("%H:%M:%S")
             answered = sum(v in status for v in ids)
             text = render_table(

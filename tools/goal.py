@@ -27,11 +27,11 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import yaml
 
-from guidance.service.config import goal_spacing_problems
+from guidance.service.bus import Bus
+from guidance.service.goals import Goal, GoalCheck, check_goal
 from guidance.wire import goal_key
 
 from .common import (
@@ -42,14 +42,13 @@ from .common import (
     add_fleet_args,
     fleet_from_args,
     fleet_status,
-    open_session,
+    open_bus,
     query_json,
 )
 
 log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_REFUSED, EXIT_NO_ANSWER = 0, 2, 3
-Goal = tuple[float, float]
 
 
 def _number(text: str) -> float:
@@ -99,28 +98,19 @@ def goals_from_file(path: str | Path) -> dict[str, Goal]:
 
 def check_goals(
     fleet: FleetView, goals: dict[str, Goal], current: dict[str, Goal]
-) -> dict[str, tuple[bool, list[str]]]:
-    """Per vehicle: (hard problem?, texts). Hard: not finite, outside the geofence. Soft:
-    Assumption 3 against the other new goals and the others' current goals."""
+) -> dict[str, GoalCheck]:
+    """Per vehicle, the service's own rules (``guidance.service.goals``) against the other new
+    goals and the others' current goals. A goal that is not finite is bad input (ToolError)."""
     cfg = fleet.cfg
-    g = cfg.fleet.geofence
-    out: dict[str, tuple[bool, list[str]]] = {}
-    for vid, (n, e) in goals.items():
+    out: dict[str, GoalCheck] = {}
+    for vid, goal in goals.items():
         fleet.check_vehicle(vid)
-        if not (math.isfinite(n) and math.isfinite(e)):
-            raise ToolError(f"goal of {vid} ({n}, {e}) is not finite")
-        if not g.contains(n, e):
-            out[vid] = (
-                True,
-                [
-                    f"goal ({n:g}, {e:g}) is outside the geofence north [{g.north_min_m:g}, "
-                    f"{g.north_max_m:g}] east [{g.east_min_m:g}, {g.east_max_m:g}]"
-                ],
-            )
-            continue
         others = {k: v for k, v in current.items() if k != vid and k not in goals}
         others.update({k: v for k, v in goals.items() if k != vid})
-        out[vid] = (False, goal_spacing_problems((n, e), others, cfg.law.R_c))
+        check = check_goal(goal, others, cfg.fleet.geofence, cfg.law.R_c)
+        if check.broken == "finite":
+            raise ToolError(f"{vid}: {check.reason(strict_spacing=True)}")
+        out[vid] = check
     return out
 
 
@@ -162,22 +152,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         fleet = fleet_from_args(args)
         for vid in goals:
             fleet.check_vehicle(vid)
-        sess = open_session(fleet.connect)
+        bus = open_bus(fleet.zenoh)
     except ToolError as exc:
         print(f"fts-goal: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        return _send(sess, fleet, goals, args.strict, args.timeout, not args.no_check)
+        return _send(bus, fleet, goals, args.strict, args.timeout, not args.no_check)
     except ToolError as exc:
         print(f"fts-goal: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     finally:
-        sess.close()
+        bus.close()
 
 
-def _current_goals(sess: Any, fleet: FleetView, timeout_s: float) -> dict[str, Goal]:
+def _current_goals(bus: Bus, fleet: FleetView, timeout_s: float) -> dict[str, Goal]:
     cur = {v.id: v.goal_m for v in fleet.cfg.vehicles}
-    for vid, st in fleet_status(sess, fleet.name, min(timeout_s, 1.0)).items():
+    for vid, st in fleet_status(bus, fleet.name, min(timeout_s, 1.0)).items():
         g = st.get("goal") or {}
         try:
             cur[vid] = (float(g["north_m"]), float(g["east_m"]))
@@ -187,26 +177,26 @@ def _current_goals(sess: Any, fleet: FleetView, timeout_s: float) -> dict[str, G
 
 
 def _send(
-    sess: Any, fleet: FleetView, goals: dict[str, Goal], strict: bool, timeout_s: float, check: bool
+    bus: Bus, fleet: FleetView, goals: dict[str, Goal], strict: bool, timeout_s: float, check: bool
 ) -> int:
-    checks = check_goals(fleet, goals, _current_goals(sess, fleet, timeout_s))
+    checks = check_goals(fleet, goals, _current_goals(bus, fleet, timeout_s))
     refused = no_answer = 0
     for vid, (n, e) in goals.items():
-        hard, problems = checks[vid]
-        if check and (hard or (problems and strict)):
+        verdict = checks[vid]
+        if check and not verdict.accepted(strict):
             refused += 1
-            print(f"{vid}: refused (not sent): {'; '.join(problems)}")
+            print(f"{vid}: refused (not sent): {verdict.reason(strict)}")
             continue
-        for p in problems:
+        for p in verdict.problems:
             print(f"{vid}: warning: {p}", file=sys.stderr)
         replies = query_json(
-            sess, goal_key(fleet.name, vid), {"north_m": n, "east_m": e}, timeout_s, retry=True
+            bus, goal_key(fleet.name, vid), {"north_m": n, "east_m": e}, timeout_s, retry=True
         )
         if not replies:
             no_answer += 1
             print(f"{vid}: no answer within {timeout_s:g} s (is its fts-guidance running?)")
             continue
-        _, reply = replies[0]
+        reply = replies[0]
         reason = str(reply.get("reason", ""))
         if reply.get("accepted") is True:
             print(f"{vid}: accepted goal ({n:g}, {e:g}): {reason}")

@@ -50,6 +50,7 @@ import yaml
 
 from guidance.errors import ConfigError
 from guidance.ports import free_port, free_udp_base
+from guidance.zenoh_session import ZenohConfig
 from sim_bridge.mavsim.config import SimConfig
 from sim_bridge.metrics import write_json_atomic
 from sim_bridge.scenario import Scenario, load_scenario
@@ -62,7 +63,7 @@ from .common import (
     fleet_status,
     fmt,
     mavsdk_url,
-    open_session,
+    open_bus,
     parse_sim_line,
 )
 from .fleet import render_table
@@ -305,7 +306,7 @@ class Swarm:
             stale.unlink(missing_ok=True)  # a failed run must not leave an old result behind
         port = free_port()
         router = f"tcp/127.0.0.1:{port}"
-        self.router = open_session(listen=[router], mode="router")
+        self.router = open_bus(ZenohConfig(listen=(router,)), mode="router")
         arrived: list[str] = []
         try:
             with self.sup:

@@ -30,8 +30,9 @@ import numpy as np
 import yaml
 
 from ..ports import free_port
-from ..wire import KIND_VEHICLE, NeighbourState, state_key, status_key
-from .bus import cmd_key
+from ..wire import KIND_VEHICLE, NeighbourState, cmd_key, state_key, status_key
+from ..zenoh_session import ZenohConfig
+from .bus import ZenohBus
 from .fakeap import DEFAULT_ORIGIN as O
 from .fakeap import MiniAutopilot
 
@@ -61,19 +62,9 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _zenoh(listen: str) -> Any:
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    return zenoh.open(conf)
-
-
-def _status(session: Any) -> dict[str, Any]:
-    for reply in session.get(status_key("bench", "me"), timeout=0.5):
-        if reply.ok is not None:
-            return json.loads(reply.ok.payload.to_bytes())  # type: ignore[no-any-return]
+def _status(bus: ZenohBus) -> dict[str, Any]:
+    for reply in bus.query(status_key("bench", "me"), b"", 0.5):
+        return json.loads(reply)  # type: ignore[no-any-return]
     return {}
 
 
@@ -82,7 +73,7 @@ def _case(
 ) -> tuple[list[float], float | None, dict[str, Any]]:
     udp = free_port(socket.SOCK_DGRAM)
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    session = _zenoh(endpoint)
+    bus = ZenohBus(ZenohConfig(listen=(endpoint,)))
     ap = MiniAutopilot(f"udpout:127.0.0.1:{udp}", rate_hz=RATE_HZ, pos_ned_m=(0.0, 0.0, -ALT_M))
     ap.send_positions = False  # the bench sends them, one at a time, from a fixed position
     ap.step_once = lambda dt_s: None  # type: ignore[method-assign]
@@ -111,17 +102,17 @@ def _case(
             ang = rng.uniform(0, 2 * np.pi, k)
             rad = rng.uniform(40.0, 95.0, k)
             nb = np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
-            pubs = [session.declare_publisher(state_key("bench", f"n{j}")) for j in range(k)]
+            keys = [state_key("bench", f"n{j}") for j in range(k)]
             seq = 0
 
             def publish_neighbours() -> None:
                 nonlocal seq
                 seq += 1
                 now = time.time()
-                for j, pub in enumerate(pubs):
+                for j, key in enumerate(keys):
                     st = NeighbourState(f"n{j}", KIND_VEHICLE, seq, now, nb[j, 0], nb[j, 1],
                                         -ALT_M, 0.5, -0.5)  # fmt: skip
-                    pub.put(st.encode())
+                    bus.publish(key, st.encode())
 
             def send(tag: int) -> float:
                 ap.pos = [0.0, 0.0, -ALT_M + tag * 1e-4]  # v_down tag: see on_setpoint
@@ -138,12 +129,12 @@ def _case(
                 send(tag)
                 tag = tag % 400 + 1
                 time.sleep(1.0 / RATE_HZ)
-                if tag % 25 == 0 and _status(session).get("active"):
+                if tag % 25 == 0 and _status(bus).get("active"):
                     break
             else:
                 raise RuntimeError(f"fts-guidance did not engage (exit {proc.poll()})")
-            for _reply in session.get(cmd_key("bench", "me"), payload=b'{"cmd": "reset_stats"}'):
-                pass  # the service's own latency window starts here
+            # the service's own latency window starts here
+            bus.query(cmd_key("bench", "me"), b'{"cmd": "reset_stats"}', 10.0)
             sent: dict[int, float] = {}
             lat: list[float] = []
             cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
@@ -162,7 +153,7 @@ def _case(
                             lat.append((t_arr - sent.pop(t_tag)) * 1e6)
                             del arrivals[t_tag]
             cpu = (_cpu_s(proc.pid) - cpu0) / (time.monotonic() - wall0) if measure_cpu else None
-            inside = _status(session).get("loop_latency_us") or {}
+            inside = _status(bus).get("loop_latency_us") or {}
             return lat, cpu, inside
         finally:
             proc.terminate()
@@ -172,7 +163,7 @@ def _case(
                 proc.kill()
                 proc.wait(5.0)
             ap.close()
-            session.close()
+            bus.close()
 
 
 def run(quick: bool = False) -> dict[str, Any]:

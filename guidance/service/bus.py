@@ -4,40 +4,29 @@ What the service needs: publish bytes on a key, subscribe to a key expression wi
 answer queries on a key (request bytes -> reply bytes). Callbacks run on the transport's
 thread and must only decode and store (latest value wins), never block; a polled subscription
 queues its samples inside the transport until ``poll()`` (the control tick's thread). Keys come from
-``guidance.wire``; the command key ``fts/<fleet>/cmd/<id>`` is the service's own (below).
+``guidance.wire``; sessions are opened by ``guidance.zenoh_session.open_session`` (the one place).
+The ground-station tools talk through ``ZenohBus`` too.
 """
 
 from __future__ import annotations
 
 import fnmatch
-import json
 import logging
 import threading
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any, Protocol
 
-from ..errors import GuidanceError
-from ..wire import check_chunk
+from ..wire import cmd_key as cmd_key  # re-exported: the service's modules import it from here
+from ..wire import goal_wildcard as goal_wildcard
+from ..zenoh_session import BusError as BusError
+from ..zenoh_session import Mode, ZenohConfig, open_session
 
 log = logging.getLogger(__name__)
 
 SampleHandler = Callable[[str, bytes], None]
 QueryHandler = Callable[[str, bytes], bytes]
 POLL_CAPACITY = 4096  # samples a polled subscription holds between polls (the oldest go first)
-
-
-class BusError(GuidanceError, ConnectionError):
-    """The bus cannot be opened (bad endpoint, nothing listening); names the endpoints."""
-
-
-def cmd_key(fleet: str, vehicle_id: str) -> str:
-    """Operator commands to one vehicle's service: JSON {"cmd": "engage" | "hold" | ...}."""
-    return f"fts/{check_chunk('fleet', fleet)}/cmd/{check_chunk('id', vehicle_id)}"
-
-
-def goal_wildcard(fleet: str) -> str:
-    return f"fts/{check_chunk('fleet', fleet)}/goal/*"
 
 
 class Bus(Protocol):
@@ -55,29 +44,14 @@ class Bus(Protocol):
 
 
 class ZenohBus:
-    """A Zenoh session (peer mode) with explicit endpoints; multicast scouting off by default."""
+    """The ``Bus`` over a Zenoh session opened by ``open_session`` (explicit endpoints, loopback
+    listener unless ``listen`` is given, multicast scouting off); ``BusError`` if it cannot."""
 
-    def __init__(
-        self,
-        connect: Sequence[str] = (),
-        listen: Sequence[str] = (),
-        multicast_scouting: bool = False,
-    ) -> None:
+    def __init__(self, zc: ZenohConfig, mode: Mode = "peer", link_wait_s: float = 0.0) -> None:
         import zenoh
 
         self._zenoh = zenoh
-        conf = zenoh.Config()
-        try:
-            conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
-            if connect:
-                conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-            if listen:
-                conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-            self._session: Any = zenoh.open(conf)
-        except zenoh.ZError as exc:
-            raise BusError(
-                f"zenoh: cannot open session (connect={list(connect)}, listen={list(listen)}): {exc}"
-            ) from None
+        self._session: Any = open_session(zc, mode, link_wait_s)
         self._keep: list[Any] = []
         self._polled: list[tuple[str, Any, SampleHandler]] = []
         self._poll_lock = threading.Lock()
@@ -143,8 +117,10 @@ class ZenohBus:
         self._keep.append(self._session.declare_queryable(key, cb))
 
     def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]:
+        """The payloads of every successful reply (a wildcard: one per queryable) within
+        ``timeout_s``; ``b""``: a query without a payload."""
         out = []
-        for reply in self._session.get(key, payload=payload, timeout=timeout_s):
+        for reply in self._session.get(key, payload=payload or None, timeout=timeout_s):
             if reply.ok is not None:
                 out.append(reply.ok.payload.to_bytes())
         return out
@@ -156,7 +132,14 @@ class ZenohBus:
             except self._zenoh.ZError:
                 pass
         self._keep.clear()
+        self._pubs.clear()
         self._session.close()
+
+    def __enter__(self) -> ZenohBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 class MemoryHub:

@@ -15,6 +15,7 @@ Exit codes (scripts rely on them):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import signal
 import sys
@@ -106,9 +107,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         listen = _split(args.listen)
         try:
             bus = ZenohBus(
-                cfg.zenoh.connect if connect is None else connect,
-                cfg.zenoh.listen if listen is None else listen,
-                cfg.zenoh.multicast_scouting,
+                dataclasses.replace(
+                    cfg.zenoh,
+                    connect=cfg.zenoh.connect if connect is None else connect,
+                    listen=cfg.zenoh.listen if listen is None else listen,
+                )
             )
         except BusError as exc:
             log.error("%s", exc)

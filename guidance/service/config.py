@@ -27,6 +27,7 @@ from ..geo import GeoPoint
 from ..params import LawParams
 from ..sensing import SENSING_MODELS
 from ..wire import WireError, check_chunk
+from ..zenoh_session import ZenohConfig
 
 
 @dataclass(frozen=True)
@@ -76,13 +77,6 @@ class VehicleConfig:
     goal_m: tuple[float, float]  # initial goal (north, east), fleet frame
     origin_offset_m: tuple[float, float, float] | None = None
     target_system: int = 0  # autopilot MAVLink sysid; 0: take the first autopilot heard
-
-
-@dataclass(frozen=True)
-class ZenohConfig:
-    connect: tuple[str, ...] = ()
-    listen: tuple[str, ...] = ()
-    multicast_scouting: bool = False
 
 
 @dataclass(frozen=True)
@@ -248,20 +242,6 @@ def eps_s_warnings(cfg: ServiceConfig) -> list[str]:
             "the safety guarantee (Thm 5) does not hold for this sensing"
         ]
     return []
-
-
-def goal_spacing_problems(
-    goal_m: tuple[float, float], others: dict[str, tuple[float, float]], R_c: float
-) -> list[str]:
-    """Assumption 3: goals pairwise >= 2 R_c apart. Returns one text per violation."""
-    out = []
-    for vid, (n, e) in sorted(others.items()):
-        d = math.hypot(goal_m[0] - n, goal_m[1] - e)
-        if d < 2.0 * R_c:
-            out.append(
-                f"goal is {d:.1f} m from {vid}'s goal, Assumption 3 wants >= 2 R_c = {2 * R_c:g} m"
-            )
-    return out
 
 
 def load_service_config(

@@ -28,14 +28,17 @@ from ..sensing import SensingError
 from ..wire import (
     KIND_VEHICLE,
     NeighbourState,
+    cmd_key,
     goal_key,
+    goal_wildcard,
     state_key,
     state_wildcard,
     status_key,
 )
-from .bus import Bus, cmd_key, goal_wildcard
-from .config import ServiceConfig, goal_spacing_problems
+from .bus import Bus
+from .config import ServiceConfig
 from .controller import Controller, TickResult
+from .goals import check_goal
 from .link import (
     MSG_ID_AUTOPILOT_VERSION,
     MSG_ID_GPS_GLOBAL_ORIGIN,
@@ -283,20 +286,11 @@ class Service:
             self.other_goals[vid] = (n, e)
 
     def validate_goal(self, north_m: float, east_m: float) -> tuple[bool, str]:
-        if not (math.isfinite(north_m) and math.isfinite(east_m)):
-            return False, f"goal ({north_m}, {east_m}) is not finite"
-        if not self.cfg.fleet.geofence.contains(north_m, east_m):
-            g = self.cfg.fleet.geofence
-            return False, (
-                f"goal ({north_m:g}, {east_m:g}) is outside the geofence north "
-                f"[{g.north_min_m:g}, {g.north_max_m:g}] east [{g.east_min_m:g}, {g.east_max_m:g}]"
-            )
-        problems = goal_spacing_problems(
-            (north_m, east_m), dict(self.other_goals), self.cfg.law.R_c
-        )
-        if problems and self.cfg.fleet.strict_goal_spacing:
-            return False, "; ".join(problems)
-        return True, ("warning: " + "; ".join(problems)) if problems else "ok"
+        c = self.cfg
+        others = dict(self.other_goals)  # a copy: the bus threads update it
+        check = check_goal((north_m, east_m), others, c.fleet.geofence, c.law.R_c)
+        strict = c.fleet.strict_goal_spacing
+        return check.accepted(strict), check.reason(strict)
 
     def set_goal(self, north_m: float, east_m: float) -> tuple[bool, str]:
         ok, reason = self.validate_goal(north_m, east_m)

@@ -28,6 +28,7 @@ from typing import Any
 
 from guidance.config import apply_overrides, build
 from guidance.errors import ConfigError
+from guidance.zenoh_session import BusError
 
 from .config import SimConfig
 from .server import SimServer, builtin_world
@@ -118,14 +119,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     server = SimServer(world, cfg, record_dir=args.record)
     try:
         server.open()
+    except BusError as exc:  # before OSError: a BusError is a ConnectionError
+        print(f"fts-sim: cannot open the Zenoh session: {exc}", file=sys.stderr)
+        return EXIT_ZENOH
     except OSError as exc:
         print(f"fts-sim: {exc}", file=sys.stderr)
         return EXIT_PORT
-    except Exception as exc:  # zenoh raises its own ZError type on a bad endpoint
-        if cfg.zenoh and type(exc).__module__.startswith("zenoh"):
-            print(f"fts-sim: cannot open the Zenoh session: {exc}", file=sys.stderr)
-            return EXIT_ZENOH
-        raise
     try:
         for e in server.endpoints():
             print(endpoint_line(e))

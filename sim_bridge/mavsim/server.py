@@ -12,7 +12,6 @@ origin); GPS_GLOBAL_ORIGIN / HOME_POSITION carry the home's lat/lon.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import random
@@ -30,6 +29,7 @@ from numpy.typing import NDArray
 from guidance.geo import GeoPoint, ned_to_geodetic, origin_offset_ned
 from guidance.params import LawParams
 from guidance.wire import KIND_OBSTACLE, NeighbourState, state_key
+from guidance.zenoh_session import ZenohConfig, open_session
 from sim_bridge.metrics import metrics_dict, write_json_atomic, write_npz_atomic
 from sim_bridge.plant import Plant
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec, WindSpec
@@ -224,16 +224,8 @@ class SimServer:
                 pass
 
     def _open_zenoh(self) -> None:
-        import zenoh
-
-        zc = zenoh.Config()
-        zc.insert_json5("mode", '"peer"')
-        zc.insert_json5("scouting/multicast/enabled", "false")
-        if self.cfg.zenoh_listen:
-            zc.insert_json5("listen/endpoints", json.dumps(list(self.cfg.zenoh_listen)))
-        if self.cfg.zenoh_connect:
-            zc.insert_json5("connect/endpoints", json.dumps(list(self.cfg.zenoh_connect)))
-        self._zenoh = zenoh.open(zc)
+        zc = ZenohConfig(connect=self.cfg.zenoh_connect, listen=self.cfg.zenoh_listen)
+        self._zenoh = open_session(zc)  # BusError names the endpoints
         self._zpubs = [
             self._zenoh.declare_publisher(state_key(self.cfg.fleet, o.id))
             for o in self.world.obstacles
