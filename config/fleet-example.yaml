@@ -17,7 +17,7 @@ vehicles:                          # origin_offset_m: null -> from GPS_GLOBAL_OR
 
 zenoh:
   connect: []                      # e.g. [tcp/127.0.0.1:7447]; --zenoh overrides
-  listen: []
+  listen: []                       # none: loopback only (tcp/127.0.0.1:0); other hosts need an address
   multicast_scouting: false
 
 rates:

@@ -9,8 +9,8 @@ Goals are (north, east) [m] in the fleet frame. ``goals.yaml``::
       a0: [120.0, -40.0]
       a1: [-80.0, 150.0]
 
-Checked here before anything is sent: finite numbers, a known vehicle, inside the fleet's
-geofence, and Assumption 3 (goals pairwise >= 2 R_c apart, against the other new goals and the
+Checked here before anything is sent, with the service's own rules (``guidance.service.goals``):
+finite numbers, a known vehicle, inside the fleet's geofence, and Assumption 3 (goals pairwise >= 2 R_c apart, against the other new goals and the
 goals the other vehicles report now): a warning, or a refusal with ``--strict``. Each goal is
 then sent (``--no-check``: sent even if a local check fails) to the vehicle's goal queryable (``fts/<fleet>/goal/<id>``) and its reply printed;
 the service checks again (its own config decides strictness there).
