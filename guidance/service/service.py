@@ -26,9 +26,9 @@ from typing import Any
 from ..errors import GuidanceError
 from ..exitcodes import ExitCode
 from ..law import Law, flag_names, make_law, warm_up
-from ..wire import goal_key, state_wildcard, status_key
+from ..wire import cmd_key, goal_key, goal_wildcard, state_wildcard, status_key
 from . import api
-from .bus import Bus, cmd_key, goal_wildcard
+from .bus import Bus
 from .config import ServiceConfig
 from .controller import Controller
 from .link import CommandAck, Event, Heartbeat, Link, Origin, PositionSample, Version
