@@ -46,7 +46,7 @@ neighbours:                        # staleness rule, docs/service.md
 
 sensing: {model: uniform, pos_bound_m: 2.0, vel_bound_mps: 2.0, seed: 0}
 
-records: {dir: runs/service}
+records: {dir: runs/service, flush_hz: 1.0}
 
 link:
   type_mask: auto                  # auto: 1031 (vel + accel); ArduCopter < 4.1: 3527 (vel only)

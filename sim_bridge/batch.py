@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from guidance.law import FLAG_NAMES, ControlMemory, make_law, warm_up
@@ -30,32 +29,23 @@ from guidance.neighbours import find_neighbours, gather
 from guidance.observer import ObserverState
 from guidance.sensing import SensingError
 
-from .metrics import metrics_dict, write_json_atomic, write_npz_atomic
+from .metrics import metrics_dict, write_json_atomic
 from .plant import Plant
 from .scenario import Scenario, Violation, check_assumptions
+from .trajectory import Trajectory, pair_minima
 
 F64 = NDArray[np.float64]
 
 
 @dataclass
 class RunResult:
-    """Recorded run. Arrays at the record rate: t_s (T,), pos_a_m (T, N, 2), pos_b_m (T, M, 2),
-    r_hat_m, u_hat_mps, u_true_mps, u_id_mps, accel_mps2 (T, N, 2), speed_mps (T, N),
-    wind_goal_dev_mps (T, N) = |w(r_g, t) - w_av|, min_sep_m (T,) (smallest true distance
-    involving a class-A agent since the previous record)."""
+    """A finished run: its record (``trajectory``, source fts-scenario, at the record rate) and
+    what metrics.json reports. min_sep_aa_m / min_sep_ab_m: smallest true distance between
+    class-A agents / class A and class B, over the pairs within R_c at a tick, at every plant
+    step (inf: no pair ever within R_c)."""
 
     scenario: Scenario
-    t_s: F64
-    pos_a_m: F64
-    pos_b_m: F64
-    r_hat_m: F64
-    u_hat_mps: F64
-    u_true_mps: F64
-    u_id_mps: F64
-    accel_mps2: F64
-    speed_mps: F64
-    wind_goal_dev_mps: F64
-    min_sep_m: F64
+    trajectory: Trajectory
     min_sep_aa_m: float
     min_sep_ab_m: float
     final_goal_error_m: F64
@@ -66,25 +56,6 @@ class RunResult:
     agent_steps: int
     guard_ticks: dict[str, int]
     violations: list[Violation] = field(default_factory=list)
-    obstacle_ids: tuple[str, ...] = ()
-
-
-@njit(cache=True)
-def _pair_minima(
-    pos_a: F64, pos_b: F64, ii: NDArray[np.int64], jj: NDArray[np.int64], n: int
-) -> tuple[float, float]:
-    """Smallest distance over pairs (agent ii[k], body jj[k]): (among agents, agent to class-B)."""
-    aa = math.inf
-    ab = math.inf
-    for k in range(ii.shape[0]):
-        i, j = ii[k], jj[k]
-        if j < n:
-            d = math.hypot(pos_a[i, 0] - pos_a[j, 0], pos_a[i, 1] - pos_a[j, 1])
-            aa = min(aa, d)
-        else:
-            d = math.hypot(pos_a[i, 0] - pos_b[j - n, 0], pos_a[i, 1] - pos_b[j - n, 1])
-            ab = min(ab, d)
-    return aa, ab
 
 
 def _goals_clear(pos_b: F64, goals: F64, radius_m: float) -> bool:
@@ -97,8 +68,9 @@ def _goals_clear(pos_b: F64, goals: F64, radius_m: float) -> bool:
 
 
 class SeparationTracker:
-    """Smallest true distance over the pairs (agent ii, body jj) listed at the tick; bodies
-    0..n-1 are class-A agents, n.. class-B."""
+    """Smallest true distance over the pairs (agent ii, body jj) listed at the tick (bodies
+    0..n-1 are class-A agents, n.. class-B), by ``sim_bridge.trajectory.pair_minima``, over
+    the positions handed to ``update`` (the tick's, then the plant steps' until the next)."""
 
     def __init__(self, n: int) -> None:
         self.n = n
@@ -107,18 +79,19 @@ class SeparationTracker:
         self._interval = math.inf
         self._ii = np.zeros(0, np.int64)
         self._jj = np.zeros(0, np.int64)
-        self._aa = np.zeros(0, bool)
 
     def pairs(self, ii: NDArray[np.int64], jj: NDArray[np.int64]) -> None:
-        self._ii, self._jj, self._aa = ii, jj, jj < self.n
+        self._ii, self._jj = ii.astype(np.int64), jj.astype(np.int64)
 
     def update(self, pos_a: F64, pos_b: F64) -> None:
+        """pos_a (S, N, 2), pos_b (S, M, 2): S instants."""
         if self._ii.size == 0:
             return
-        aa, ab = _pair_minima(pos_a, pos_b, self._ii, self._jj, self.n)
-        self.min_aa = min(self.min_aa, aa)
-        self.min_ab = min(self.min_ab, ab)
-        self._interval = min(self._interval, aa, ab)
+        aa, ab = pair_minima(pos_a, pos_b, self._ii, self._jj)
+        a, b = float(aa.min()), float(ab.min())
+        self.min_aa = min(self.min_aa, a)
+        self.min_ab = min(self.min_ab, b)
+        self._interval = min(self._interval, a, b)
 
     def take_interval(self) -> float:
         v, self._interval = self._interval, math.inf
@@ -164,6 +137,8 @@ def run_scenario(
     tol = sc.tolerance_m
     last_out = np.zeros(n)  # last time each agent was outside the tolerance
     seps = SeparationTracker(n)
+    sub_a = np.zeros((sub, n, 2))  # positions at the plant steps of one control period
+    sub_b = np.zeros((sub, m, 2))
     rec: dict[str, list[F64]] = {
         k: [] for k in ("t", "pa", "pb", "rh", "uh", "ut", "uid", "acc", "spd", "wg", "ms")
     }
@@ -198,7 +173,7 @@ def run_scenario(
         jj = idx[ii, kk]
 
         seps.pairs(ii, jj)
-        seps.update(plant.pos_m, pos_b)
+        seps.update(plant.pos_m[None], pos_b[None])
         err = np.hypot(*(plant.pos_m - goals).T)
         last_out[err > tol] = t
 
@@ -231,10 +206,11 @@ def run_scenario(
         for s in range(sub):
             ts = t + s * h
             plant.step(vel_sp, acc_sp, wind(plant.pos_m, ts), h)
+            sub_a[s] = plant.pos_m
             if m:
                 # class-B bodies between ticks: their exact state (cheap for these motions)
-                pos_b, _ = obst.state(ts + h)
-            seps.update(plant.pos_m, pos_b)
+                sub_b[s] = obst.state(ts + h)[0]
+        seps.update(sub_a, sub_b)
 
     wall = time.perf_counter() - wall0
     values = np.arange(flag_hist.size)
@@ -246,11 +222,19 @@ def run_scenario(
     def stack(key: str) -> F64:
         return np.asarray(np.stack(rec[key]), dtype=np.float64)
 
-    return RunResult(
-        scenario=sc,
+    traj = Trajectory(
+        source="fts-scenario",
         t_s=stack("t"),
         pos_a_m=stack("pa"),
         pos_b_m=stack("pb") if m else np.zeros((len(rec["t"]), 0, 2)),
+        min_sep_m=stack("ms"),
+        goals_m=goals,
+        agent_ids=tuple(a.id for a in sc.agents),
+        obstacle_ids=tuple(obst.ids),
+        d_m=p.d_m,
+        d_s=p.d_s,
+        R_c=p.R_c,
+        Delta_e=p.Delta_e,
         r_hat_m=stack("rh"),
         u_hat_mps=stack("uh"),
         u_true_mps=stack("ut"),
@@ -258,7 +242,11 @@ def run_scenario(
         accel_mps2=stack("acc"),
         speed_mps=stack("spd"),
         wind_goal_dev_mps=stack("wg"),
-        min_sep_m=stack("ms"),
+        starts_m=sc.starts(),
+    )
+    return RunResult(
+        scenario=sc,
+        trajectory=traj,
         min_sep_aa_m=seps.min_aa,
         min_sep_ab_m=seps.min_ab,
         final_goal_error_m=final_err,
@@ -271,7 +259,6 @@ def run_scenario(
             name: int(c) for name, c in zip(FLAG_NAMES.values(), guard_counts, strict=True)
         },
         violations=check_assumptions(sc),
-        obstacle_ids=obst.ids,
     )
 
 
@@ -280,7 +267,7 @@ def result_metrics(res: RunResult) -> dict[str, Any]:
     return metrics_dict(
         scenario=sc.name,
         n_class_a=len(sc.agents),
-        n_class_b=len(res.obstacle_ids),
+        n_class_b=res.trajectory.n_b,
         d_m=sc.law.d_m,
         Delta_e=sc.law.Delta_e,
         tolerance_m=sc.tolerance_m,
@@ -298,30 +285,8 @@ def result_metrics(res: RunResult) -> dict[str, Any]:
 
 
 def save_run(res: RunResult, out_dir: str | Path) -> Path:
-    """Write DIR/metrics.json and DIR/trajectories.npz; returns DIR."""
+    """Write DIR/metrics.json and DIR/trajectories.npz (``Trajectory.save``); returns DIR."""
     d = Path(out_dir)
-    sc = res.scenario
-    write_npz_atomic(
-        d / "trajectories.npz",
-        t_s=res.t_s,
-        pos_a_m=res.pos_a_m,
-        pos_b_m=res.pos_b_m,
-        r_hat_m=res.r_hat_m,
-        u_hat_mps=res.u_hat_mps,
-        u_true_mps=res.u_true_mps,
-        u_id_mps=res.u_id_mps,
-        accel_mps2=res.accel_mps2,
-        speed_mps=res.speed_mps,
-        wind_goal_dev_mps=res.wind_goal_dev_mps,
-        min_sep_m=res.min_sep_m,
-        goals_m=sc.goals(),
-        agent_ids=np.array([a.id for a in sc.agents]),
-        obstacle_ids=np.array(res.obstacle_ids, dtype=str),
-        d_m=sc.law.d_m,
-        d_s=sc.law.d_s,
-        R_c=sc.law.R_c,
-        Delta_e=sc.law.Delta_e,
-        w_av=np.array(sc.law.w_av),
-    )
+    res.trajectory.save(d)
     write_json_atomic(d / "metrics.json", result_metrics(res))
     return d

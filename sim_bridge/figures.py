@@ -1,7 +1,9 @@
 """Figures of a run directory like the paper's (issue 3 item 6, SPEC section 11).
 
-Input: ``RUN_DIR/trajectories.npz`` (``sim_bridge.batch.save_run``) and, if present,
-``RUN_DIR/metrics.json``. Output (PNG, one file each, written atomically):
+Input: ``RUN_DIR/trajectories.npz``, the one trajectory record (``sim_bridge.trajectory``,
+written by fts-scenario, fts-sim, fts-swarm or ``guidance.service.records``) and, if present,
+``RUN_DIR/metrics.json``. ``panel_data`` is what each panel plots (a panel whose data the
+record does not have says so). Output (PNG, one file each, written atomically):
 
 - ``min_distance.png``: smallest true distance involving a class-A agent vs time, with d_m
   and d_s (paper Figs 5, 7, 17).
@@ -38,6 +40,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .trajectory import FILE_NAME, Trajectory, TrajectoryError
+
 log = logging.getLogger(__name__)
 
 F64 = NDArray[np.float64]
@@ -68,65 +72,24 @@ class FiguresError(ValueError):
 
 @dataclass(frozen=True)
 class RunData:
-    """A run read back from disk. Shapes: t_s (T,), pos_a_m (T, N, 2), pos_b_m (T, M, 2),
-    r_hat_m, u_hat_mps, u_true_mps, u_id_mps, accel_mps2 (T, N, 2), speed_mps and
-    wind_goal_dev_mps (T, N), min_sep_m (T,), goals_m (N, 2); (north, east) [m]."""
+    """A run to plot: its record (``sim_bridge.trajectory.Trajectory``; values beyond HUGE
+    turned to NaN), a name, and the final goal error per class-A agent (N,) [m]."""
 
     name: str
-    t_s: F64
-    pos_a_m: F64
-    pos_b_m: F64
-    r_hat_m: F64
-    u_hat_mps: F64
-    u_true_mps: F64
-    u_id_mps: F64
-    accel_mps2: F64
-    speed_mps: F64
-    wind_goal_dev_mps: F64
-    min_sep_m: F64
-    goals_m: F64
-    agent_ids: tuple[str, ...]
-    obstacle_ids: tuple[str, ...]
-    d_m: float
-    d_s: float
-    R_c: float
-    Delta_e: float
+    traj: Trajectory
     final_goal_error_m: F64
 
     @property
     def n_a(self) -> int:
-        return int(self.pos_a_m.shape[1])
+        return self.traj.n_a
 
     @property
     def n_b(self) -> int:
-        return int(self.pos_b_m.shape[1])
+        return self.traj.n_b
 
     @property
     def n_t(self) -> int:
-        return int(self.t_s.shape[0])
-
-
-def _scalar(z: Any, key: str) -> float:
-    if key not in z:
-        return math.nan
-    try:
-        return float(np.asarray(z[key], dtype=np.float64).reshape(-1)[0])
-    except (ValueError, TypeError, IndexError):
-        return math.nan
-
-
-def _array(z: Any, key: str, shape: tuple[int, ...], path: Path) -> F64:
-    """``z[key]`` as float64 of ``shape``; NaN-filled if absent; FiguresError if misshapen."""
-    if key not in z:
-        log.info("%s: no %s, plotted as missing", path, key)
-        return np.full(shape, np.nan)
-    try:
-        a = np.asarray(z[key], dtype=np.float64)
-    except (ValueError, TypeError) as exc:
-        raise FiguresError(f"{path}: {key} is not numeric ({exc})") from exc
-    if a.shape != shape:
-        raise FiguresError(f"{path}: {key} has shape {a.shape}, expected {shape}")
-    return _sane(a, key, path)
+        return self.traj.n_t
 
 
 def _sane(a: F64, key: str, path: Path) -> F64:
@@ -138,12 +101,20 @@ def _sane(a: F64, key: str, path: Path) -> F64:
     return a
 
 
+_PLOTTED = (
+    "pos_a_m", "pos_b_m", "r_hat_m", "u_hat_mps", "u_true_mps", "u_id_mps", "accel_mps2",
+    "speed_mps", "wind_goal_dev_mps", "goals_m",
+)  # fmt: skip
+
+
 def load_run(run_dir: str | Path) -> RunData:
-    """Read ``run_dir/trajectories.npz`` (and ``metrics.json`` if present)."""
+    """Read ``run_dir/trajectories.npz`` (``Trajectory.load``) and ``metrics.json`` if present."""
     d = Path(run_dir)
-    npz = d / "trajectories.npz"
-    if not npz.is_file():
-        raise FiguresError(f"{npz}: no such file (expected a run directory of fts-scenario)")
+    try:
+        traj = Trajectory.load(d)
+    except TrajectoryError as exc:
+        raise FiguresError(str(exc)) from exc
+    npz = d / FILE_NAME
     metrics: dict[str, Any] = {}
     mj = d / "metrics.json"
     if mj.is_file():
@@ -153,67 +124,18 @@ def load_run(run_dir: str | Path) -> RunData:
                 metrics = loaded
         except (OSError, json.JSONDecodeError) as exc:
             log.warning("%s: unreadable (%s); figures use the trajectories only", mj, exc)
-    try:
-        z = np.load(npz, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise FiguresError(f"{npz}: not a readable npz ({exc})") from exc
-    with z:
-        if "pos_a_m" not in z:
-            raise FiguresError(f"{npz}: no pos_a_m (class-A positions)")
-        pos_a = np.asarray(z["pos_a_m"], dtype=np.float64)
-        if pos_a.ndim != 3 or pos_a.shape[2] != 2:
-            raise FiguresError(f"{npz}: pos_a_m has shape {pos_a.shape}, expected (T, N, 2)")
-        pos_a = _sane(pos_a, "pos_a_m", npz)
-        n_t, n_a = int(pos_a.shape[0]), int(pos_a.shape[1])
-        t_s = _array(z, "t_s", (n_t,), npz)
-        if not np.all(np.isfinite(t_s)):
-            log.warning("%s: t_s not finite everywhere; the record index is used as time", npz)
-            t_s = np.arange(n_t, dtype=np.float64)
-        if "pos_b_m" in z and np.asarray(z["pos_b_m"]).ndim == 3:
-            n_b = int(np.asarray(z["pos_b_m"]).shape[1])
-        else:
-            n_b = 0
-        tn2 = (n_t, n_a, 2)
-        goals = _array(z, "goals_m", (n_a, 2), npz)
-        ids = (
-            tuple(str(s) for s in np.asarray(z["agent_ids"]).reshape(-1))
-            if "agent_ids" in z
-            else ()
-        )
-        if len(ids) != n_a:
-            ids = tuple(f"a{i}" for i in range(n_a))
-        ob_ids = (
-            tuple(str(s) for s in np.asarray(z["obstacle_ids"]).reshape(-1))
-            if "obstacle_ids" in z
-            else ()
-        )
-        if len(ob_ids) != n_b:
-            ob_ids = tuple(f"b{j}" for j in range(n_b))
-        pos_b = _array(z, "pos_b_m", (n_t, n_b, 2), npz)
-        fge = _final_goal_error(metrics, pos_a, goals)
-        name = str(metrics.get("scenario") or d.resolve().name)
-        return RunData(
-            name=name,
-            t_s=t_s,
-            pos_a_m=pos_a,
-            pos_b_m=pos_b,
-            r_hat_m=_array(z, "r_hat_m", tn2, npz),
-            u_hat_mps=_array(z, "u_hat_mps", tn2, npz),
-            u_true_mps=_array(z, "u_true_mps", tn2, npz),
-            u_id_mps=_array(z, "u_id_mps", tn2, npz),
-            accel_mps2=_array(z, "accel_mps2", tn2, npz),
-            speed_mps=_array(z, "speed_mps", (n_t, n_a), npz),
-            wind_goal_dev_mps=_array(z, "wind_goal_dev_mps", (n_t, n_a), npz),
-            min_sep_m=_array(z, "min_sep_m", (n_t,), npz),
-            goals_m=goals,
-            agent_ids=ids,
-            obstacle_ids=ob_ids,
-            d_m=_scalar(z, "d_m"),
-            d_s=_scalar(z, "d_s"),
-            R_c=_scalar(z, "R_c"),
-            Delta_e=_scalar(z, "Delta_e"),
-            final_goal_error_m=fge,
-        )
+    changes: dict[str, Any] = {}
+    for key in _PLOTTED:
+        a = getattr(traj, key)
+        if a is not None:
+            changes[key] = _sane(a, key, npz)
+    if not np.all(np.isfinite(traj.t_s)):
+        log.warning("%s: t_s not finite everywhere; the record index is used as time", npz)
+        changes["t_s"] = np.arange(traj.n_t, dtype=np.float64)
+    traj = traj.with_(**changes)
+    fge = _final_goal_error(metrics, traj.pos_a_m, traj.goals_m)
+    name = str(metrics.get("scenario") or d.resolve().name)
+    return RunData(name=name, traj=traj, final_goal_error_m=fge)
 
 
 def _final_goal_error(metrics: dict[str, Any], pos_a: F64, goals: F64) -> F64:
@@ -229,6 +151,47 @@ def _final_goal_error(metrics: dict[str, Any], pos_a: F64, goals: F64) -> F64:
     if pos_a.shape[0] == 0:
         return np.full(n_a, np.nan)
     return np.asarray(np.hypot(*(pos_a[-1] - goals).T), dtype=np.float64)
+
+
+# ------------------------------------------------------------------------- figure data
+
+
+def panel_data(run: RunData, agent: str | int | None = None) -> dict[str, F64 | None]:
+    """What every panel of every figure plots, by panel (None: the record has no such data;
+    the panel then says so). Shapes: min_distance (T,); final_goal_error (N,);
+    estimation_error/{position,velocity,wind} (T, N); speed_accel/velocity (T, 3) of the
+    agent (|u_hat|, |u_id|, s_i); speed_accel/acceleration (T,); snapshots (T, N, 2) (also the
+    GIF's). Tests open this to fail on an empty panel."""
+    tr = run.traj
+    i = _agent_index(run, agent)
+
+    nan_t = np.full(tr.n_t, np.nan)
+    vel = None
+    if tr.u_hat_mps is not None or tr.u_id_mps is not None or tr.speed_mps is not None:
+        vel = np.stack(
+            [
+                _norm(tr.u_hat_mps[:, i]) if tr.u_hat_mps is not None else nan_t,
+                _norm(tr.u_id_mps[:, i]) if tr.u_id_mps is not None else nan_t,
+                tr.speed_mps[:, i] if tr.speed_mps is not None else nan_t,
+            ],
+            axis=1,
+        )
+    return {
+        "min_distance": tr.min_sep_m,
+        "final_goal_error": run.final_goal_error_m,
+        "estimation_error/position": (
+            None if tr.r_hat_m is None else _norm(tr.pos_a_m - tr.r_hat_m)
+        ),
+        "estimation_error/velocity": (
+            None
+            if tr.u_hat_mps is None or tr.u_true_mps is None
+            else _norm(tr.u_true_mps - tr.u_hat_mps)
+        ),
+        "estimation_error/wind": tr.wind_goal_dev_mps,
+        "speed_accel/velocity": vel,
+        "speed_accel/acceleration": None if tr.accel_mps2 is None else _norm(tr.accel_mps2[:, i]),
+        "snapshots": tr.pos_a_m,
+    }
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -329,7 +292,7 @@ def fig_min_distance(run: RunData, path: Path) -> Path:
     """Paper Figs 5, 7, 17 (safety): the smallest true distance involving a class-A agent."""
     fig = _new_figure(7.0, 4.0)
     ax = fig.add_subplot()
-    t, y = _block_reduce(run.t_s, _finite(run.min_sep_m), "min")
+    t, y = _block_reduce(run.traj.t_s, _finite(run.traj.min_sep_m), "min")
     ok = np.isfinite(y)
     if ok.any():
         ax.plot(t, y, color=BLUE, lw=1.2, label="min distance (true, any pair with class A)")
@@ -337,13 +300,13 @@ def fig_min_distance(run: RunData, path: Path) -> Path:
         ax.plot(
             t[i], y[i], "o", color=BLUE, ms=5, label=f"overall min {y[i]:.2f} m at {t[i]:.0f} s"
         )
-        _maybe_log(ax, y, (run.d_m,))
+        _maybe_log(ax, y, (run.traj.d_m,))
     else:
         _no_data(ax, "no pair within sensing range R_c during the run")
-    _hline(ax, run.d_m, color=RED, lw=1.5, label=f"d_m = {run.d_m:g} m (safety bound)")
-    _hline(ax, run.d_s, color="0.3", lw=1.0, ls="--", label=f"d_s = {run.d_s:g} m")
-    if run.n_t and run.t_s[-1] > run.t_s[0]:
-        ax.set_xlim(run.t_s[0], run.t_s[-1])  # gaps: no pair within R_c then
+    _hline(ax, run.traj.d_m, color=RED, lw=1.5, label=f"d_m = {run.traj.d_m:g} m (safety bound)")
+    _hline(ax, run.traj.d_s, color="0.3", lw=1.0, ls="--", label=f"d_s = {run.traj.d_s:g} m")
+    if run.n_t and run.traj.t_s[-1] > run.traj.t_s[0]:
+        ax.set_xlim(run.traj.t_s[0], run.traj.t_s[-1])  # gaps: no pair within R_c then
     ax.set_xlabel("time t [s]   (gaps: no pair within R_c)")
     ax.set_ylabel("minimum inter-agent distance [m]")
     ax.set_title(f"{run.name}: safety (minimum inter-agent distance)")
@@ -362,7 +325,9 @@ def fig_final_goal_error(run: RunData, path: Path) -> Path:
     fin = e[np.isfinite(e)]
     pos = fin[fin > 0.0]
     # Errors orders of magnitude below Delta_e are invisible on a linear axis: go log then.
-    log_axis = bool(pos.size) and math.isfinite(run.Delta_e) and fin.max() < 0.1 * run.Delta_e
+    log_axis = (
+        bool(pos.size) and math.isfinite(run.traj.Delta_e) and fin.max() < 0.1 * run.traj.Delta_e
+    )
     floor = 10.0 ** (math.floor(math.log10(pos.min())) - 1) if log_axis else 0.0
     heights = np.nan_to_num(e, nan=floor) - floor
     ax.bar(x, heights, bottom=floor, color=BLUE, label="final distance from goal")
@@ -372,12 +337,16 @@ def fig_final_goal_error(run: RunData, path: Path) -> Path:
     bad = ~np.isfinite(e)
     if bad.any():
         ax.plot(x[bad], np.full(int(bad.sum()), floor), "x", color="0.4", label="no finite value")
-    _hline(ax, run.Delta_e, color=RED, lw=1.5, ls="--", label=f"Delta_e = {run.Delta_e:g} m")
+    _hline(
+        ax, run.traj.Delta_e, color=RED, lw=1.5, ls="--", label=f"Delta_e = {run.traj.Delta_e:g} m"
+    )
     ax.set_xticks(x)
-    ax.set_xticklabels(run.agent_ids, rotation=90 if n > 12 else 0, fontsize=7 if n > 24 else 9)
+    ax.set_xticklabels(
+        run.traj.agent_ids, rotation=90 if n > 12 else 0, fontsize=7 if n > 24 else 9
+    )
     ax.set_xlabel("class-A agent")
     ax.set_ylabel("final distance from goal [m]" + ("  (log)" if log_axis else ""))
-    top = np.nanmax(np.concatenate([fin, [run.Delta_e, 0.0]]))
+    top = np.nanmax(np.concatenate([fin, [run.traj.Delta_e, 0.0]]))
     if log_axis:
         ax.set_yscale("log")
         ax.set_ylim(floor, 3.0 * top)
@@ -394,34 +363,37 @@ def fig_estimation_error(run: RunData, path: Path) -> Path:
     """Paper Figs 6, 8: |r_ie|, |u_ie| and |w(r_gi, t) - w_av| for every class-A agent."""
     fig = _new_figure(7.5, 7.0)
     axs = fig.subplots(3, 1, sharex=True)
+    data = panel_data(run)
+    measured = not run.traj.positions_true  # service journals alone: y, not the truth
     curves = (
         (
-            _norm(run.pos_a_m - run.r_hat_m),
-            "|r_ie| = |r_i - r_hat_i| [m]",
-            "position estimation error",
+            "estimation_error/position",
+            "|y_i - r_hat_i| [m]" if measured else "|r_ie| = |r_i - r_hat_i| [m]",
+            "output error (measured y, no ground truth)" if measured
+            else "position estimation error",
         ),
-        (
-            _norm(run.u_true_mps - run.u_hat_mps),
-            "|u_ie| = |u_i - u_hat_i| [m/s]",
-            "velocity estimation error",
-        ),
-        (run.wind_goal_dev_mps, "|w(r_gi, t) - w_av| [m/s]", "wind deviation at the goal"),
-    )
+        ("estimation_error/velocity", "|u_ie| = |u_i - u_hat_i| [m/s]", "velocity estimation error"),
+        ("estimation_error/wind", "|w(r_gi, t) - w_av| [m/s]", "wind deviation at the goal"),
+    )  # fmt: skip
     colors = _agent_colors(run.n_a)
-    for ax, (y_full, ylabel, what) in zip(axs, curves, strict=True):
-        t, y = _block_reduce(run.t_s, _finite(y_full), "max")
-        if np.isfinite(y).any():
-            for i in range(run.n_a):
-                lbl = run.agent_ids[i] if run.n_a <= 8 else None
-                ax.plot(t, y[:, i], color=colors[i], lw=0.8, alpha=0.85, label=lbl)
+    for ax, (key, ylabel, what) in zip(axs, curves, strict=True):
+        y_full = data[key]
+        if y_full is None:
+            _no_data(ax, f"{what}: not in this record ({run.traj.source})")
         else:
-            _no_data(ax, f"no finite {what}")
+            t, y = _block_reduce(run.traj.t_s, _finite(y_full), "max")
+            if np.isfinite(y).any():
+                for i in range(run.n_a):
+                    lbl = run.traj.agent_ids[i] if run.n_a <= 8 else None
+                    ax.plot(t, y[:, i], color=colors[i], lw=0.8, alpha=0.85, label=lbl)
+            else:
+                _no_data(ax, f"no finite {what}")
         ax.set_ylabel(ylabel, fontsize=9)
         ax.set_title(what, fontsize=9)
         ax.grid(True, alpha=0.3)
-    if 0 < run.n_a <= 8:
+    if 0 < run.n_a <= 8 and axs[0].lines:
         axs[0].legend(loc="best", fontsize=7, ncols=min(run.n_a, 4))
-    else:
+    elif run.n_a > 8:
         axs[0].text(
             0.99, 0.95, f"{run.n_a} agents, one line each", transform=axs[0].transAxes,
             ha="right", va="top", fontsize=8,
@@ -434,57 +406,61 @@ def fig_estimation_error(run: RunData, path: Path) -> Path:
 def _agent_index(run: RunData, agent: str | int | None) -> int:
     if agent is None:
         return 0
-    if isinstance(agent, int) or (isinstance(agent, str) and agent not in run.agent_ids):
+    if isinstance(agent, int) or (isinstance(agent, str) and agent not in run.traj.agent_ids):
         try:
             i = int(agent)
         except ValueError:
             raise FiguresError(
-                f"agent {agent!r}: not an agent id ({', '.join(run.agent_ids[:8])}...)"
+                f"agent {agent!r}: not an agent id ({', '.join(run.traj.agent_ids[:8])}...)"
             ) from None
         if not 0 <= i < run.n_a:
             raise FiguresError(f"agent index {i}: out of range 0..{run.n_a - 1}")
         return i
-    return run.agent_ids.index(agent)
+    return run.traj.agent_ids.index(agent)
 
 
 def fig_speed_accel(run: RunData, path: Path, agent: str | int | None = None) -> Path:
     """Paper Fig. 9: velocity and acceleration magnitudes of one class-A agent."""
     i = _agent_index(run, agent)
+    data = panel_data(run, i)
     fig = _new_figure(7.0, 5.5)
     ax_v, ax_a = fig.subplots(2, 1, sharex=True)
-    vel = np.stack(
-        [
-            _norm(run.u_hat_mps[:, i]),
-            _norm(run.u_id_mps[:, i]),
-            _finite(run.speed_mps[:, i]),
-        ],
-        axis=1,
-    )
-    t, v = _block_reduce(run.t_s, _finite(vel), "max")
-    labels = ("|u_hat| (observer velocity)", "|u_id| (desired velocity, eq. 22)", "s_i (speed)")
-    styles = (
-        dict(color=BLUE, lw=1.2),
-        dict(color="tab:orange", lw=1.0),
-        dict(color="0.4", lw=1.0, ls=":"),
-    )
-    if np.isfinite(v).any():
-        for k in range(3):
-            ax_v.plot(t, v[:, k], label=labels[k], **styles[k])
-        ax_v.legend(loc="best", fontsize=8)
+    vel = data["speed_accel/velocity"]
+    if vel is None:
+        _no_data(ax_v, f"no velocity in this record ({run.traj.source})")
     else:
-        _no_data(ax_v, "no finite velocity")
+        t, v = _block_reduce(run.traj.t_s, _finite(vel), "max")
+        labels = (
+            "|u_hat| (observer velocity)", "|u_id| (desired velocity, eq. 22)", "s_i (speed)"
+        )  # fmt: skip
+        styles = (
+            dict(color=BLUE, lw=1.2),
+            dict(color="tab:orange", lw=1.0),
+            dict(color="0.4", lw=1.0, ls=":"),
+        )
+        if np.isfinite(v).any():
+            for k in range(3):
+                if np.isfinite(v[:, k]).any():  # s_i: not in a live record
+                    ax_v.plot(t, v[:, k], label=labels[k], **styles[k])
+            ax_v.legend(loc="best", fontsize=8)
+        else:
+            _no_data(ax_v, "no finite velocity")
     ax_v.set_ylabel("velocity magnitude [m/s]")
     ax_v.grid(True, alpha=0.3)
-    t, a = _block_reduce(run.t_s, _finite(_norm(run.accel_mps2[:, i])), "max")
-    if np.isfinite(a).any():
-        ax_a.plot(t, a, color=RED, lw=1.0, label="|a| (command, eq. 27)")
-        ax_a.legend(loc="best", fontsize=8)
+    acc = data["speed_accel/acceleration"]
+    if acc is None:
+        _no_data(ax_a, f"no acceleration in this record ({run.traj.source})")
     else:
-        _no_data(ax_a, "no finite acceleration")
+        t, a = _block_reduce(run.traj.t_s, _finite(acc), "max")
+        if np.isfinite(a).any():
+            ax_a.plot(t, a, color=RED, lw=1.0, label="|a| (command, eq. 27)")
+            ax_a.legend(loc="best", fontsize=8)
+        else:
+            _no_data(ax_a, "no finite acceleration")
     ax_a.set_ylabel("acceleration magnitude [m/s²]")
     ax_a.set_xlabel("time t [s]")
     ax_a.grid(True, alpha=0.3)
-    fig.suptitle(f"{run.name}: speed and acceleration of agent {run.agent_ids[i]}")
+    fig.suptitle(f"{run.name}: speed and acceleration of agent {run.traj.agent_ids[i]}")
     return _save_atomic(fig, path)
 
 
@@ -504,26 +480,26 @@ def _draw_map(
     from matplotlib.collections import LineCollection
 
     k0 = max(0, k - trail_k)
-    g = run.goals_m
+    g = run.traj.goals_m
     ax.plot(g[:, 1], g[:, 0], "x", color=BLUE, ms=5, mew=1.2, alpha=0.7, label="goal (class A)")
     if run.n_t:
         ax.add_collection(
-            LineCollection(_trail(run.pos_a_m, k, k0), colors=BLUE, lw=0.8, alpha=0.5)
+            LineCollection(_trail(run.traj.pos_a_m, k, k0), colors=BLUE, lw=0.8, alpha=0.5)
         )
-        pa = run.pos_a_m[k]
+        pa = run.traj.pos_a_m[k]
         ax.plot(pa[:, 1], pa[:, 0], "o", color=BLUE, ms=4, label="class A")
-        if sensing and math.isfinite(run.R_c):
+        if sensing and math.isfinite(run.traj.R_c):
             from matplotlib.patches import Circle
 
             for p in pa[np.all(np.isfinite(pa), axis=1)]:
                 ax.add_patch(
-                    Circle((p[1], p[0]), run.R_c, fill=False, color=BLUE, lw=0.4, alpha=0.3)
+                    Circle((p[1], p[0]), run.traj.R_c, fill=False, color=BLUE, lw=0.4, alpha=0.3)
                 )
         if run.n_b:
             ax.add_collection(
-                LineCollection(_trail(run.pos_b_m, k, k0), colors=RED, lw=0.8, alpha=0.5)
+                LineCollection(_trail(run.traj.pos_b_m, k, k0), colors=RED, lw=0.8, alpha=0.5)
             )
-            pb = run.pos_b_m[k]
+            pb = run.traj.pos_b_m[k]
             ax.plot(pb[:, 1], pb[:, 0], "D", color=RED, ms=3.5, label="class B")
     ax.set_xlim(bounds[0], bounds[1])
     ax.set_ylim(bounds[2], bounds[3])
@@ -535,7 +511,9 @@ def _snapshot_indices(run: RunData, times_s: Sequence[float] | None, n: int) -> 
     if run.n_t == 0:
         return [0]
     if times_s:
-        ks = np.searchsorted(run.t_s, np.asarray(times_s, dtype=np.float64)).clip(0, run.n_t - 1)
+        ks = np.searchsorted(run.traj.t_s, np.asarray(times_s, dtype=np.float64)).clip(
+            0, run.n_t - 1
+        )
     else:
         ks = np.linspace(0, run.n_t - 1, min(n, run.n_t)).round().astype(int)
     return sorted({int(k) for k in ks})
@@ -544,7 +522,7 @@ def _snapshot_indices(run: RunData, times_s: Sequence[float] | None, n: int) -> 
 def _record_dt(run: RunData) -> float:
     if run.n_t < 2:
         return 1.0
-    dt = float(np.median(np.diff(run.t_s)))
+    dt = float(np.median(np.diff(run.traj.t_s)))
     return dt if dt > 0.0 and math.isfinite(dt) else 1.0
 
 
@@ -561,13 +539,13 @@ def fig_snapshots(
     nrow = math.ceil(len(ks) / ncol)
     fig = _new_figure(4.2 * ncol + 0.3, 4.2 * nrow + 0.6)
     axs = np.atleast_1d(fig.subplots(nrow, ncol, squeeze=False)).reshape(-1)
-    duration = float(run.t_s[-1] - run.t_s[0]) if run.n_t else 0.0
+    duration = float(run.traj.t_s[-1] - run.traj.t_s[0]) if run.n_t else 0.0
     trail = trail_s if trail_s is not None else max(duration / 4.0, 1.0)
     trail_k = max(1, round(trail / _record_dt(run)))
-    bounds = _bounds(run.pos_a_m, run.pos_b_m, run.goals_m)
+    bounds = _bounds(run.traj.pos_a_m, run.traj.pos_b_m, run.traj.goals_m)
     for ax, k in zip(axs, ks, strict=False):
         _draw_map(ax, run, k, trail_k, bounds, sensing)
-        t = run.t_s[k] if run.n_t else 0.0
+        t = run.traj.t_s[k] if run.n_t else 0.0
         ax.set_title(f"T = {t:.0f} s", fontsize=10)
         ax.set_xlabel(EAST_LABEL, fontsize=9)
         ax.set_ylabel(NORTH_LABEL, fontsize=9)
@@ -596,19 +574,19 @@ def write_gif(
 
     n_frames = max(1, min(max_frames, run.n_t))
     ks = np.linspace(0, max(run.n_t - 1, 0), n_frames).round().astype(int)
-    duration = float(run.t_s[-1] - run.t_s[0]) if run.n_t else 0.0
+    duration = float(run.traj.t_s[-1] - run.traj.t_s[0]) if run.n_t else 0.0
     trail = trail_s if trail_s is not None else max(duration / 6.0, 1.0)
     trail_k = max(1, round(trail / _record_dt(run)))
     fig = _new_figure(6.0, 6.2, dpi=dpi)
     ax = fig.add_subplot()
-    bounds = _bounds(run.pos_a_m, run.pos_b_m, run.goals_m)
+    bounds = _bounds(run.traj.pos_a_m, run.traj.pos_b_m, run.traj.goals_m)
     ax.set_xlim(bounds[0], bounds[1])
     ax.set_ylim(bounds[2], bounds[3])
     ax.set_aspect("equal")
     ax.grid(True, alpha=0.25)
     ax.set_xlabel(EAST_LABEL)
     ax.set_ylabel(NORTH_LABEL)
-    g = run.goals_m
+    g = run.traj.goals_m
     ax.plot(g[:, 1], g[:, 0], "x", color=BLUE, ms=5, alpha=0.7, label="goal")
     trail_a = LineCollection([], colors=BLUE, lw=0.8, alpha=0.5, animated=True)
     trail_b = LineCollection([], colors=RED, lw=0.8, alpha=0.5, animated=True)
@@ -630,11 +608,11 @@ def write_gif(
         t = 0.0
         if run.n_t:
             k0 = max(0, k - trail_k)
-            trail_a.set_segments(_trail(run.pos_a_m, k, k0))
-            dots_a.set_data(run.pos_a_m[k, :, 1], run.pos_a_m[k, :, 0])
-            trail_b.set_segments(_trail(run.pos_b_m, k, k0))
-            dots_b.set_data(run.pos_b_m[k, :, 1], run.pos_b_m[k, :, 0])
-            t = float(run.t_s[k])
+            trail_a.set_segments(_trail(run.traj.pos_a_m, k, k0))
+            dots_a.set_data(run.traj.pos_a_m[k, :, 1], run.traj.pos_a_m[k, :, 0])
+            trail_b.set_segments(_trail(run.traj.pos_b_m, k, k0))
+            dots_b.set_data(run.traj.pos_b_m[k, :, 1], run.traj.pos_b_m[k, :, 0])
+            t = float(run.traj.t_s[k])
         title.set_text(f"{run.name}   T = {t:6.1f} s")
         canvas.restore_region(background)
         for artist in (trail_a, trail_b, dots_a, dots_b):

@@ -1,7 +1,9 @@
-"""metrics.json and the trajectory record (npz): one format for fts-scenario, fts-sim and fts-swarm.
+"""metrics.json: one format for fts-scenario, fts-sim and fts-swarm (the trajectory record is
+``sim_bridge.trajectory``).
 
 metrics.json keys: scenario, n_class_a, n_class_b, d_m, min_separation_m (true distance, every
-pair involving a class-A agent, all time), min_separation_aa_m, min_separation_ab_m,
+pair involving a class-A agent while within R_c, all time; null if no pair ever came within R_c;
+``sim_bridge.trajectory.pair_minima``), min_separation_aa_m, min_separation_ab_m,
 final_goal_error_m (per class-A agent), reached, time_to_goal_s (null where not reached),
 sim_time_s, wall_time_s, agent_steps; plus Delta_e, reach_tolerance_m, assumption_violations,
 guard_ticks (how often each guard of the law acted, agent-ticks) and min_separation_ok.
@@ -18,6 +20,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
+from .scenario import Scenario
+from .trajectory import Trajectory, min_separation
 
 # Keys the issues require, in order (tests check them).
 REQUIRED_KEYS = (
@@ -94,9 +100,53 @@ def write_json_atomic(path: str | Path, data: dict[str, Any]) -> None:
     os.replace(tmp, p)
 
 
-def write_npz_atomic(path: str | Path, **arrays: Any) -> None:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.stem + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, p)
+def trajectory_metrics(
+    sc: Scenario, traj: Trajectory, wall_s: float, extra: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """metrics.json from a recorded trajectory (fts-sim, fts-swarm), scored against
+    ``traj.goals_m``: separations by ``min_separation`` over the records (pairs within R_c),
+    and an agent has reached its goal when it is within the tolerance at the end and has stayed
+    within for ``hold_s`` (as sim_bridge.batch decides online)."""
+    t, pos, n = traj.t_s, traj.pos_a_m, traj.n_a
+    tol = sc.tolerance_m
+    ttg: list[float | None]
+    if len(t):
+        err = np.linalg.norm(pos - traj.goals_m[None], axis=-1)  # (T, N)
+        final: NDArray[np.float64] = err[-1]
+        t_end = float(t[-1])
+        out = err > tol
+        last_out = np.array(
+            [float(t[np.nonzero(out[:, i])[0][-1]]) if out[:, i].any() else -math.inf
+             for i in range(n)]
+        )  # fmt: skip
+        reached = (final <= tol) & (t_end - last_out >= min(sc.hold_s, t_end))
+        dt = float(t[1] - t[0]) if len(t) > 1 else 0.0
+        ttg = [
+            (max(0.0, float(last_out[i]) + dt) if math.isfinite(last_out[i]) else 0.0)
+            if reached[i]
+            else None
+            for i in range(n)
+        ]
+    else:
+        final = np.full(n, math.inf)
+        reached = np.zeros(n, dtype=bool)
+        ttg = [None] * n
+        t_end = 0.0
+    aa, ab = min_separation(pos, traj.pos_b_m, within_m=traj.R_c)
+    return metrics_dict(
+        scenario=sc.name,
+        n_class_a=n,
+        n_class_b=traj.n_b,
+        d_m=sc.law.d_m,
+        Delta_e=sc.law.Delta_e,
+        tolerance_m=tol,
+        min_aa_m=float(aa.min()) if aa.size else math.inf,
+        min_ab_m=float(ab.min()) if ab.size else math.inf,
+        final_goal_error_m=final,
+        reached=reached,
+        time_to_goal_s=ttg,
+        sim_time_s=t_end,
+        wall_time_s=wall_s,
+        agent_steps=int(n * len(t)),
+        extra=extra,
+    )

@@ -38,8 +38,8 @@ def test_small_scenarios_are_safe_and_converge(name: str) -> None:
     # ground truth: the true minimum separation over every pair with a class-A agent
     assert min(res.min_sep_aa_m, res.min_sep_ab_m) >= p.d_m
     # and, recomputed independently from the recorded true positions
-    pa = res.pos_a_m
-    allpos = np.concatenate([pa, res.pos_b_m], axis=1)
+    pa = res.trajectory.pos_a_m
+    allpos = np.concatenate([pa, res.trajectory.pos_b_m], axis=1)
     d = np.linalg.norm(pa[:, :, None] - allpos[:, None, :], axis=-1)
     for i in range(pa.shape[1]):
         d[:, i, i] = np.inf
@@ -63,8 +63,8 @@ def test_deterministic_for_a_seed() -> None:
     a = run_scenario(sc)
     b = run_scenario(sc)
     c = run_scenario(sc, seed=99)
-    assert np.array_equal(a.pos_a_m, b.pos_a_m)
-    assert not np.array_equal(a.pos_a_m, c.pos_a_m)
+    assert np.array_equal(a.trajectory.pos_a_m, b.trajectory.pos_a_m)
+    assert not np.array_equal(a.trajectory.pos_a_m, c.trajectory.pos_a_m)
 
 
 def test_metrics_and_npz_written(tmp_path: Path) -> None:
@@ -226,7 +226,7 @@ def test_assumption5_trap_is_a_stable_zero(tmp_path: Path) -> None:
 
     res = run_scenario(sc)
     assert not res.reached[0]
-    assert np.linalg.norm(res.pos_a_m[-1, 0] - z) < 0.5  # stalled at the zero
+    assert np.linalg.norm(res.trajectory.pos_a_m[-1, 0] - z) < 0.5  # stalled at the zero
     assert res.min_sep_ab_m >= sc.law.d_m
 
     ok, _ = load_scenario(_trap_scenario(tmp_path, (0.5, 8.0)))

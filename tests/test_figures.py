@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,8 +24,10 @@ from sim_bridge.figures import (
     fig_speed_accel,
     load_run,
     main,
+    panel_data,
     write_figures,
 )
+from sim_bridge.trajectory import Trajectory
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -56,7 +59,7 @@ def make_run(
     sep[: n_t // 4] = np.inf
     if all_inf:
         sep[:] = np.inf
-    arrays = dict(
+    arrays: dict[str, Any] = dict(
         t_s=t,
         pos_a_m=pos_a,
         pos_b_m=pos_b,
@@ -69,13 +72,6 @@ def make_run(
         wind_goal_dev_mps=np.full((n_t, n_a), 1.9),
         min_sep_m=sep,
         goals_m=goals,
-        agent_ids=np.array([f"a{i}" for i in range(n_a)]),
-        obstacle_ids=np.array([f"b{j}" for j in range(n_b)], dtype=str),
-        d_m=4.0,
-        d_s=29.0,
-        R_c=101.5,
-        Delta_e=0.8824,
-        w_av=np.array([5.86, 2.96]),
     )
     if nan:
         for k in ("pos_a_m", "pos_b_m", "r_hat_m", "u_hat_mps", "accel_mps2", "min_sep_m"):
@@ -83,9 +79,16 @@ def make_run(
             if a.size:
                 a.reshape(-1)[:: max(1, a.size // 7)] = np.nan
         arrays["wind_goal_dev_mps"][:] = np.nan
-        arrays["Delta_e"] = np.nan
-    d.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(d / "trajectories.npz", **arrays)  # type: ignore[arg-type]
+    Trajectory(
+        source="fts-scenario",
+        agent_ids=tuple(f"a{i}" for i in range(n_a)),
+        obstacle_ids=tuple(f"b{j}" for j in range(n_b)),
+        d_m=4.0,
+        d_s=29.0,
+        R_c=101.5,
+        Delta_e=np.nan if nan else 0.8824,
+        **arrays,
+    ).save(d)
     if metrics:
         fge = [float(v) for v in np.hypot(*(pos_a[-1] - goals).T)] if n_t else [None] * n_a
         (d / "metrics.json").write_text(
@@ -150,24 +153,38 @@ def test_degenerate_runs_do_not_raise(tmp_path: Path, kw: dict[str, object]) -> 
     assert_figures(out, paths, multi_frame=kw.get("n_t", 200) != 1)
 
 
+def minimal(pos: np.ndarray, source: str = "fts-sim") -> Trajectory:
+    """A record with the required fields only (what fts-sim alone has, less its extras)."""
+    t, n = pos.shape[0], pos.shape[1]
+    return Trajectory(
+        source=source, t_s=np.arange(t, dtype=float), pos_a_m=pos, pos_b_m=np.zeros((t, 0, 2)),
+        min_sep_m=np.full(t, np.inf), goals_m=np.zeros((n, 2)),
+        agent_ids=tuple(f"a{i}" for i in range(n)), obstacle_ids=(),
+        d_m=1.0, d_s=3.0, R_c=10.0, Delta_e=0.5,
+    )  # fmt: skip
+
+
 def test_missing_optional_arrays_are_plotted_as_missing(tmp_path: Path) -> None:
     d = tmp_path / "run"
-    d.mkdir()
     pos = np.zeros((5, 2, 2))
     pos[:, 1, 0] = np.arange(5.0)
-    np.savez(d / "trajectories.npz", pos_a_m=pos)
+    minimal(pos).save(d)
+    run = load_run(d)
+    data = panel_data(run)
+    assert data["estimation_error/position"] is None and data["speed_accel/velocity"] is None
     paths = write_figures(d, gif=True, max_frames=5)
     assert_figures(d, paths)
 
 
 def test_inf_and_huge_values_do_not_raise(tmp_path: Path) -> None:
     d = make_run(tmp_path / "run", n_t=20)
-    z = dict(np.load(d / "trajectories.npz"))
-    z["pos_a_m"][3] = np.inf
-    z["pos_a_m"][4, 0] = [1e308, -1e308]
-    z["accel_mps2"][:] = np.inf
-    z["speed_mps"][:] = -np.inf
-    np.savez(d / "trajectories.npz", **z)
+    tr = Trajectory.load(d)
+    assert tr.accel_mps2 is not None and tr.speed_mps is not None
+    tr.pos_a_m[3] = np.inf
+    tr.pos_a_m[4, 0] = [1e308, -1e308]
+    tr.accel_mps2[:] = np.inf
+    tr.speed_mps[:] = -np.inf
+    tr.save(d)
     (d / "metrics.json").write_text(json.dumps({"final_goal_error_m": ["x", None, 1.0]}))
     paths = write_figures(d, max_frames=4)
     assert_figures(d, paths)
@@ -176,12 +193,21 @@ def test_inf_and_huge_values_do_not_raise(tmp_path: Path) -> None:
 def test_bad_input_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(FiguresError, match=r"trajectories\.npz: no such file"):
         write_figures(tmp_path)
-    np.savez(tmp_path / "trajectories.npz", pos_a_m=np.zeros((4, 2)))
-    with pytest.raises(FiguresError, match=r"pos_a_m has shape \(4, 2\)"):
+    np.savez(tmp_path / "trajectories.npz", pos_a_m=np.zeros((4, 2, 2)))  # an old file
+    with pytest.raises(FiguresError, match=r"trajectories\.npz: .*schema_version None found, 1"):
         write_figures(tmp_path)
-    np.savez(tmp_path / "trajectories.npz", pos_a_m=np.zeros((4, 2, 2)), t_s=np.zeros(3))
-    with pytest.raises(FiguresError, match=r"t_s has shape \(3,\), expected \(4,\)"):
-        write_figures(tmp_path)
+    z = {k: v for k, v in np.load(make_run(tmp_path / "ok", n_t=4) / "trajectories.npz").items()}
+    for change, message in (
+        ({"schema_version": np.array(7)}, r"schema_version 7 found, 1 expected"),
+        ({"pos_a_m": np.zeros((4, 2))}, r"pos_a_m has shape \(4, 2\), expected \(T, N, 2\)"),
+        ({"t_s": np.zeros(3)}, r"t_s has shape \(3,\), expected \(4,\) \(T\)"),
+        ({"min_sep_m": None}, r"min_sep_m missing"),
+        ({"speed": np.zeros(4)}, r"unknown keys \['speed'\]"),
+    ):
+        bad = {k: v for k, v in {**z, **change}.items() if v is not None}
+        np.savez(tmp_path / "trajectories.npz", **bad)
+        with pytest.raises(FiguresError, match=message):
+            write_figures(tmp_path)
 
 
 def test_agent_and_snapshot_choices(tmp_path: Path) -> None:

@@ -355,10 +355,13 @@ def test_records_merge_into_a_run_the_plotting_code_reads(tmp_path: Path) -> Non
         paths.append(rec.path)
     out = to_run_dir(paths, tmp_path / "run", d_m=1.0)
     run = load_run(out)
-    assert run.agent_ids == ("v0", "v1") and run.pos_a_m.shape[1:] == (2, 2)
-    assert np.allclose(run.goals_m, [[30.0, 0.0], [30.0, 10.0]])
-    assert np.allclose(run.min_sep_m, 10.0, atol=0.05)
-    assert np.isfinite(run.u_hat_mps).all()
+    tr = run.traj
+    assert tr.source == "fts-guidance" and not tr.positions_true
+    assert tr.agent_ids == ("v0", "v1") and tr.pos_a_m.shape[1:] == (2, 2)
+    assert np.allclose(tr.goals_m, [[30.0, 0.0], [30.0, 10.0]])
+    assert np.allclose(tr.min_sep_m, 10.0, atol=0.05)
+    assert tr.u_hat_mps is not None and np.isfinite(tr.u_hat_mps).all()
+    assert tr.u_true_mps is None  # no simulator: no truth, and the record says so
     png = fig_min_distance(run, tmp_path / "min.png")
     assert png.stat().st_size > 1000
 

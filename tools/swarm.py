@@ -16,8 +16,11 @@
 5. Stop: SIGTERM to every service (each hands its vehicle to a hold mode), then to the sim
    (which writes its records), SIGKILL to whatever is left after a timeout. Each child runs in
    its own process group and gets SIGTERM from the kernel if this process dies hard.
-6. ``DIR/metrics.json`` (the simulator's ground-truth metrics + a ``swarm`` section) and the
-   figures of ``sim_bridge.figures`` from the ground truth, written atomically.
+6. ``DIR/trajectories.npz``: the one trajectory record (``sim_bridge.trajectory``), fts-sim's
+   ground truth merged with every service's per-tick journal on the simulator's clock
+   (estimates, desired velocity, command, flags: ``merge_journals`` says how samples are
+   aligned); ``DIR/metrics.json`` (the simulator's ground-truth metrics + a ``swarm`` section)
+   and the figures of ``sim_bridge.figures`` from that record, all written atomically.
 
 Ctrl-C (SIGINT) or SIGTERM, or any child exiting on its own, stops everything the same way.
 
@@ -50,9 +53,11 @@ import yaml
 
 from guidance.errors import ConfigError
 from guidance.ports import free_port, free_udp_base
+from guidance.service.records import JournalError, read_journal
 from sim_bridge.mavsim.config import SimConfig
-from sim_bridge.metrics import write_json_atomic
+from sim_bridge.metrics import trajectory_metrics, write_json_atomic
 from sim_bridge.scenario import Scenario, load_scenario
+from sim_bridge.trajectory import FILE_NAME, Trajectory, TrajectoryError, merge_journals
 
 from .common import (
     SWARM_FILE,
@@ -300,7 +305,8 @@ class Swarm:
         for stale in (
             self.out / "metrics.json",
             self.out / "sim" / "metrics.json",
-            self.out / "sim" / "trajectories.npz",
+            self.out / "sim" / FILE_NAME,
+            self.out / FILE_NAME,
         ):
             stale.unlink(missing_ok=True)  # a failed run must not leave an old result behind
         port = free_port()
@@ -446,13 +452,15 @@ class Swarm:
             "child_exit_codes": self.info.get("exit_codes", {}),
             "failed_children": [n for n, _ in self.failed],
         }
-        truth = sim_dir / "trajectories.npz"
-        if metrics and truth.is_file():
-            metrics = self._with_flown_goals(metrics, truth)
+        if metrics and (sim_dir / FILE_NAME).is_file():
+            try:
+                metrics = self._merged_record(metrics)
+            except TrajectoryError as exc:
+                log.error("the merged record not written: %s", exc)
         if metrics or sim_dir.is_dir():
             write_json_atomic(self.out / "metrics.json", {**metrics, "swarm": swarm})
         figures: list[Path] = []
-        if metrics and not interrupted and (self.out / "trajectories.npz").is_file():
+        if metrics and not interrupted and (self.out / FILE_NAME).is_file():
             from sim_bridge.figures import FiguresError, write_figures
 
             try:
@@ -462,32 +470,34 @@ class Swarm:
         self._summary(code, metrics, swarm, figures)
         return code
 
-    def _with_flown_goals(self, metrics: dict[str, Any], truth: Path) -> dict[str, Any]:
-        """Score the ground truth against the goals flown at the end (fts-sim scores the
-        scenario's), and write it as DIR/trajectories.npz with those goals for the figures."""
-        from sim_bridge.mavsim.server import compute_metrics
-        from sim_bridge.metrics import write_npz_atomic
-
-        with np.load(truth, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-        ids = [a.id for a in self.sc.agents]
-        goals = np.array([self.goals[v] for v in ids], dtype=np.float64)
-        changed = {v: list(self.goals[v]) for v, a in zip(ids, self.sc.agents, strict=True)
+    def _merged_record(self, metrics: dict[str, Any]) -> dict[str, Any]:
+        """DIR/trajectories.npz: fts-sim's ground truth (DIR/sim) merged with every service's
+        journal (DIR/vehicles/ID.csv) on the simulator's clock (``merge_journals``), with the
+        goals flown at the end; metrics re-scored against those goals if an operator changed
+        some (fts-sim scores the scenario's). ``metrics["journals"]`` says, per vehicle, how
+        many records got an estimate from its journal (0: none read, named in the log)."""
+        truth = Trajectory.load(self.out / "sim")
+        journals = {}
+        for vid in truth.agent_ids:
+            path = self.out / "vehicles" / f"{vid}.csv"
+            try:
+                journals[vid] = read_journal(path, vid)
+            except (OSError, JournalError) as exc:
+                log.error("%s: journal not merged: %s", vid, exc)
+        goals = np.array([self.goals[v] for v in truth.agent_ids], dtype=np.float64)
+        merged = merge_journals(truth, journals).with_(goals_m=goals.reshape(truth.n_a, 2))
+        changed = {v: list(self.goals[v]) for v, a in zip(truth.agent_ids, self.sc.agents, strict=True)
                    if tuple(self.goals[v]) != tuple(a.goal)}  # fmt: skip
-        if changed and "pos_a_m" in arrays and "t_s" in arrays:
-            sc = dataclasses.replace(
-                self.sc,
-                agents=tuple(dataclasses.replace(a, goal=self.goals[a.id]) for a in self.sc.agents),
-            )
-            pos_b = arrays.get("pos_b_m", np.zeros((len(arrays["t_s"]), 0, 2)))
-            rescored = compute_metrics(
-                sc, arrays["t_s"], arrays["pos_a_m"], pos_b, float(metrics.get("wall_time_s", 0.0))
-            )
+        if changed:
+            rescored = trajectory_metrics(self.sc, merged, float(metrics.get("wall_time_s", 0.0)))
             for k in ("final_goal_error_m", "reached", "time_to_goal_s"):
                 metrics[k] = rescored[k]
             metrics["goals_changed_m"] = changed
-            arrays["goals_m"] = goals
-        write_npz_atomic(self.out / "trajectories.npz", **arrays)
+        r_hat = merged.r_hat_m if merged.r_hat_m is not None else np.zeros((0, truth.n_a, 2))
+        metrics["journals"] = {
+            v: int(np.isfinite(r_hat[:, i, 0]).sum()) for i, v in enumerate(truth.agent_ids)
+        }
+        merged.save(self.out)
         return metrics
 
     def _summary(

@@ -90,7 +90,6 @@ class Rates:
     setpoint_hz: float = 25.0  # setpoint streamer (re-send of the latest command)
     heartbeat_hz: float = 1.0  # our HEARTBEAT
     position_hz: float = 0.0  # LOCAL_POSITION_NED rate requested; 0: law.control_rate_hz
-    record_flush_hz: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -138,6 +137,7 @@ class Sensing:
 @dataclass(frozen=True)
 class Records:
     dir: str = "runs/service"  # per-run CSV: <dir>/<vehicle>-<UTC stamp>.csv; "" disables
+    flush_hz: float = 1.0  # journal rows handed to the OS this often (guidance.service.records)
 
 
 @dataclass(frozen=True)
@@ -218,6 +218,7 @@ def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
             if section == "rates" and name == "position_hz" and value == 0.0:
                 continue
             _positive(f"{section}.{name}", value, marks)
+    _positive("records.flush_hz", cfg.records.flush_hz, marks)
     n = cfg.neighbours
     if not n.stale_s <= n.hold_s <= n.forget_s:
         raise ConfigError("neighbours.hold_s", n.hold_s, "needs stale_s <= hold_s <= forget_s")

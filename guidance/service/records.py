@@ -1,32 +1,47 @@
-"""Per-run record: one CSV row per control tick (header names carry units and frames).
+"""The service's per-tick journal, and how it becomes the one trajectory record.
 
-Columns: t_s (autopilot boot clock), wall_s (UNIX), y_n_m, y_e_m (measured, fleet frame),
-rhat_n_m, rhat_e_m, uhat_n_mps, uhat_e_mps (estimate), uid_n_mps, uid_e_mps (desired velocity,
-eq. 22), vsp_n_mps, vsp_e_mps, asp_n_mps2, asp_e_mps2 (setpoint, fleet frame), vsp_d_mps,
-n_neighbours, flags, active, goal_n_m, goal_e_m. ``load`` returns the columns as numpy arrays.
+A live service cannot write one atomic file per tick, so it appends to a **journal**: a CSV,
+one row per control tick (header names carry units and frames), after a first line naming the
+journal schema (``# fts-guidance tick journal, schema 1``). Rows are flushed to the OS at
+``records.flush_hz`` (a crash loses at most that much); the file is closed at shutdown. A
+journal is never the record the figures read: it is converted into
+``sim_bridge.trajectory.Trajectory`` (written atomically, schema-checked) by
 
-``to_run_dir`` puts the records of a fleet on one time base (wall clock, linear interpolation)
-and writes ``trajectories.npz`` as the batch simulator does (``pos_a_m``, ``r_hat_m``,
-``u_hat_mps``, ``u_id_mps``, ``accel_mps2``, ``goals_m``, ``min_sep_m`` ...), so the plotting code
-(``python -m sim_bridge.figures OUT_DIR``) draws a live flight like a simulated run:
+- fts-swarm, which merges every vehicle's journal with fts-sim's ground truth on the simulator's
+  clock (``sim_bridge.trajectory.merge_journals``), and
+- ``to_run_dir`` here, for flights without a simulator (real vehicles): the journals alone on a
+  common wall-clock grid (linear interpolation), with the *measured* positions
+  (``positions_true = False``):
 
     python -m guidance.service.records OUT_DIR runs/service/v0-*.csv runs/service/v1-*.csv
+
+Columns: t_s (the autopilot's boot clock, of the position sample), wall_s (UNIX), y_n_m, y_e_m
+(measured, fleet frame), rhat_n_m, rhat_e_m, uhat_n_mps, uhat_e_mps (estimate), uid_n_mps,
+uid_e_mps (desired velocity, eq. 22), vsp_n_mps, vsp_e_mps, asp_n_mps2, asp_e_mps2 (setpoint,
+fleet frame), vsp_d_mps, n_neighbours, flags, active, goal_n_m, goal_e_m. ``load`` returns the
+columns as numpy arrays, ``read_journal`` as a ``sim_bridge.trajectory.Journal``.
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import math
 import sys
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TextIO
 
 import numpy as np
 from numpy.typing import NDArray
 
+from sim_bridge.trajectory import Journal, Trajectory, min_separation
+
 from .controller import TickResult
 
+JOURNAL_SCHEMA = 1
+JOURNAL_MAGIC = "# fts-guidance tick journal, schema "
 COLUMNS = (
     "t_s", "wall_s", "y_n_m", "y_e_m", "rhat_n_m", "rhat_e_m", "uhat_n_mps", "uhat_e_mps",
     "uid_n_mps", "uid_e_mps", "vsp_n_mps", "vsp_e_mps", "asp_n_mps2", "asp_e_mps2", "vsp_d_mps",
@@ -34,13 +49,30 @@ COLUMNS = (
 )  # fmt: skip
 
 
+class JournalError(ValueError):
+    """A journal that cannot be read (names the file and what is wrong)."""
+
+
 class RunRecord:
-    def __init__(self, path: Path) -> None:
+    """The append-only journal of one vehicle; flushed at ``flush_hz`` (rows only come from
+    ``write``, so flushing there is enough: no tick, nothing new to flush)."""
+
+    def __init__(
+        self, path: Path, flush_hz: float = 1.0, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        if not (math.isfinite(flush_hz) and flush_hz > 0.0):
+            raise ValueError(f"records.flush_hz = {flush_hz!r}: must be > 0")
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
+        self.flush_s = 1.0 / flush_hz
+        self._clock = clock
         self._f: TextIO = path.open("w", newline="", encoding="utf-8")
+        self._f.write(f"{JOURNAL_MAGIC}{JOURNAL_SCHEMA}\n")
         self._w = csv.writer(self._f)
         self._w.writerow(COLUMNS)
+        self._f.flush()
+        self._last_flush = clock()
+        self.flushes = 0
 
     def write(
         self, r: TickResult, wall_s: float, active: bool, goal_m: tuple[float, float]
@@ -53,10 +85,15 @@ class RunRecord:
                 r.n_neighbours, r.flags, int(active), f"{goal_m[0]:.4f}", f"{goal_m[1]:.4f}",
             )
         )  # fmt: skip
+        now = self._clock()
+        if now - self._last_flush >= self.flush_s:
+            self.flush()
+            self._last_flush = now
 
     def flush(self) -> None:
         if not self._f.closed:
             self._f.flush()
+            self.flushes += 1
 
     def close(self) -> None:
         if not self._f.closed:
@@ -64,11 +101,47 @@ class RunRecord:
 
 
 def load(path: str | Path) -> dict[str, NDArray[np.float64]]:
-    text = Path(path).read_text(encoding="utf-8")
-    rows = list(csv.reader(io.StringIO(text)))
-    header, body = rows[0], rows[1:]
-    data = np.array(body, dtype=np.float64).reshape(len(body), len(header))
-    return {name: data[:, i] for i, name in enumerate(header)}
+    """The journal's columns as arrays; JournalError naming the file if it is not one. A last
+    row cut short (a service killed mid-write) is dropped, never guessed."""
+    p = Path(path)
+    text = p.read_text(encoding="utf-8")
+    first, _, rest = text.partition("\n")
+    if not first.startswith(JOURNAL_MAGIC):
+        raise JournalError(f"{p}: not a tick journal (first line {first[:60]!r})")
+    found = first[len(JOURNAL_MAGIC) :].strip()
+    if found != str(JOURNAL_SCHEMA):
+        raise JournalError(f"{p}: journal schema {found} found, {JOURNAL_SCHEMA} expected")
+    rows = list(csv.reader(io.StringIO(rest)))
+    if not rows or tuple(rows[0]) != COLUMNS:
+        raise JournalError(f"{p}: header {rows[0] if rows else None} is not {list(COLUMNS)}")
+    body = rows[1:]
+    if body and len(body[-1]) != len(COLUMNS):
+        body = body[:-1]
+    try:
+        data = np.array(body, dtype=np.float64).reshape(len(body), len(COLUMNS))
+    except ValueError as exc:
+        raise JournalError(f"{p}: a row is not {len(COLUMNS)} numbers ({exc})") from exc
+    return {name: data[:, i] for i, name in enumerate(COLUMNS)}
+
+
+def read_journal(path: str | Path, vehicle_id: str) -> Journal:
+    c = load(path)
+
+    def pair(a: str, b: str) -> NDArray[np.float64]:
+        return np.stack([c[a], c[b]], axis=-1)
+
+    return Journal(
+        vehicle_id=vehicle_id,
+        t_s=c["t_s"],
+        wall_s=c["wall_s"],
+        y_m=pair("y_n_m", "y_e_m"),
+        r_hat_m=pair("rhat_n_m", "rhat_e_m"),
+        u_hat_mps=pair("uhat_n_mps", "uhat_e_mps"),
+        u_id_mps=pair("uid_n_mps", "uid_e_mps"),
+        accel_mps2=pair("asp_n_mps2", "asp_e_mps2"),
+        flags=c["flags"].astype(np.int64),
+        goal_m=pair("goal_n_m", "goal_e_m"),
+    )
 
 
 def to_run_dir(
@@ -76,57 +149,61 @@ def to_run_dir(
     out_dir: str | Path,
     rate_hz: float = 10.0,
     ids: Sequence[str] | None = None,
-    d_m: float = float("nan"),
+    d_m: float = math.nan,
+    R_c: float = math.nan,
 ) -> Path:
-    """Merge per-vehicle records onto one wall-clock grid; write OUT_DIR/trajectories.npz."""
-    recs = [load(p) for p in paths]
-    if not recs or any(len(r["wall_s"]) < 2 for r in recs):
-        raise ValueError("every record needs at least two rows")
-    t0 = max(float(r["wall_s"][0]) for r in recs)
-    t1 = min(float(r["wall_s"][-1]) for r in recs)
+    """Journals alone (no simulator): onto one wall-clock grid at ``rate_hz`` (linear
+    interpolation), measured positions; writes OUT_DIR/trajectories.npz (source fts-guidance).
+    Separations: of the measured positions, over pairs within R_c (all pairs if R_c is NaN)."""
+    names = list(ids) if ids is not None else [Path(p).stem.split("-")[0] for p in paths]
+    js = [read_journal(p, v) for p, v in zip(paths, names, strict=True)]
+    if not js or any(len(j.wall_s) < 2 for j in js):
+        raise ValueError("every journal needs at least two rows")
+    t0 = max(float(j.wall_s[0]) for j in js)
+    t1 = min(float(j.wall_s[-1]) for j in js)
     if not t1 > t0:
-        raise ValueError("the records do not overlap in time")
+        raise ValueError("the journals do not overlap in time")
     grid = np.arange(t0, t1, 1.0 / rate_hz)
 
-    def stack(a: str, b: str) -> NDArray[np.float64]:
-        cols = [
-            np.stack(
-                [np.interp(grid, r["wall_s"], r[a]), np.interp(grid, r["wall_s"], r[b])], axis=-1
-            )
-            for r in recs
-        ]
-        return np.stack(cols, axis=1)  # (T, N, 2)
+    def on_grid(get: Callable[[Journal], NDArray[np.float64]]) -> NDArray[np.float64]:
+        return np.stack(
+            [
+                np.stack([np.interp(grid, j.wall_s, get(j)[:, k]) for k in range(2)], axis=-1)
+                for j in js
+            ],
+            axis=1,
+        )  # (T, N, 2)
 
-    pos = stack("y_n_m", "y_e_m")
-    n = pos.shape[1]
-    if n > 1:
-        iu = np.triu_indices(n, 1)
-        min_sep = np.linalg.norm(pos[:, iu[0]] - pos[:, iu[1]], axis=-1).min(axis=1)
-    else:
-        min_sep = np.full(len(grid), np.nan)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    names = list(ids) if ids is not None else [Path(p).stem.split("-")[0] for p in paths]
-    np.savez_compressed(
-        out / "trajectories.npz",
+    pos = on_grid(lambda j: j.y_m)
+    none_b = np.zeros((len(grid), 0, 2))
+    aa, ab = min_separation(pos, none_b, within_m=R_c if math.isfinite(R_c) else math.inf)
+    traj = Trajectory(
+        source="fts-guidance",
         t_s=grid - t0,
         pos_a_m=pos,
-        r_hat_m=stack("rhat_n_m", "rhat_e_m"),
-        u_hat_mps=stack("uhat_n_mps", "uhat_e_mps"),
-        u_id_mps=stack("uid_n_mps", "uid_e_mps"),
-        accel_mps2=stack("asp_n_mps2", "asp_e_mps2"),
-        goals_m=np.array([[r["goal_n_m"][-1], r["goal_e_m"][-1]] for r in recs]),
-        min_sep_m=min_sep,
-        agent_ids=np.array(names, dtype=str),
+        pos_b_m=none_b,
+        min_sep_m=np.minimum(aa, ab),
+        goals_m=np.array([j.goal_m[-1] for j in js]),
+        agent_ids=tuple(names),
+        obstacle_ids=(),
         d_m=d_m,
+        d_s=math.nan,
+        R_c=R_c,
+        Delta_e=math.nan,
+        positions_true=False,
+        r_hat_m=on_grid(lambda j: j.r_hat_m),
+        u_hat_mps=on_grid(lambda j: j.u_hat_mps),
+        u_id_mps=on_grid(lambda j: j.u_id_mps),
+        accel_mps2=on_grid(lambda j: j.accel_mps2),
     )
-    return out
+    traj.save(out_dir)
+    return Path(out_dir)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if len(args) < 2:
-        print("usage: python -m guidance.service.records OUT_DIR RECORD.csv ...", file=sys.stderr)
+        print("usage: python -m guidance.service.records OUT_DIR JOURNAL.csv ...", file=sys.stderr)
         return 2
     try:
         out = to_run_dir(args[1:], args[0])

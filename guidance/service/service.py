@@ -147,7 +147,9 @@ class Service:
             cfg.rates.heartbeat_hz,
             clock,
         )
-        self.record = RunRecord(record_path) if record_path is not None else None
+        self.record = (
+            RunRecord(record_path, cfg.records.flush_hz) if record_path is not None else None
+        )
         self._rx_thread: threading.Thread | None = None
         self._rx_stop = threading.Event()
         self._reported_lost: set[str] = set()
@@ -632,7 +634,6 @@ class Service:
                 self.arm_takeoff()
             if self.auto_engage and not self.stop_event.is_set():
                 self.engage()
-            last_flush = self.clock()
             while not self.stop_event.is_set():
                 try:
                     cmd = self._cmds.get(timeout=0.05)
@@ -650,9 +651,6 @@ class Service:
                 if self.bus is not None and self.clock() - self.health.last_sample_s > 0.2:
                     self.bus.poll()  # no ticks polling: keep the neighbour table current
                 self._check_health()
-                if self.record is not None and self.clock() - last_flush > 1.0:
-                    self.record.flush()
-                    last_flush = self.clock()
         finally:
             self.shutdown()
         return EXIT_OK

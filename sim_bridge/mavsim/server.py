@@ -30,9 +30,10 @@ from numpy.typing import NDArray
 from guidance.geo import GeoPoint, ned_to_geodetic, origin_offset_ned
 from guidance.params import LawParams
 from guidance.wire import KIND_OBSTACLE, NeighbourState, state_key
-from sim_bridge.metrics import metrics_dict, write_json_atomic, write_npz_atomic
+from sim_bridge.metrics import trajectory_metrics, write_json_atomic
 from sim_bridge.plant import Plant
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec, WindSpec
+from sim_bridge.trajectory import Trajectory, min_separation
 
 from .config import SimConfig, stream_rates
 from .dialect_ardupilot import ArduCopterVehicle
@@ -116,9 +117,10 @@ class SimServer:
         self.obs_down_m = -float(np.mean([a.altitude_m for a in world.agents]))
         self.control_every = max(1, round(cfg.physics_rate_hz / world.law.control_rate_hz))
         self._rec: dict[str, list[Any]] = {
-            k: [] for k in ("t", "pos", "down", "vel", "armed", "mode", "obs")
+            k: [] for k in ("t", "pos", "down", "vel", "u", "wg", "armed", "mode", "obs")
         }
         self._gv = np.zeros((n, 2))  # ground velocity of the last tick (fleet frame)
+        self._w_av = np.asarray(world.law.w_av, dtype=np.float64)
         self._wall0 = 0.0
         self._opened = False
 
@@ -343,6 +345,8 @@ class SimServer:
         r["pos"].append(self.plant.pos_m.copy())
         r["down"].append([v.z_m for v in self.vehicles])
         r["vel"].append(self._gv.copy())
+        r["u"].append(self.plant.vel_mps.copy())  # eq. (1)'s u, as the batch records it
+        r["wg"].append(np.hypot(*(self.wind(self.goals, t) - self._w_av).T))
         r["armed"].append([v.armed for v in self.vehicles])
         r["mode"].append([v.custom_mode() for v in self.vehicles])
         r["obs"].append(self.obs_pos.copy())
@@ -400,34 +404,53 @@ class SimServer:
         return th, stop
 
     # ------------------------------------------------------------------ records
-    def write_records(self) -> dict[str, Any] | None:
-        """DIR/trajectories.npz (true state of every body) and DIR/metrics.json (fts-scenario keys)."""
-        if self.record_dir is None:
-            return None
-        d = self.record_dir
+    def trajectory(self) -> Trajectory:
+        """The ground truth recorded so far (at the control rate), as the one trajectory type."""
         r = self._rec
         n = len(self.vehicles)
         m = self.obstacles.count
         t = np.asarray(r["t"], dtype=np.float64)
-        pos = np.asarray(r["pos"], dtype=np.float64).reshape(len(t), n, 2)
-        obs = np.asarray(r["obs"], dtype=np.float64).reshape(len(t), m, 2)
-        write_npz_atomic(
-            d / "trajectories.npz",
+        k = len(t)
+        pos = np.asarray(r["pos"], dtype=np.float64).reshape(k, n, 2)
+        obs = np.asarray(r["obs"], dtype=np.float64).reshape(k, m, 2)
+        law = self.world.law
+        aa, ab = min_separation(pos, obs, within_m=law.R_c)
+        return Trajectory(
+            source="fts-sim",
             t_s=t,
             pos_a_m=pos,
             pos_b_m=obs,
-            down_a_m=np.asarray(r["down"], dtype=np.float64).reshape(len(t), n),
-            vel_a_mps=np.asarray(r["vel"], dtype=np.float64).reshape(len(t), n, 2),
-            armed=np.asarray(r["armed"], dtype=bool).reshape(len(t), n),
-            custom_mode=np.asarray(r["mode"], dtype=np.int64).reshape(len(t), n),
+            min_sep_m=np.minimum(aa, ab),
             goals_m=self.goals,
+            agent_ids=tuple(a.id for a in self.world.agents),
+            obstacle_ids=tuple(self.obstacles.ids),
+            d_m=law.d_m,
+            d_s=law.d_s,
+            R_c=law.R_c,
+            Delta_e=law.Delta_e,
+            u_true_mps=np.asarray(r["u"], dtype=np.float64).reshape(k, n, 2),
+            wind_goal_dev_mps=np.asarray(r["wg"], dtype=np.float64).reshape(k, n),
+            vel_a_mps=np.asarray(r["vel"], dtype=np.float64).reshape(k, n, 2),
+            down_a_m=np.asarray(r["down"], dtype=np.float64).reshape(k, n),
+            armed=np.asarray(r["armed"], dtype=bool).reshape(k, n),
+            custom_mode=np.asarray(r["mode"], dtype=np.int64).reshape(k, n),
             starts_m=self.starts,
-            home_ne_m=np.array([v.home_ne_m for v in self.vehicles]).reshape(n, 2),
-            agent_ids=np.array([a.id for a in self.world.agents], dtype=str),
-            obstacle_ids=np.array(self.obstacles.ids, dtype=str),
-            d_m=self.world.law.d_m,
+            home_ne_m=np.array([v.home_ne_m for v in self.vehicles], dtype=np.float64).reshape(
+                n, 2
+            ),
         )
-        metrics = compute_metrics(self.world, t, pos, obs, time.perf_counter() - self._wall0)
+
+    def write_records(self) -> dict[str, Any] | None:
+        """DIR/trajectories.npz (sim_bridge.trajectory, the true state of every body),
+        DIR/metrics.json (fts-scenario keys) and DIR/counters.json."""
+        if self.record_dir is None:
+            return None
+        d = self.record_dir
+        traj = self.trajectory()
+        traj.save(d)
+        metrics = trajectory_metrics(
+            self.world, traj, time.perf_counter() - self._wall0, extra={"source": "fts-sim"}
+        )
         metrics["dialect"] = self.cfg.dialect
         metrics["plant"] = self.plant_kind
         write_json_atomic(d / "metrics.json", metrics)
@@ -437,73 +460,3 @@ class SimServer:
             d / "counters.json", {"server": dict(self.stats), "vehicles": counters, "links": links}
         )
         return metrics
-
-
-def _min_pair(a: F64, b: F64 | None = None) -> float:
-    """Smallest horizontal distance over the samples: pairs within ``a`` (T, N, 2), or a-b."""
-    if b is None:
-        if a.shape[1] < 2 or a.shape[0] == 0:
-            return math.inf
-        iu = np.triu_indices(a.shape[1], 1)
-        best = math.inf
-        for k in range(0, a.shape[0], 256):  # chunks bound the (T, N, N) temporary
-            c = a[k : k + 256]
-            d = np.linalg.norm(c[:, iu[0], :] - c[:, iu[1], :], axis=-1)
-            best = min(best, float(d.min()))
-        return best
-    if a.shape[1] == 0 or b.shape[1] == 0 or a.shape[0] == 0:
-        return math.inf
-    d = np.linalg.norm(a[:, :, None, :] - b[:, None, :, :], axis=-1)
-    return float(d.min())
-
-
-def compute_metrics(sc: Scenario, t: F64, pos: F64, obs: F64, wall_s: float) -> dict[str, Any]:
-    """metrics.json as fts-scenario writes it (sim_bridge.metrics), from the recorded truth.
-
-    Separations are sampled at the control rate. An agent has reached its goal when it is within
-    the tolerance at the end and has stayed within for ``hold_s`` (as sim_bridge.batch).
-    """
-    n = pos.shape[1]
-    tol = sc.tolerance_m
-    goals = sc.goals().reshape(n, 2)
-    if len(t):
-        err = np.linalg.norm(pos - goals[None], axis=-1)  # (T, N)
-        final = err[-1]
-        t_end = float(t[-1])
-        out = err > tol
-        last_out = np.array(
-            [
-                float(t[np.nonzero(out[:, i])[0][-1]]) if out[:, i].any() else -math.inf
-                for i in range(n)
-            ]
-        )
-        reached = (final <= tol) & (t_end - last_out >= min(sc.hold_s, t_end))
-        dt = float(t[1] - t[0]) if len(t) > 1 else 0.0
-        ttg: list[float | None] = [
-            (max(0.0, float(last_out[i]) + dt) if math.isfinite(last_out[i]) else 0.0)
-            if reached[i]
-            else None
-            for i in range(n)
-        ]
-    else:
-        final = np.full(n, math.inf)
-        reached = np.zeros(n, dtype=bool)
-        ttg = [None] * n
-        t_end = 0.0
-    return metrics_dict(
-        scenario=sc.name,
-        n_class_a=n,
-        n_class_b=int(obs.shape[1]),
-        d_m=sc.law.d_m,
-        Delta_e=sc.law.Delta_e,
-        tolerance_m=tol,
-        min_aa_m=_min_pair(pos),
-        min_ab_m=_min_pair(pos, obs),
-        final_goal_error_m=final,
-        reached=reached,
-        time_to_goal_s=ttg,
-        sim_time_s=t_end,
-        wall_time_s=wall_s,
-        agent_steps=int(n * len(t)),
-        extra={"source": "fts-sim"},
-    )
