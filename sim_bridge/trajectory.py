@@ -14,9 +14,11 @@ services' journals, ``merge_journals``), ``guidance.service.records`` (``fts-gui
 alone, measured positions, for flights without a simulator).
 
 The minimum separation is computed in one place, ``pair_minima`` (with ``min_separation`` over
-every pair of a recorded array); the batch simulator calls it between ticks too.
+every pair of a recorded array); the batch simulator calls it at every plant step too.
 
-Imports numpy and the standard library only, so the service can use it without the simulator.
+Imports numpy, numba (for that kernel: the batch simulator calls it at every plant step, where
+numpy's per-call overhead cost it twice its wall time) and the standard library only, nothing of
+the simulator, so the service can use it (it has numba already, for the law).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 F64 = NDArray[np.float64]
@@ -47,28 +50,42 @@ class TrajectoryError(ValueError):
 # ------------------------------------------------------------------------------ separation
 
 
+@njit(cache=True)
+def _pair_minima(
+    pos_a: F64, pos_b: F64, ii: I64, jj: I64, within_m: float, aa: F64, ab: F64
+) -> None:  # pragma: no cover (compiled)
+    n = pos_a.shape[1]
+    for s in range(pos_a.shape[0]):
+        best_aa = math.inf
+        best_ab = math.inf
+        for k in range(ii.shape[0]):
+            i, j = ii[k], jj[k]
+            if j < n:
+                d = math.hypot(pos_a[s, i, 0] - pos_a[s, j, 0], pos_a[s, i, 1] - pos_a[s, j, 1])
+                if d <= within_m and d < best_aa:
+                    best_aa = d
+            else:
+                b = j - n
+                d = math.hypot(pos_a[s, i, 0] - pos_b[s, b, 0], pos_a[s, i, 1] - pos_b[s, b, 1])
+                if d <= within_m and d < best_ab:
+                    best_ab = d
+        aa[s] = best_aa
+        ab[s] = best_ab
+
+
 def pair_minima(
     pos_a_m: F64, pos_b_m: F64, ii: I64, jj: I64, within_m: float = math.inf
 ) -> tuple[F64, F64]:
     """THE minimum-separation computation. Positions (S, N, 2) class A and (S, M, 2) class B at S
-    samples; pairs (agent ii[k], body jj[k]) where bodies 0..N-1 are class-A agents and N..N+M-1
-    class-B bodies. Returns per sample (S,) the smallest true distance [m] over the listed pairs
-    closer than ``within_m``: (class A - class A, class A - class B); inf where none."""
-    s, n = pos_a_m.shape[0], pos_a_m.shape[1]
-    aa = np.full(s, np.inf)
-    ab = np.full(s, np.inf)
-    if ii.size == 0 or s == 0:
-        return aa, ab
-    bodies = np.concatenate([pos_a_m, pos_b_m], axis=1) if pos_b_m.shape[1] else pos_a_m
-    diff = bodies[:, ii, :] - bodies[:, jj, :]  # (S, P, 2)
-    d = np.hypot(diff[..., 0], diff[..., 1])
-    d = np.where(d <= within_m, d, np.inf)
-    is_aa = jj < n
-    if is_aa.any():
-        aa = d[:, is_aa].min(axis=1)
-    if (~is_aa).any():
-        ab = d[:, ~is_aa].min(axis=1)
-    return np.asarray(aa, np.float64), np.asarray(ab, np.float64)
+    instants; pairs (agent ii[k], body jj[k]) where bodies 0..N-1 are class-A agents and
+    N..N+M-1 class-B bodies. Returns per instant (S,) the smallest true distance [m] over the
+    listed pairs no farther apart than ``within_m``: (class A - class A, class A - class B); inf
+    where there is none. A numba loop: the batch simulator calls it at every plant step."""
+    s = pos_a_m.shape[0]
+    aa = np.empty(s)
+    ab = np.empty(s)
+    _pair_minima(pos_a_m, pos_b_m, ii, jj, float(within_m), aa, ab)  # any layout, no copies
+    return aa, ab
 
 
 def all_pairs(n: int, m: int) -> tuple[I64, I64]:
@@ -80,19 +97,11 @@ def all_pairs(n: int, m: int) -> tuple[I64, I64]:
     return ii, jj
 
 
-def min_separation(
-    pos_a_m: F64, pos_b_m: F64, within_m: float = math.inf, chunk: int = 256
-) -> tuple[F64, F64]:
-    """``pair_minima`` over every pair involving a class-A agent at each recorded sample, in
-    chunks of samples (bounds the (S, P) temporary). (T, N, 2), (T, M, 2) -> (T,), (T,)."""
+def min_separation(pos_a_m: F64, pos_b_m: F64, within_m: float = math.inf) -> tuple[F64, F64]:
+    """``pair_minima`` over every pair involving a class-A agent at each recorded sample:
+    (T, N, 2), (T, M, 2) -> (T,) among class A, (T,) class A to class B."""
     ii, jj = all_pairs(pos_a_m.shape[1], pos_b_m.shape[1])
-    parts = [
-        pair_minima(pos_a_m[k : k + chunk], pos_b_m[k : k + chunk], ii, jj, within_m)
-        for k in range(0, pos_a_m.shape[0], chunk)
-    ]
-    if not parts:
-        return np.zeros(0), np.zeros(0)
-    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    return pair_minima(pos_a_m, pos_b_m, ii, jj, within_m)
 
 
 # ---------------------------------------------------------------------------------- record

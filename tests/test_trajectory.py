@@ -83,7 +83,7 @@ def test_min_separation_matches_brute_force_within_range() -> None:
     rng = np.random.default_rng(3)
     pos_a = rng.uniform(-50, 50, (40, 5, 2))
     pos_b = rng.uniform(-50, 50, (40, 3, 2))
-    aa, ab = min_separation(pos_a, pos_b, within_m=20.0, chunk=7)
+    aa, ab = min_separation(pos_a, pos_b, within_m=20.0)
     for k in range(40):
         daa = [np.hypot(*(pos_a[k, i] - pos_a[k, j])) for i in range(5) for j in range(i + 1, 5)]
         dab = [np.hypot(*(pos_a[k, i] - pos_b[k, j])) for i in range(5) for j in range(3)]
