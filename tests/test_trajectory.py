@@ -152,15 +152,23 @@ def test_journal_flushed_at_flush_hz_and_read_back(tmp_path: Path) -> None:
     now[0] = 0.5
     tick(5)
     assert rows_on_disk() == 6 and rec.flushes == 1
+    tick(6)  # the ticks stop here: the main loop's poll flushes the row once it is due
+    rec.poll()
+    assert rows_on_disk() == 6
+    now[0] = 1.0
+    rec.poll()
+    assert rows_on_disk() == 7 and rec.flushes == 2
+    rec.poll()
+    assert rec.flushes == 2  # nothing waiting: no flush
     rec.close()
     cols = load(tmp_path / "v0.csv")
-    assert cols["t_s"].size == 6
+    assert cols["t_s"].size == 7
     j = read_journal(tmp_path / "v0.csv", "v0")
-    assert j.r_hat_m.shape == (6, 2) and j.t_s[1] == pytest.approx(1.02)
+    assert j.r_hat_m.shape == (7, 2) and j.t_s[1] == pytest.approx(1.02)
     # a cut last row (killed mid-write) is dropped; not a journal: a clear error
     with (tmp_path / "v0.csv").open("a") as f:
         f.write("7.000,1.0")
-    assert load(tmp_path / "v0.csv")["t_s"].size == 6
+    assert load(tmp_path / "v0.csv")["t_s"].size == 7
     (tmp_path / "x.csv").write_text("t_s,wall_s\n1,2\n")
     with pytest.raises(JournalError, match=r"x\.csv: not a tick journal"):
         load(tmp_path / "x.csv")

@@ -54,8 +54,9 @@ class JournalError(ValueError):
 
 
 class RunRecord:
-    """The append-only journal of one vehicle; flushed at ``flush_hz`` (rows only come from
-    ``write``, so flushing there is enough: no tick, nothing new to flush)."""
+    """The append-only journal of one vehicle. Rows written are handed to the OS at most
+    1 / ``flush_hz`` later: ``write`` flushes when that is due, and ``poll`` (the service's
+    main loop calls it) flushes rows still waiting when the ticks have stopped."""
 
     def __init__(
         self, path: Path, flush_hz: float = 1.0, clock: Callable[[], float] = time.monotonic
@@ -72,6 +73,7 @@ class RunRecord:
         self._w.writerow(COLUMNS)
         self._f.flush()
         self._last_flush = clock()
+        self._pending = False
         self.flushes = 0
 
     def write(
@@ -85,15 +87,20 @@ class RunRecord:
                 r.n_neighbours, r.flags, int(active), f"{goal_m[0]:.4f}", f"{goal_m[1]:.4f}",
             )
         )  # fmt: skip
-        now = self._clock()
-        if now - self._last_flush >= self.flush_s:
+        self._pending = True
+        self.poll()
+
+    def poll(self) -> None:
+        """Flush if rows wait and the last flush is 1 / flush_hz old."""
+        if self._pending and self._clock() - self._last_flush >= self.flush_s:
             self.flush()
-            self._last_flush = now
 
     def flush(self) -> None:
         if not self._f.closed:
             self._f.flush()
             self.flushes += 1
+            self._pending = False
+            self._last_flush = self._clock()
 
     def close(self) -> None:
         if not self._f.closed:

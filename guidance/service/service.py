@@ -651,6 +651,8 @@ class Service:
                 if self.bus is not None and self.clock() - self.health.last_sample_s > 0.2:
                     self.bus.poll()  # no ticks polling: keep the neighbour table current
                 self._check_health()
+                if self.record is not None:
+                    self.record.poll()  # rows of the last ticks, if the ticks have stopped
         finally:
             self.shutdown()
         return EXIT_OK
