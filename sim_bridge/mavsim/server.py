@@ -393,6 +393,10 @@ class SimServer:
                 if late > 0.25:  # the machine stalled: keep real time, do not burst
                     self.stats["overruns"] += 1
                     next_t = self.clock()
+                if late > 0.0:
+                    # Behind: still serve what arrived (a starved loop that only stepped would
+                    # stop hearing its links and fire every offboard-loss failsafe at once).
+                    self.poll(0.0)
                 continue
             self.poll(next_t - now)
 
