@@ -83,7 +83,7 @@ class Service:
         )
         self.session = AutopilotSession(cfg, vehicle_id, link, self.streamer, clock,
                                         self.stop_event)  # fmt: skip
-        record = RunRecord(record_path) if record_path is not None else None
+        record = RunRecord(record_path, cfg.records.flush_hz) if record_path is not None else None
         self.loop = TickLoop(cfg, vehicle_id, link, bus, self.streamer, record, wall)
         self.goals = api.Goals(cfg, vehicle_id)
         self._cmds: queue.Queue[str] = queue.Queue()
@@ -275,8 +275,6 @@ class Service:
                 self._arm_takeoff()
             if self.auto_engage and not self.stop_event.is_set():
                 s.engage()
-            flush_every_s = 1.0 / self.cfg.rates.record_flush_hz
-            last_flush = self.clock()
             while not self.stop_event.is_set():
                 try:
                     cmd = self._cmds.get(timeout=0.05)
@@ -289,9 +287,8 @@ class Service:
                 if self.bus is not None and self.clock() - s.health.last_sample_s > IDLE_POLL_S:
                     self.bus.poll()  # no ticks polling: keep the neighbour table current
                 s.check_health()
-                if self.loop.record is not None and self.clock() - last_flush > flush_every_s:
-                    self.loop.record.flush()
-                    last_flush = self.clock()
+                if self.loop.record is not None:
+                    self.loop.record.poll()  # rows of the last ticks, if the ticks have stopped
         finally:
             self.shutdown()
         return ExitCode.OK
