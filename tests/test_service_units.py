@@ -358,30 +358,6 @@ def test_percentiles() -> None:
     assert p == {"p50": 51.0, "p99": 100.0, "max": 100.0, "n": 100}
 
 
-def test_production_code_does_not_import_the_test_doubles() -> None:
-    """guidance.testing is for tests and the loop benchmark only (deliverable: no test doubles
-    in production code): no other module of the packages imports it."""
-    import ast
-
-    root = Path(__file__).resolve().parents[1]
-    offenders = []
-    for pkg in ("guidance", "sim_bridge", "tools"):
-        for f in sorted((root / pkg).rglob("*.py")):
-            rel = f.relative_to(root).as_posix()
-            if rel.startswith("guidance/testing/") or rel == "guidance/service/bench.py":
-                continue
-            for node in ast.walk(ast.parse(f.read_text())):
-                names: list[str] = []
-                if isinstance(node, ast.Import):
-                    names = [a.name for a in node.names]
-                elif isinstance(node, ast.ImportFrom):
-                    names = [("." * node.level) + (node.module or "")]
-                if any("testing" in n.split(".") or n.endswith("fakeap") for n in names):
-                    offenders.append(f"{rel}: {names}")
-    assert offenders == []
-    assert (root / "guidance" / "service" / "bench.py").read_text().count("testing.fakeap") >= 1
-
-
 # --- records -------------------------------------------------------------------------------
 
 

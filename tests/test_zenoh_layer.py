@@ -216,16 +216,8 @@ def test_fts_goal_and_the_service_apply_the_same_rules() -> None:
 # --- layers -----------------------------------------------------------------------------------
 
 
-def test_guidance_imports_nothing_above_it_and_bench_dispatches_from_tools() -> None:
-    for path in (ROOT / "guidance").rglob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text())):
-            names = []
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                names = [node.module]
-            for n in names:
-                assert n.split(".")[0] not in ("sim_bridge", "tools"), f"{path}: imports {n}"
+def test_bench_dispatches_from_tools() -> None:
+    """The dispatcher lives above what it times (the layers: tests/test_architecture.py)."""
     from tools.bench import SUITES, main
 
     assert set(SUITES) == {"core", "scenario", "sim", "loop"}
