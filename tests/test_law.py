@@ -33,6 +33,7 @@ from guidance.law import (
 )
 from guidance.params import LawParams
 
+from . import law_golden
 from .conftest import rot
 
 Z = np.zeros((1, 2))
@@ -450,3 +451,17 @@ def test_rotation_equivariance(calm_law: Law, theta: float, seed: int) -> None:
 def test_shapes_are_checked(law: Law) -> None:
     with pytest.raises(ValueError, match=r"goal_m must have shape \(1, 2\)"):
         law(Z, Z, Z, np.zeros((2, 2)), Neighbours.empty(1), 0.02, ControlMemory.initial(1))
+
+
+# ---- the kernel's structure may change, its numbers may not (issue 9) -------------------------
+
+
+@pytest.mark.parametrize("name", list(law_golden.PARAM_SETS))
+def test_law_matches_recorded_golden_outputs(name: str) -> None:
+    """Law.__call__ over 4 ticks (memory carried, dt = 0 and NaN included) on the recorded
+    random batch and edge cases equals the outputs recorded before the kernel was split."""
+    p, inp, want = law_golden.recorded(name)
+    law_keys = (*law_golden.OUT_FIELDS, "mem_")
+    got = law_golden.evaluate(p, inp)
+    for prefix in law_keys:
+        law_golden.assert_matches(got, want, prefix)

@@ -12,6 +12,8 @@ from guidance.law import Law, ft_gain
 from guidance.observer import ObserverState, observer_step
 from sim_bridge.wind import WindField
 
+from . import law_golden
+
 
 @pytest.mark.parametrize(
     ("k", "alpha", "x0"), [(0.8538, 0.9, 3.0), (1.0, 0.5, 2.0), (2.0, 0.7, 10.0)]
@@ -107,3 +109,11 @@ def test_long_gap_does_not_overshoot_the_measurement(law: Law) -> None:
     r2, u2 = observer_step(c, np.zeros((1, 2)), -np.array([law.params.w_av]), e, a, 5.0)
     assert r2[0] == pytest.approx([0.2, 0.0], abs=1e-12)
     assert u2[0] == pytest.approx(-np.array(law.params.w_av))
+
+
+@pytest.mark.parametrize("name", list(law_golden.PARAM_SETS))
+def test_observer_matches_recorded_golden_outputs(name: str) -> None:
+    """observer_step on the recorded states (NaN and inf included) for dt = 0.02, 5, 1e-6, 0, -1
+    and NaN equals the outputs recorded before the kernels were restructured."""
+    p, inp, want = law_golden.recorded(name)
+    law_golden.assert_matches(law_golden.evaluate(p, inp), want, "obs_")
