@@ -4,26 +4,50 @@ One implementation serves the per-vehicle service (N = 1) and the batch simulato
 ``make_law(params)`` binds the parameters once and returns a ``Law``; ``Law.__call__`` evaluates
 the law for N agents, each with up to K sensed neighbours, in one JIT-compiled loop.
 
+Per agent the loop runs the paper's three steps, each a small compiled function named for it:
+
+1. ``direction_step``: the blended vector field and its direction n_i (eqs. 3-7), with
+   ``goal_field``, ``blended_field`` and ``heading`` (the deadlock rule, D5);
+2. ``speed_step``: the scalar speed s_i: the nominal speed (eq. 14a), the robust speed law
+   ``speed_eq39`` (eqs. 39-41, default) or the cooperative ``speed_eq24`` (eqs. 23-26), the
+   soft-min, the saturation (D1). A filter on s_i belongs at the end of ``speed_step``;
+3. ``acceleration_step``: the desired velocity (eq. 22, ``desired_velocity``), its filtered
+   derivative (D2, ``desired_velocity_rate``) and the acceleration (eq. 27, ``acceleration``).
+   The setpoint (u_hat_id, a_i) is final where ``acceleration_step`` returns.
+
+Before them the D8 guard (``input_flags``) sends non-finite input to ``brake``. The constants
+are one numpy record read by name (``c.d_s``; ``guidance.constants``).
+
 Shapes: agents ``(N, 2)``; neighbours ``(N, K, 2)`` with a validity mask ``(N, K)``. Frame: the
 fleet frame, (x, y) = (north, east) in metres. No I/O, clock, logging or threads here.
 
 Every singular point of SPEC section 7 is decided where it is coded; ``docs/decisions.md``
-(D1-D9) collects them. Status bits in ``LawOutput.flags`` say which guard acted.
+(D1-D12) collects them. Status bits in ``LawOutput.flags`` say which guard acted.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from .params import Derived, LawParams, derive
+from .constants import (  # ft_gain also for guidance.law's users (it lives with the constants)
+    Constants,
+    ConstantsArray,
+    KernelConstants,
+    ft_gain,
+    load_constants,
+    make_constants,
+)
+from .observer import observer_step
+from .params import LawParams, derive
 
 F64 = NDArray[np.float64]
+B1 = NDArray[np.bool_]
 
 # Status bits (LawOutput.flags). OK is 0.
 FLAG_NONFINITE_SELF = 1  # own estimate/error/goal not finite: brake (D8)
@@ -54,138 +78,20 @@ def flag_names(flags: int) -> list[str]:
     return [name for bit, name in FLAG_NAMES.items() if flags & bit]
 
 
-class LawConstants(NamedTuple):
-    """Flat float constants handed to the compiled kernels (built once by ``make_law``)."""
-
-    d_s: float
-    R_c: float
-    d_r: float
-    eps_i: float
-    eps_s: float
-    k_1: float
-    k_2: float
-    k_3: float
-    k_4: float
-    R_1: float
-    alpha_r: float
-    alpha_1: float
-    alpha_2: float
-    bump_a: float
-    bump_b: float
-    bump_c: float
-    bump_d: float
-    u_e_const: float
-    mu: float
-    lambda_: float
-    beta_2: float
-    w_av_x: float
-    w_av_y: float
-    speed_max: float
-    velocity_max: float
-    accel_max: float
-    udot_tau: float
-    udot_max: float
-    den_floor: float
-    field_eps: float
-    goal_eps: float
-    coincident_eps: float
-    cooperative: float  # 1.0: eq. 23-26 (cooperative agents); 0.0: eq. 39-41 (default)
-
-
-def constants(p: LawParams, d: Derived | None = None) -> LawConstants:
-    d = derive(p) if d is None else d
-    return LawConstants(
-        d_s=p.d_s,
-        R_c=p.R_c,
-        d_r=p.d_r,
-        eps_i=p.eps_i,
-        eps_s=p.eps_s,
-        k_1=p.k_1,
-        k_2=d.k_2,
-        k_3=p.k_3,
-        k_4=p.k_4,
-        R_1=d.R_1,
-        alpha_r=p.alpha_r,
-        alpha_1=p.alpha_1,
-        alpha_2=p.alpha_2,
-        bump_a=d.bump_a,
-        bump_b=d.bump_b,
-        bump_c=d.bump_c,
-        bump_d=d.bump_d,
-        u_e_const=d.u_e_const,
-        mu=p.mu,
-        lambda_=p.lambda_,
-        beta_2=p.beta_2,
-        w_av_x=p.w_av[0],
-        w_av_y=p.w_av[1],
-        speed_max=p.speed_max,
-        velocity_max=p.velocity_max,
-        accel_max=p.accel_max,
-        udot_tau=p.udot_tau,
-        udot_max=p.udot_max,
-        den_floor=p.den_floor,
-        field_eps=p.field_eps,
-        goal_eps=p.goal_eps,
-        coincident_eps=p.coincident_eps,
-        cooperative=1.0 if p.speed_law == "eq24" else 0.0,
-    )
-
-
-@njit(cache=True)
-def unpack_constants(a: F64) -> LawConstants:
-    """Rebuild the constants inside compiled code from their array form (fast to pass)."""
-    return LawConstants(
-        a[0],
-        a[1],
-        a[2],
-        a[3],
-        a[4],
-        a[5],
-        a[6],
-        a[7],
-        a[8],
-        a[9],
-        a[10],
-        a[11],
-        a[12],
-        a[13],
-        a[14],
-        a[15],
-        a[16],
-        a[17],
-        a[18],
-        a[19],
-        a[20],
-        a[21],
-        a[22],
-        a[23],
-        a[24],
-        a[25],
-        a[26],
-        a[27],
-        a[28],
-        a[29],
-        a[30],
-        a[31],
-        a[32],
-    )
-
+# In the compiled functions below ``c`` is the constants (``guidance.constants``: a named tuple in
+# the kernel, the record from Python), ``pos``, ``vel`` one agent's neighbour slots ``(K, 2)`` and
+# ``mask`` their validity ``(K,)``. Vectors are (x, y) scalar pairs; functions that can raise a
+# FLAG_* return it for the caller to OR in. Every one is inlined into the kernel before typing
+# (``inline="always"``): one function for LLVM to optimise (the fleet step is ~20 % faster
+# than with calls), and the constants tuple never keys a cached function.
 
 # ---------------------------------------------------------------------------------------------
-# Scalar building blocks (compiled; callable from Python too, which the tests do)
+# Scalar building blocks (callable from Python too, which the tests do)
 # ---------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
-def ft_gain(norm: float, power: float) -> float:
-    """|x|^(p-1), the scalar factor of x |x|^(p-1); 0 at x = 0 (SPEC section 5)."""
-    if norm <= 0.0:
-        return 0.0
-    return math.pow(norm, power - 1.0)
-
-
-@njit(cache=True)
-def bump(d: float, c: LawConstants) -> float:
+@njit(cache=True, inline="always")
+def bump(d: float, c: KernelConstants) -> float:
     """sigma(d) of eq. (5): 1 below d_r (and below d_m, D7), cubic on [d_r, R_c], 0 beyond R_c."""
     if d < c.d_r:
         return 1.0
@@ -194,8 +100,8 @@ def bump(d: float, c: LawConstants) -> float:
     return ((c.bump_a * d + c.bump_b) * d + c.bump_c) * d + c.bump_d
 
 
-@njit(cache=True)
-def nominal_speed(dist_goal: float, c: LawConstants) -> float:
+@njit(cache=True, inline="always")
+def nominal_speed(dist_goal: float, c: KernelConstants) -> float:
     """u_ic of eq. (14a): k_1 tanh(|r - r_g|) beyond R_1, k_2 |r - r_g|^alpha_r inside."""
     if dist_goal > c.R_1:
         return c.k_1 * math.tanh(dist_goal)
@@ -204,11 +110,10 @@ def nominal_speed(dist_goal: float, c: LawConstants) -> float:
     return c.k_2 * math.pow(dist_goal, c.alpha_r)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def softmin_push(m: float, acc: float, v: float, mu: float) -> tuple[float, float]:
-    """Streaming soft-min: state (m, acc) with acc = sum exp(-mu (v_k - m)), m = min so far.
-
-    Every exponent is <= 0, so no mu overflows (SPEC section 7). Start from (inf, 0).
+    """Streaming soft-min (eq. 39, D13): state (m, acc) with acc = sum exp(-mu (v_k - m)), m = min
+    so far. Every exponent is <= 0, so no mu overflows (SPEC section 7). Start from (inf, 0).
     """
     if v < m:
         if acc > 0.0:
@@ -217,20 +122,21 @@ def softmin_push(m: float, acc: float, v: float, mu: float) -> tuple[float, floa
     return m, acc + math.exp(-mu * (v - m))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def softmin_value(m: float, acc: float, mu: float) -> float:
     """-(1/mu) log sum exp(-mu v_k), from the streaming state; within log(K)/mu below min."""
     return m - math.log(acc) / mu
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def softplus(x: float, mu: float) -> float:
-    """(1/mu) log(1 + exp(mu x)), the smooth max(0, x) of eq. (24), without overflow."""
+    """(1/mu) log(1 + exp(mu x)), the smooth max(0, x) of eq. (24), without overflow (D12)."""
     return max(x, 0.0) + math.log1p(math.exp(-mu * abs(x))) / mu
 
 
-@njit(cache=True)
-def _clip_norm(x: float, y: float, limit: float) -> tuple[float, float, bool]:
+@njit(cache=True, inline="always")
+def clip_norm(x: float, y: float, limit: float) -> tuple[float, float, bool]:
+    """D1: (x, y) scaled down to norm limit; True when it was."""
     n = math.sqrt(x * x + y * y)
     if n > limit:
         s = limit / n
@@ -239,42 +145,27 @@ def _clip_norm(x: float, y: float, limit: float) -> tuple[float, float, bool]:
 
 
 # ---------------------------------------------------------------------------------------------
-# The per-agent law
+# The D8 guard: non-finite input brakes
 # ---------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
-def _agent(
-    c: LawConstants,
-    i: int,
-    r_hat: F64,
-    u_hat: F64,
-    e: F64,
-    goal: F64,
-    nbr_pos: F64,
-    nbr_vel: F64,
-    nbr_mask: NDArray[np.bool_],
-    dt: float,
-    u_id_prev: F64,
-    u_id_dot_prev: F64,
-    has_prev: NDArray[np.bool_],
-    out_speed: F64,
-    out_dir: F64,
-    out_u_id: F64,
-    out_udot: F64,
-    out_a: F64,
-    out_flags: NDArray[np.int64],
-    out_nearest: F64,
-    out_count: NDArray[np.int64],
-) -> None:
-    flags = 0
-    rx, ry = r_hat[i, 0], r_hat[i, 1]
-    ux, uy = u_hat[i, 0], u_hat[i, 1]
-    ex, ey = e[i, 0], e[i, 1]
-    gx, gy = goal[i, 0], goal[i, 1]
-    K = nbr_pos.shape[1]
-
-    # D8: non-finite input -> brake (zero ground velocity, u_hat_id = -w_av), flagged.
+@njit(cache=True, inline="always")
+def input_flags(
+    rx: float,
+    ry: float,
+    ux: float,
+    uy: float,
+    ex: float,
+    ey: float,
+    gx: float,
+    gy: float,
+    pos: F64,
+    vel: F64,
+    mask: B1,
+) -> int:
+    """D8: FLAG_NONFINITE_SELF if the own estimate, error or goal is not finite, else
+    FLAG_NONFINITE_NEIGHBOUR if a valid neighbour slot is not finite (it is not dropped: it
+    might be close), else 0."""
     self_ok = (
         math.isfinite(rx)
         and math.isfinite(ry)
@@ -286,59 +177,79 @@ def _agent(
         and math.isfinite(gy)
     )
     if not self_ok:
-        flags |= FLAG_NONFINITE_SELF
-    nearest = math.inf
-    count = 0
-    if self_ok:
-        for k in range(K):
-            if not nbr_mask[i, k]:
-                continue
-            px, py = nbr_pos[i, k, 0], nbr_pos[i, k, 1]
-            vx, vy = nbr_vel[i, k, 0], nbr_vel[i, k, 1]
-            if not (
-                math.isfinite(px) and math.isfinite(py) and math.isfinite(vx) and math.isfinite(vy)
-            ):
-                flags |= FLAG_NONFINITE_NEIGHBOUR
-                break
-    if flags & FLAG_BRAKE:
-        out_speed[i] = 0.0
-        out_dir[i, 0] = 0.0
-        out_dir[i, 1] = 0.0
-        bx, by = -c.w_av_x, -c.w_av_y
-        out_u_id[i, 0] = bx
-        out_u_id[i, 1] = by
-        ax = 0.0
-        ay = 0.0
-        if not (flags & FLAG_NONFINITE_SELF):
-            # eq. (27) without feed-forward, tracking the brake velocity
-            dx, dy = ux - bx, uy - by
-            g = c.lambda_ * ft_gain(math.sqrt(dx * dx + dy * dy), c.beta_2)
-            ax, ay, _ = _clip_norm(-g * dx, -g * dy, c.accel_max)
-        out_a[i, 0] = ax
-        out_a[i, 1] = ay
-        out_udot[i, 0] = 0.0
-        out_udot[i, 1] = 0.0
-        out_flags[i] = flags
-        out_nearest[i] = math.nan if flags & FLAG_NONFINITE_SELF else nearest
-        out_count[i] = 0
-        return
+        return FLAG_NONFINITE_SELF
+    for k in range(pos.shape[0]):
+        if not mask[k]:
+            continue
+        px, py = pos[k, 0], pos[k, 1]
+        vx, vy = vel[k, 0], vel[k, 1]
+        if not (
+            math.isfinite(px) and math.isfinite(py) and math.isfinite(vx) and math.isfinite(vy)
+        ):
+            return FLAG_NONFINITE_NEIGHBOUR
+    return 0
 
-    # eq. (3): attractive field, 0 at the goal (D6).
-    dgx, dgy = rx - gx, ry - gy
-    dist_g = math.sqrt(dgx * dgx + dgy * dgy)
+
+@njit(cache=True, inline="always")
+def brake(
+    c: KernelConstants, flags: int, ux: float, uy: float
+) -> tuple[float, float, float, float]:
+    """D8: (u_hat_id, a) = (-w_av, eq. (27) without feed-forward tracking it), i.e. zero ground
+    velocity; a = 0 when the own state is not finite (nothing to track from)."""
+    bx, by = -c.w_av_x, -c.w_av_y
+    ax = 0.0
+    ay = 0.0
+    if not (flags & FLAG_NONFINITE_SELF):
+        dx, dy = ux - bx, uy - by
+        g = c.lambda_ * ft_gain(math.sqrt(dx * dx + dy * dy), c.beta_2)
+        ax, ay, _ = clip_norm(-g * dx, -g * dy, c.accel_max)
+    return bx, by, ax, ay
+
+
+# ---------------------------------------------------------------------------------------------
+# Step 1: direction, eqs. (3)-(7)
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def goal_field(
+    c: KernelConstants, dgx: float, dgy: float, dist_g: float
+) -> tuple[float, float, int]:
+    """F_g of eq. (3) from r - r_g = (dgx, dgy): -(r - r_g)/|r - r_g|; 0 at the goal (D6)."""
     if dist_g > c.goal_eps:
-        fgx, fgy = -dgx / dist_g, -dgy / dist_g
-    else:
-        fgx, fgy = 0.0, 0.0
-        flags |= FLAG_AT_GOAL
+        return -dgx / dist_g, -dgy / dist_g, 0
+    return 0.0, 0.0, FLAG_AT_GOAL
 
-    # eqs. (4)-(6): repulsive fields blended by the bump; only neighbours with d_hat <= R_c.
+
+@njit(cache=True, inline="always")
+def blended_field(
+    c: KernelConstants,
+    rx: float,
+    ry: float,
+    dgx: float,
+    dgy: float,
+    dist_g: float,
+    fgx: float,
+    fgy: float,
+    pos: F64,
+    mask: B1,
+) -> tuple[float, float, float, int, int]:
+    """F of eq. (6): sum_j sigma_ij F_ij + prod_j (1 - sigma_ij) F_g, with F_ij of eq. (4) and
+    sigma of eq. (5), over the valid neighbours with d_hat <= R_c (D10: at R_c counts).
+
+    Returns (F_x, F_y, nearest d_hat over every valid slot, count in range, flags). D7: a
+    coincident neighbour (d_hat <= coincident_eps) gives no direction away from it; its F_ij is
+    the right perpendicular of the goal direction (north also at the goal), the same for all.
+    """
     fx, fy = 0.0, 0.0
     prod = 1.0
-    for k in range(K):
-        if not nbr_mask[i, k]:
+    nearest = math.inf
+    count = 0
+    flags = 0
+    for k in range(pos.shape[0]):
+        if not mask[k]:
             continue
-        jx, jy = rx - nbr_pos[i, k, 0], ry - nbr_pos[i, k, 1]
+        jx, jy = rx - pos[k, 0], ry - pos[k, 1]
         d = math.sqrt(jx * jx + jy * jy)
         if d < nearest:
             nearest = d
@@ -350,8 +261,6 @@ def _agent(
             fx += sig * jx / d
             fy += sig * jy / d
         else:
-            # D7: coincident: no direction away from j exists; flee to the right of the goal
-            # direction (or north when also at the goal). Any fixed choice, same for all.
             flags |= FLAG_COINCIDENT
             if dist_g > c.goal_eps:
                 fx += sig * (-dgy / dist_g)
@@ -361,186 +270,390 @@ def _agent(
         prod *= 1.0 - sig
     fx += prod * fgx
     fy += prod * fgy
+    return fx, fy, nearest, count, flags
 
-    # eq. (7): direction; atan2 keeps the quadrant. |F| <= field_eps counts as zero (D5): the
-    # perpendicular (-(y - y_g), x - x_g), which in NED seen from above points to the right of
-    # r - r_g. At the goal with F = 0 there is no direction and the speed is 0 (D6).
+
+@njit(cache=True, inline="always")
+def heading(
+    c: KernelConstants, fx: float, fy: float, dgx: float, dgy: float, dist_g: float
+) -> tuple[float, float, int]:
+    """n_i = (cos gamma, sin gamma) of eq. (7), as F/|F| (gamma = atan2(F_y, F_x): no quadrant lost).
+
+    D5, the deadlock rule of eq. (7): |F| <= field_eps counts as zero; then n is the
+    perpendicular (-(y - y_g), x - x_g)/|r - r_g|, which in NED seen from above points to the
+    right of r - r_g. D6: at the goal with F = 0 there is no direction, n = 0.
+    """
     fn = math.sqrt(fx * fx + fy * fy)
     if fn > c.field_eps:
-        nx, ny = fx / fn, fy / fn
-    elif dist_g > c.goal_eps:
-        flags |= FLAG_DEADLOCK_RULE
-        nx, ny = -dgy / dist_g, dgx / dist_g
-    else:
-        flags |= FLAG_DEADLOCK_RULE
-        nx, ny = 0.0, 0.0
+        return fx / fn, fy / fn, 0
+    if dist_g > c.goal_eps:
+        return -dgy / dist_g, dgx / dist_g, FLAG_DEADLOCK_RULE
+    return 0.0, 0.0, FLAG_DEADLOCK_RULE
 
-    # eq. (14a)
-    u_ic = nominal_speed(dist_g, c)
 
-    # Speed: eq. (39)-(41) by default, eq. (23)-(26) as an option.
+@njit(cache=True, inline="always")
+def direction_step(
+    c: KernelConstants, rx: float, ry: float, gx: float, gy: float, pos: F64, mask: B1
+) -> tuple[float, float, float, float, int, int]:
+    """Step 1 (eqs. 3-7) at the estimate r_hat = (rx, ry) with goal (gx, gy).
+
+    Returns (n_x, n_y, |r - r_g|, nearest d_hat, count in range, flags).
+    """
+    dgx, dgy = rx - gx, ry - gy
+    dist_g = math.sqrt(dgx * dgx + dgy * dgy)
+    fgx, fgy, flags = goal_field(c, dgx, dgy, dist_g)
+    fx, fy, nearest, count, f_blend = blended_field(
+        c, rx, ry, dgx, dgy, dist_g, fgx, fgy, pos, mask
+    )
+    nx, ny, f_head = heading(c, fx, fy, dgx, dgy, dist_g)
+    return nx, ny, dist_g, nearest, count, flags | f_blend | f_head
+
+
+# ---------------------------------------------------------------------------------------------
+# Step 2: speed, eqs. (14a), (39)-(41) and (23)-(26)
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def closing_terms(
+    c: KernelConstants, jx: float, jy: float, nx: float, ny: float, vx: float, vy: float
+) -> tuple[float, float, float, int]:
+    """The common terms of SPEC section 7 for one neighbour, r_ji = r_hat_i - r_js = (jx, jy),
+    moving at u_js = (vx, vy): den = r_ji . n_i (< 0: i heads toward j) and J = r_ji . u_js
+    (> 0: j closes on i). Returns (den floored, den as computed, J, flags).
+
+    D4: a sign-preserving floor on |den| (0 counts as +), so the quotients of eqs. (41) and (26)
+    stay finite; the speed saturation (D1) then bounds them.
+    """
+    den = jx * nx + jy * ny
+    J = jx * vx + jy * vy
+    raw_den = den
+    flags = 0
+    if abs(den) < c.den_floor:
+        flags = FLAG_DEN_FLOORED
+        den = c.den_floor if den >= 0.0 else -c.den_floor
+    return den, raw_den, J, flags
+
+
+@njit(cache=True, inline="always")
+def blend_to_nominal(c: KernelConstants, u_ic: float, v: float, d: float) -> float:
+    """v1_ij of eq. (40) (and eq. 25): u_ic at d = R_c, v at d = d_s, linear in d between. At
+    d = R_c it equals u_ic, so a neighbour entering range is continuous (D10)."""
     span = c.R_c - c.d_s
-    in_ds_m, in_ds_acc = math.inf, 0.0  # soft-min over neighbours with d_hat <= d_s
-    all_m, all_acc = math.inf, 0.0  # soft-min over every neighbour in range (eq. 39) / I_i (eq. 24)
-    for k in range(K):
-        if not nbr_mask[i, k]:
+    return u_ic * (d - c.d_s) / span + v * (c.R_c - d) / span
+
+
+@njit(cache=True, inline="always")
+def speed_eq41(c: KernelConstants, J: float, den: float) -> float:
+    """v_j of eq. (41): (1 + eps_i) J / den when j closes in (J > 0), else eps_i J / den."""
+    if J > 0.0:
+        return (1.0 + c.eps_i) * J / den
+    return c.eps_i * J / den
+
+
+@njit(cache=True, inline="always")
+def speed_eq26(c: KernelConstants, J: float, den: float, vx: float, vy: float) -> float:
+    """v_j of eq. (26), [eps_i J + (1 - eps_i) u_e d_s] / den, with u_e of eq. (31):
+    u_e_const + eps_s |u_js| / d_s."""
+    vn = math.sqrt(vx**2 + vy**2)
+    u_e = c.u_e_const + c.eps_s * vn / c.d_s
+    return (c.eps_i * J + (1.0 - c.eps_i) * u_e * c.d_s) / den
+
+
+@njit(cache=True, inline="always")
+def speed_eq39(
+    c: KernelConstants,
+    rx: float,
+    ry: float,
+    nx: float,
+    ny: float,
+    u_ic: float,
+    pos: F64,
+    vel: F64,
+    mask: B1,
+) -> tuple[float, int]:
+    """s_i of eq. (39), the robust law (obstacles cannot be told from agents; the default).
+
+    Over the valid neighbours with d_hat <= R_c: if any lies within d_s, the soft-min of v_j
+    (eq. 41) over those; else the soft-min of v1_ij (eq. 40) over all in range; else u_ic. May be
+    negative: the agent backs away along -n_i (Remark 6). Each v_j is clipped to speed_max (D1)
+    before the soft-min, so no inf reaches it.
+    """
+    flags = 0
+    in_ds_m, in_ds_acc = math.inf, 0.0  # soft-min state over neighbours with d_hat <= d_s
+    all_m, all_acc = math.inf, 0.0  # soft-min state over every neighbour in range
+    for k in range(pos.shape[0]):
+        if not mask[k]:
             continue
-        jx, jy = rx - nbr_pos[i, k, 0], ry - nbr_pos[i, k, 1]
+        jx, jy = rx - pos[k, 0], ry - pos[k, 1]
         d = math.sqrt(jx * jx + jy * jy)
         if d > c.R_c:
             continue
-        den = jx * nx + jy * ny  # r_ji . n_i (< 0: i heads toward j)
-        J = jx * nbr_vel[i, k, 0] + jy * nbr_vel[i, k, 1]  # r_ji . u_js (> 0: j closes on i)
-        raw_den = den
-        if abs(den) < c.den_floor:
-            # D4: sign-preserving floor (0 counts as +): the quotient stays finite; the speed
-            # saturation (D1) then bounds it.
-            flags |= FLAG_DEN_FLOORED
-            den = c.den_floor if den >= 0.0 else -c.den_floor
-        if c.cooperative == 0.0:
-            # eq. (41)
-            if J > 0.0:
-                v = (1.0 + c.eps_i) * J / den
-            else:
-                v = c.eps_i * J / den
-            if abs(v) > c.speed_max:  # D1, before the soft-min so no inf reaches it
-                flags |= FLAG_SPEED_SATURATED
-                v = c.speed_max if v > 0.0 else -c.speed_max
-            if d <= c.d_s:
-                in_ds_m, in_ds_acc = softmin_push(in_ds_m, in_ds_acc, v, c.mu)
-            # eq. (40); at d = R_c it equals u_ic, so entering range is continuous.
-            v1 = u_ic * (d - c.d_s) / span + v * (c.R_c - d) / span
-            all_m, all_acc = softmin_push(all_m, all_acc, v1, c.mu)
-        else:
-            # eq. (26) with u_e of eq. (31)
-            vn = math.sqrt(nbr_vel[i, k, 0] ** 2 + nbr_vel[i, k, 1] ** 2)
-            u_e = c.u_e_const + c.eps_s * vn / c.d_s
-            v = (c.eps_i * J + (1.0 - c.eps_i) * u_e * c.d_s) / den
-            if abs(v) > c.speed_max:  # D1, before the soft-min so no inf reaches it
-                flags |= FLAG_SPEED_SATURATED
-                v = c.speed_max if v > 0.0 else -c.speed_max
-            if d <= c.d_s:
-                in_ds_m, in_ds_acc = softmin_push(in_ds_m, in_ds_acc, v, c.mu)
-            if raw_den < 0.0 and d >= c.d_s:  # eq. (23): j in I_i
-                v1 = u_ic * (d - c.d_s) / span + v * (c.R_c - d) / span  # eq. (25)
-                all_m, all_acc = softmin_push(all_m, all_acc, v1, c.mu)
+        den, _, J, f = closing_terms(c, jx, jy, nx, ny, vel[k, 0], vel[k, 1])
+        flags |= f
+        v = speed_eq41(c, J, den)
+        if abs(v) > c.speed_max:  # D1, before the soft-min so no inf reaches it
+            flags |= FLAG_SPEED_SATURATED
+            v = c.speed_max if v > 0.0 else -c.speed_max
+        if d <= c.d_s:
+            in_ds_m, in_ds_acc = softmin_push(in_ds_m, in_ds_acc, v, c.mu)
+        all_m, all_acc = softmin_push(all_m, all_acc, blend_to_nominal(c, u_ic, v, d), c.mu)
+    if in_ds_acc > 0.0:
+        return softmin_value(in_ds_m, in_ds_acc, c.mu), flags
+    if all_acc > 0.0:
+        return softmin_value(all_m, all_acc, c.mu), flags
+    return u_ic, flags
 
-    if c.cooperative == 0.0:
-        # eq. (39), may be negative: the agent backs away along -n_i (Remark 6).
-        if in_ds_acc > 0.0:
-            s = softmin_value(in_ds_m, in_ds_acc, c.mu)
-        elif all_acc > 0.0:
-            s = softmin_value(all_m, all_acc, c.mu)
-        else:
-            s = u_ic
+
+@njit(cache=True, inline="always")
+def speed_eq24(
+    c: KernelConstants,
+    rx: float,
+    ry: float,
+    nx: float,
+    ny: float,
+    u_ic: float,
+    pos: F64,
+    vel: F64,
+    mask: B1,
+) -> tuple[float, int]:
+    """s_i of eq. (24), the cooperative law (option ``speed_law: eq24``; s_i >= 0).
+
+    D12, the reading of (24)'s cases (SPEC section 7): if I_i (eq. 23: den < 0 and
+    d_s <= d_hat <= R_c) is not empty, softplus of the soft-min of v1_ij (eq. 25) over I_i; else
+    if a neighbour lies within d_s, softplus of the soft-min of v_j (eq. 26) over those; else
+    u_ic. Each v_j is clipped to speed_max (D1) before the soft-min.
+    """
+    flags = 0
+    in_ds_m, in_ds_acc = math.inf, 0.0  # soft-min state over neighbours with d_hat <= d_s
+    ii_m, ii_acc = math.inf, 0.0  # soft-min state over I_i
+    for k in range(pos.shape[0]):
+        if not mask[k]:
+            continue
+        jx, jy = rx - pos[k, 0], ry - pos[k, 1]
+        d = math.sqrt(jx * jx + jy * jy)
+        if d > c.R_c:
+            continue
+        den, raw_den, J, f = closing_terms(c, jx, jy, nx, ny, vel[k, 0], vel[k, 1])
+        flags |= f
+        v = speed_eq26(c, J, den, vel[k, 0], vel[k, 1])
+        if abs(v) > c.speed_max:  # D1, before the soft-min so no inf reaches it
+            flags |= FLAG_SPEED_SATURATED
+            v = c.speed_max if v > 0.0 else -c.speed_max
+        if d <= c.d_s:
+            in_ds_m, in_ds_acc = softmin_push(in_ds_m, in_ds_acc, v, c.mu)
+        if raw_den < 0.0 and d >= c.d_s:  # eq. (23): j in I_i
+            ii_m, ii_acc = softmin_push(ii_m, ii_acc, blend_to_nominal(c, u_ic, v, d), c.mu)
+    if ii_acc > 0.0:
+        return softplus(softmin_value(ii_m, ii_acc, c.mu), c.mu), flags
+    if in_ds_acc > 0.0:
+        return softplus(softmin_value(in_ds_m, in_ds_acc, c.mu), c.mu), flags
+    return u_ic, flags
+
+
+@njit(cache=True, inline="always")
+def speed_step(
+    c: KernelConstants,
+    rx: float,
+    ry: float,
+    nx: float,
+    ny: float,
+    dist_g: float,
+    pos: F64,
+    vel: F64,
+    mask: B1,
+) -> tuple[float, int]:
+    """Step 2: s_i from the nominal speed u_ic (eq. 14a) and the speed law (eq. 39 by default,
+    eq. 24 with ``cooperative``); 0 when there is no direction (D6); clipped to speed_max (D1).
+    Returns (s_i, flags). The place for a further filter on s_i is the end of this function."""
+    u_ic = nominal_speed(dist_g, c)
+    if c.cooperative:
+        s, flags = speed_eq24(c, rx, ry, nx, ny, u_ic, pos, vel, mask)
     else:
-        # eq. (24), read as SPEC section 7: I_i first, then neighbours within d_s, else u_ic.
-        if all_acc > 0.0:
-            s = softplus(softmin_value(all_m, all_acc, c.mu), c.mu)
-        elif in_ds_acc > 0.0:
-            s = softplus(softmin_value(in_ds_m, in_ds_acc, c.mu), c.mu)
-        else:
-            s = u_ic
+        s, flags = speed_eq39(c, rx, ry, nx, ny, u_ic, pos, vel, mask)
     if nx == 0.0 and ny == 0.0:
         s = 0.0
     if abs(s) > c.speed_max:  # D1
         flags |= FLAG_SPEED_SATURATED
         s = c.speed_max if s > 0.0 else -c.speed_max
+    return s, flags
 
-    # eq. (22) with the s_i the printed (22a) drops (SPEC section 6):
-    # u_hat_id = s_i n_i - k_3 e |e|^(alpha_1 - 1) - w_av
-    en = math.sqrt(ex * ex + ey * ey)
-    g1 = c.k_3 * ft_gain(en, c.alpha_1)
+
+# ---------------------------------------------------------------------------------------------
+# Step 3: acceleration, eqs. (22) and (27)
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def desired_velocity(
+    c: KernelConstants, s: float, nx: float, ny: float, ex: float, ey: float
+) -> tuple[float, float, int]:
+    """u_hat_id of eq. (22) with the s_i the printed (22a) drops (D11, SPEC section 6):
+    s_i n_i - k_3 e |e|^(alpha_1 - 1) - w_av, norm clipped to velocity_max (D1)."""
+    g1 = c.k_3 * ft_gain(math.sqrt(ex * ex + ey * ey), c.alpha_1)
     uidx = s * nx - g1 * ex - c.w_av_x
     uidy = s * ny - g1 * ey - c.w_av_y
-    uidx, uidy, vsat = _clip_norm(uidx, uidy, c.velocity_max)
-    if vsat:
-        flags |= FLAG_VELOCITY_SATURATED
+    uidx, uidy, sat = clip_norm(uidx, uidy, c.velocity_max)
+    return uidx, uidy, FLAG_VELOCITY_SATURATED if sat else 0
 
-    # D2: d/dt(u_hat_id) by a backward difference between ticks, low-passed (udot_tau) and
-    # bounded (udot_max). Zero on the first tick (no history) and when dt <= 0.
-    if has_prev[i] and dt > 0.0:
-        rawx = (uidx - u_id_prev[i, 0]) / dt
-        rawy = (uidy - u_id_prev[i, 1]) / dt
-        blend = dt / (c.udot_tau + dt)
-        dux = u_id_dot_prev[i, 0] + blend * (rawx - u_id_dot_prev[i, 0])
-        duy = u_id_dot_prev[i, 1] + blend * (rawy - u_id_dot_prev[i, 1])
-        dux, duy, _ = _clip_norm(dux, duy, c.udot_max)
-    else:
-        dux, duy = 0.0, 0.0
 
-    # eq. (27): a = d/dt(u_hat_id) - lambda u_ide |u_ide|^(beta_2 - 1) - k_4 e |e|^(alpha_2 - 1)
+@njit(cache=True, inline="always")
+def desired_velocity_rate(
+    c: KernelConstants,
+    uidx: float,
+    uidy: float,
+    prev_x: float,
+    prev_y: float,
+    rate_prev_x: float,
+    rate_prev_y: float,
+    has_prev: bool,
+    dt: float,
+) -> tuple[float, float]:
+    """D2: d/dt(u_hat_id) for eq. (27): the backward difference from the previous tick's
+    u_hat_id, low-passed (time constant udot_tau, from the previous rate) and norm bounded by
+    udot_max. Zero on the first tick (no history) and when dt <= 0."""
+    if not (has_prev and dt > 0.0):
+        return 0.0, 0.0
+    rawx = (uidx - prev_x) / dt
+    rawy = (uidy - prev_y) / dt
+    blend = dt / (c.udot_tau + dt)
+    dux = rate_prev_x + blend * (rawx - rate_prev_x)
+    duy = rate_prev_y + blend * (rawy - rate_prev_y)
+    dux, duy, _ = clip_norm(dux, duy, c.udot_max)
+    return dux, duy
+
+
+@njit(cache=True, inline="always")
+def acceleration(
+    c: KernelConstants,
+    ux: float,
+    uy: float,
+    uidx: float,
+    uidy: float,
+    dux: float,
+    duy: float,
+    ex: float,
+    ey: float,
+) -> tuple[float, float, int]:
+    """a_i of eq. (27): d/dt(u_hat_id) - lambda u_ide |u_ide|^(beta_2 - 1)
+    - k_4 e |e|^(alpha_2 - 1), u_ide = u_hat - u_hat_id; norm clipped to accel_max (D1)."""
     qx, qy = ux - uidx, uy - uidy
     gl = c.lambda_ * ft_gain(math.sqrt(qx * qx + qy * qy), c.beta_2)
-    g2 = c.k_4 * ft_gain(en, c.alpha_2)
+    g2 = c.k_4 * ft_gain(math.sqrt(ex * ex + ey * ey), c.alpha_2)
     ax = dux - gl * qx - g2 * ex
     ay = duy - gl * qy - g2 * ey
-    ax, ay, asat = _clip_norm(ax, ay, c.accel_max)
-    if asat:
-        flags |= FLAG_ACCEL_SATURATED
+    ax, ay, sat = clip_norm(ax, ay, c.accel_max)
+    return ax, ay, FLAG_ACCEL_SATURATED if sat else 0
 
-    out_speed[i] = s
-    out_dir[i, 0] = nx
-    out_dir[i, 1] = ny
-    out_u_id[i, 0] = uidx
-    out_u_id[i, 1] = uidy
-    out_udot[i, 0] = dux
-    out_udot[i, 1] = duy
-    out_a[i, 0] = ax
-    out_a[i, 1] = ay
-    out_flags[i] = flags
-    out_nearest[i] = nearest
-    out_count[i] = count
+
+@njit(cache=True, inline="always")
+def acceleration_step(
+    c: KernelConstants,
+    s: float,
+    nx: float,
+    ny: float,
+    ux: float,
+    uy: float,
+    ex: float,
+    ey: float,
+    prev_x: float,
+    prev_y: float,
+    rate_prev_x: float,
+    rate_prev_y: float,
+    has_prev: bool,
+    dt: float,
+) -> tuple[float, float, float, float, float, float, int]:
+    """Step 3: u_hat_id (eq. 22), its rate (D2) and a_i (eq. 27) from s_i n_i, the estimate u_hat
+    = (ux, uy), the output error e = (ex, ey) and the previous tick's u_hat_id and rate.
+    Returns (u_id_x, u_id_y, rate_x, rate_y, a_x, a_y, flags): the setpoint is final here."""
+    uidx, uidy, flags = desired_velocity(c, s, nx, ny, ex, ey)
+    dux, duy = desired_velocity_rate(
+        c, uidx, uidy, prev_x, prev_y, rate_prev_x, rate_prev_y, has_prev, dt
+    )
+    ax, ay, f_acc = acceleration(c, ux, uy, uidx, uidy, dux, duy, ex, ey)
+    return uidx, uidy, dux, duy, ax, ay, flags | f_acc
+
+
+# ---------------------------------------------------------------------------------------------
+# The fleet loop
+# ---------------------------------------------------------------------------------------------
 
 
 @njit(cache=True)
 def _law_kernel(
-    carr: F64,
+    carr: ConstantsArray,
     r_hat: F64,
     u_hat: F64,
     e: F64,
     goal: F64,
     nbr_pos: F64,
     nbr_vel: F64,
-    nbr_mask: NDArray[np.bool_],
+    nbr_mask: B1,
     dt: float,
     u_id_prev: F64,
     u_id_dot_prev: F64,
-    has_prev: NDArray[np.bool_],
-    out_speed: F64,
-    out_dir: F64,
-    out_u_id: F64,
-    out_udot: F64,
-    out_a: F64,
-    out_flags: NDArray[np.int64],
-    out_nearest: F64,
-    out_count: NDArray[np.int64],
+    has_prev: B1,
+    o_speed: F64,
+    o_dir: F64,
+    o_u_id: F64,
+    o_udot: F64,
+    o_a: F64,
+    o_flags: NDArray[np.int64],
+    o_nearest: F64,
+    o_count: NDArray[np.int64],
 ) -> None:
-    c = unpack_constants(carr)
+    """For each agent i: the D8 guard, then the three steps.
+
+    In: the constants, r_hat, u_hat, e, goal ``(N, 2)``, the neighbours ``(N, K, 2)``,
+    ``(N, K, 2)``, ``(N, K)``, dt [s] and the ``ControlMemory`` arrays; out: the ``LawOutput``
+    arrays in field order, written here. Flat arguments because packed in tuples they cost
+    ~0.4 us more per call to unbox (3 % of a vehicle step)."""
+    c = load_constants(carr[0])
     for i in range(r_hat.shape[0]):
-        _agent(
-            c,
-            i,
-            r_hat,
-            u_hat,
-            e,
-            goal,
-            nbr_pos,
-            nbr_vel,
-            nbr_mask,
-            dt,
-            u_id_prev,
-            u_id_dot_prev,
-            has_prev,
-            out_speed,
-            out_dir,
-            out_u_id,
-            out_udot,
-            out_a,
-            out_flags,
-            out_nearest,
-            out_count,
-        )
+        rx, ry = r_hat[i, 0], r_hat[i, 1]
+        ux, uy = u_hat[i, 0], u_hat[i, 1]
+        ex, ey = e[i, 0], e[i, 1]
+        gx, gy = goal[i, 0], goal[i, 1]
+        pos, vel, mask = nbr_pos[i], nbr_vel[i], nbr_mask[i]
+
+        flags = input_flags(rx, ry, ux, uy, ex, ey, gx, gy, pos, vel, mask)
+        if flags & FLAG_BRAKE:
+            uidx, uidy, ax, ay = brake(c, flags, ux, uy)
+            s, nx, ny, dux, duy, count = 0.0, 0.0, 0.0, 0.0, 0.0, 0
+            nearest = math.nan if flags & FLAG_NONFINITE_SELF else math.inf
+        else:
+            nx, ny, dist_g, nearest, count, f_dir = direction_step(c, rx, ry, gx, gy, pos, mask)
+            s, f_speed = speed_step(c, rx, ry, nx, ny, dist_g, pos, vel, mask)
+            uidx, uidy, dux, duy, ax, ay, f_acc = acceleration_step(
+                c,
+                s,
+                nx,
+                ny,
+                ux,
+                uy,
+                ex,
+                ey,
+                u_id_prev[i, 0],
+                u_id_prev[i, 1],
+                u_id_dot_prev[i, 0],
+                u_id_dot_prev[i, 1],
+                has_prev[i],
+                dt,
+            )
+            flags = f_dir | f_speed | f_acc
+
+        o_speed[i] = s
+        o_dir[i, 0] = nx
+        o_dir[i, 1] = ny
+        o_u_id[i, 0] = uidx
+        o_u_id[i, 1] = uidy
+        o_udot[i, 0] = dux
+        o_udot[i, 1] = duy
+        o_a[i, 0] = ax
+        o_a[i, 1] = ay
+        o_flags[i] = flags
+        o_nearest[i] = nearest
+        o_count[i] = count
 
 
 # ---------------------------------------------------------------------------------------------
@@ -615,8 +728,9 @@ class Law:
     def __init__(self, params: LawParams) -> None:
         self.params = params
         self.derived = derive(params)
-        self.c = constants(params, self.derived)
-        self.c_array = np.array(self.c, dtype=np.float64)  # what the kernels take (fast to pass)
+        self.constants: Constants = make_constants(params, self.derived)
+        self.c_array: ConstantsArray = self.constants.array  # what the kernels take
+        self.c: KernelConstants = self.constants.record  # by name from Python: law.c.d_s
 
     def __call__(
         self,
@@ -678,26 +792,16 @@ class Law:
         return LawOutput(speed, direction, u_id, udot, acc, flags, nearest, count), new_memory
 
 
-def constants_array(c: Law | LawConstants | F64) -> F64:
-    """The array form of the constants from a Law, a LawConstants or an array (no copy if array)."""
-    if isinstance(c, np.ndarray):
-        return c
-    if isinstance(c, Law):
-        return c.c_array
-    return np.array(c, dtype=np.float64)
-
-
 def make_law(params: LawParams) -> Law:
     """Bind the parameters once (derived quantities computed here) and return the law."""
     return Law(params)
 
 
 def warm_up(law: Law) -> None:
-    """Compile the kernels (a few seconds on the first run, cached on disk afterwards)."""
-    from .observer import observer_step
-
+    """Compile the law's and the observer's kernels (a few seconds on the first run, cached on
+    disk afterwards)."""
     z = np.zeros((1, 2))
     nb = Neighbours(np.ones((1, 1, 2)) * 50.0, np.zeros((1, 1, 2)), np.ones((1, 1), bool))
     _, mem = law(z, z, z, z + 100.0, nb, 0.02, ControlMemory.initial(1))
     law(z, z, z, z + 100.0, nb, 0.02, mem)
-    observer_step(law.c_array, z, z, z, z, 0.02)
+    observer_step(law, z, z, z, z, 0.02)

@@ -24,16 +24,16 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from .law import Law, LawConstants, constants_array, ft_gain, unpack_constants
+from .constants import ConstantsArray, ConstantsLike, constants_of, ft_gain, load_constants
 
 F64 = NDArray[np.float64]
 
 
 @njit(cache=True)
 def _observer_kernel(
-    carr: F64, r_hat: F64, u_hat: F64, e: F64, a: F64, dt: float, r_out: F64, u_out: F64
+    carr: ConstantsArray, r_hat: F64, u_hat: F64, e: F64, a: F64, dt: float, r_out: F64, u_out: F64
 ) -> None:
-    c = unpack_constants(carr)
+    c = load_constants(carr[0])
     for i in range(r_hat.shape[0]):
         ex, ey = e[i, 0], e[i, 1]
         en = math.sqrt(ex * ex + ey * ey)
@@ -52,15 +52,17 @@ def _observer_kernel(
 
 
 def observer_step(
-    c: Law | LawConstants | F64, r_hat_m: F64, u_hat_mps: F64, e_m: F64, a_mps2: F64, dt_s: float
+    c: ConstantsLike, r_hat_m: F64, u_hat_mps: F64, e_m: F64, a_mps2: F64, dt_s: float
 ) -> tuple[F64, F64]:
-    """Propagate eq. (18) over dt_s [s] for N agents; all arrays ``(N, 2)``. Returns new arrays."""
+    """Propagate eq. (18) over dt_s [s] for N agents; all arrays ``(N, 2)``. Returns new arrays.
+
+    ``c``: the constants (``guidance.constants``), or what holds them (a ``guidance.law.Law``)."""
     r = np.ascontiguousarray(r_hat_m, dtype=np.float64)
     r_out = np.empty_like(r)
     u_out = np.empty_like(r)
     dt = float(dt_s) if math.isfinite(dt_s) and dt_s > 0.0 else 0.0
     _observer_kernel(
-        constants_array(c),
+        constants_of(c),
         r,
         np.ascontiguousarray(u_hat_mps, dtype=np.float64),
         np.ascontiguousarray(e_m, dtype=np.float64),
@@ -88,7 +90,7 @@ class ObserverState:
         u0 = np.zeros_like(y0) if u_hat0_mps is None else np.array(u_hat0_mps, dtype=np.float64)
         return ObserverState(y0, u0, np.zeros_like(y0), np.zeros_like(y0))
 
-    def advance(self, c: Law | LawConstants | F64, y_m: F64, dt_s: float) -> ObserverState:
+    def advance(self, c: ConstantsLike, y_m: F64, dt_s: float) -> ObserverState:
         """Propagate over dt_s with the held e and a, then take the new sample y_m: e = y - r_hat."""
         r, u = observer_step(c, self.r_hat_m, self.u_hat_mps, self.e_m, self.a_mps2, dt_s)
         return ObserverState(r, u, np.asarray(y_m, dtype=np.float64) - r, self.a_mps2)

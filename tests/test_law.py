@@ -90,6 +90,7 @@ def test_nominal_speed_is_c1_at_R1(law: Law) -> None:
 # ---- soft-min (eq. 39) and softplus (eq. 24) --------------------------------------------------
 
 
+@settings(deadline=None)  # the first example compiles the function
 @given(
     st.lists(st.floats(-1e3, 1e3), min_size=1, max_size=200),
     st.sampled_from([1.0, 20.0, 1e3, 1e4]),
@@ -104,6 +105,7 @@ def test_softmin_bounds_and_no_overflow(values: list[float], mu: float) -> None:
     assert true_min - math.log(len(values)) / mu - 1e-9 <= s <= true_min + 1e-9
 
 
+@settings(deadline=None)  # the first example compiles the function
 @given(st.floats(-1e4, 1e4), st.sampled_from([1.0, 20.0, 1e4]))
 def test_softplus_stable(x: float, mu: float) -> None:
     y = softplus(x, mu)
@@ -465,3 +467,29 @@ def test_law_matches_recorded_golden_outputs(name: str) -> None:
     got = law_golden.evaluate(p, inp)
     for prefix in law_keys:
         law_golden.assert_matches(got, want, prefix)
+
+
+def test_constants_tuple_never_keys_a_cached_function(law: Law) -> None:
+    """Every compiled function taking the constants is inlined into the kernel before typing, so
+    the ConstantsTuple type (whose cache key would not see a renamed field) never appears in a
+    compiled signature; only the record type (names and offsets in its key) does."""
+    import inspect
+
+    from numba.core.registry import CPUDispatcher
+
+    import guidance.law as law_module
+    import guidance.observer as observer_module
+
+    taking_c = 0
+    for module in (law_module, observer_module):
+        for name, f in vars(module).items():
+            if not isinstance(f, CPUDispatcher) or f.py_func.__module__ != module.__name__:
+                continue
+            if "c" in inspect.signature(f.py_func).parameters:
+                taking_c += 1
+                assert f.targetoptions.get("inline") == "always", name
+            for sig in f.signatures:
+                assert "ConstantsTuple" not in str(sig), (name, sig)
+    assert taking_c >= 15
+    # from Python the functions take the record
+    assert bump(law.c.d_r - 1.0, law.c) == 1.0

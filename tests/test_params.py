@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 
 from guidance.errors import ConfigError
@@ -100,3 +101,31 @@ def test_parameters_doc_is_in_sync() -> None:
     assert doc.read_text() == parameters_markdown(), (
         "regenerate docs/parameters.md from parameters_markdown()"
     )
+
+
+# ---- the kernels' constants: every parameter and derived value, by name ------------------------
+
+
+def test_constants_record_holds_every_parameter_by_name() -> None:
+    from guidance.constants import FIELD_NAMES, constants_of, make_constants
+
+    p = LawParams(w_av=(1.25, -0.5), speed_law="eq24", d_r=40.0)
+    d = derive(p)
+    c = make_constants(p)
+    rec = c.record
+    for f in dataclasses.fields(LawParams):
+        if f.name == "w_av":
+            assert (rec.w_av_x, rec.w_av_y) == (1.25, -0.5)
+        elif f.name == "speed_law":
+            assert bool(rec.cooperative) is True
+        else:
+            assert rec[f.name] == getattr(p, f.name), f.name
+    for name in d._fields:
+        assert rec[name] == getattr(d, name), name
+    assert len(FIELD_NAMES) == len(dataclasses.fields(LawParams)) + 1 + len(d._fields)
+    assert bool(make_constants(LawParams()).record.cooperative) is False
+    with pytest.raises(ValueError, match="read-only"):
+        c.array[0]["d_s"] = 1.0  # bound once: the kernels' constants can't drift
+    assert constants_of(rec) is c.array and constants_of(c) is c.array
+    with pytest.raises(TypeError, match="CONSTANTS_DTYPE"):
+        constants_of(np.zeros(1))
