@@ -123,20 +123,20 @@ ConstantsLike = HasConstants | Constants | ConstantsArray | np.record
 
 def constants_of(c: ConstantsLike) -> ConstantsArray:
     """The record array the kernels take, from a ``Law``, a ``Constants``, the array itself or
-    its record (``Law.c``)."""
+    its record (``Law.c``). An array of another dtype is refused by the kernels' typing
+    (``load_constants`` types only a record), so it is passed on unchecked: this is per tick."""
+    if type(c) is np.ndarray:  # the fast checks first: this runs every tick
+        return c
+    held = getattr(c, "constants", None)  # a Law
+    if isinstance(held, Constants):
+        return held.array
     if isinstance(c, Constants):
         return c.array
-    if isinstance(c, np.record):
-        if not isinstance(c.base, np.ndarray):
-            raise TypeError("constants: a record that is not an element of a constants array")
-        c = c.base
+    if isinstance(c, np.record) and isinstance(c.base, np.ndarray):
+        return c.base
     if isinstance(c, np.ndarray):
-        if c.shape != (1,) or (c.dtype is not CONSTANTS_DTYPE and c.dtype != CONSTANTS_DTYPE):
-            raise TypeError(
-                f"constants: want a (1,) array of CONSTANTS_DTYPE, got {c.shape} of {c.dtype}"
-            )
         return c
-    return c.constants.array
+    raise TypeError(f"constants: want a Law, Constants or a constants record (array), got {c!r}")
 
 
 def _load_constants(typingctx: Any, rec: Any) -> Any:

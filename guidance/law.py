@@ -601,13 +601,21 @@ def _law_kernel(
     o_flags: NDArray[np.int64],
     o_nearest: F64,
     o_count: NDArray[np.int64],
+    o_has_prev: B1,
 ) -> None:
     """For each agent i: the D8 guard, then the three steps.
 
     In: the constants, r_hat, u_hat, e, goal ``(N, 2)``, the neighbours ``(N, K, 2)``,
     ``(N, K, 2)``, ``(N, K)``, dt [s] and the ``ControlMemory`` arrays; out: the ``LawOutput``
-    arrays in field order, written here. Flat arguments because packed in tuples they cost
-    ~0.4 us more per call to unbox (3 % of a vehicle step)."""
+    arrays in field order and the next ``ControlMemory.has_prev``, written here. Flat
+    arguments because packed in tuples they cost ~0.4 us more per call to unbox (3 % of a
+    vehicle step)."""
+    if not (
+        u_id_prev.shape == r_hat.shape
+        and u_id_dot_prev.shape == r_hat.shape
+        and has_prev.shape[0] == r_hat.shape[0]
+    ):
+        raise ValueError("law: memory (ControlMemory) must hold (N, 2), (N, 2), (N,) arrays")
     c = load_constants(carr[0])
     for i in range(r_hat.shape[0]):
         rx, ry = r_hat[i, 0], r_hat[i, 1]
@@ -654,6 +662,7 @@ def _law_kernel(
         o_flags[i] = flags
         o_nearest[i] = nearest
         o_count[i] = count
+        o_has_prev[i] = not (flags & FLAG_BRAKE)  # D2: a brake restarts the derivative filter
 
 
 # ---------------------------------------------------------------------------------------------
@@ -718,6 +727,13 @@ def _f64(x: Any) -> F64:
     return np.ascontiguousarray(x, dtype=np.float64)
 
 
+def _bool(x: Any) -> B1:
+    """x as a C-contiguous bool array, without a copy when it already is one."""
+    if isinstance(x, np.ndarray) and x.dtype == np.bool_ and x.flags.c_contiguous:
+        return x
+    return np.ascontiguousarray(x, dtype=np.bool_)
+
+
 class Law:
     """The bound law. ``law(r_hat, u_hat, e, goal, neighbours, dt_s, memory)``.
 
@@ -749,13 +765,13 @@ class Law:
             if arr.shape != (n, 2):
                 raise ValueError(f"{name} must have shape ({n}, 2), got {arr.shape}")
         pos, vel = _f64(neighbours.pos_m), _f64(neighbours.vel_mps)
-        mask = neighbours.mask
-        if mask.dtype != np.bool_ or not mask.flags.c_contiguous:
-            mask = np.ascontiguousarray(mask, dtype=np.bool_)
+        mask = _bool(neighbours.mask)
         if pos.ndim != 3 or pos.shape[0] != n or pos.shape[2] != 2:
             raise ValueError(f"neighbours.pos_m must have shape ({n}, K, 2), got {pos.shape}")
         if vel.shape != pos.shape or mask.shape != pos.shape[:2]:
             raise ValueError("neighbours.vel_mps / mask shapes do not match pos_m")
+        u_prev, u_dot = _f64(memory.u_id_prev), _f64(memory.u_id_dot)
+        has_prev = _bool(memory.has_prev)
         speed = np.empty(n)
         direction = np.empty((n, 2))
         u_id = np.empty((n, 2))
@@ -764,6 +780,7 @@ class Law:
         flags = np.empty(n, np.int64)
         nearest = np.empty(n)
         count = np.empty(n, np.int64)
+        ok = np.empty(n, np.bool_)
         dt = float(dt_s) if math.isfinite(dt_s) else 0.0
         _law_kernel(
             self.c_array,
@@ -775,9 +792,9 @@ class Law:
             vel,
             mask,
             dt,
-            _f64(memory.u_id_prev),
-            _f64(memory.u_id_dot),
-            np.ascontiguousarray(memory.has_prev, dtype=np.bool_),
+            u_prev,
+            u_dot,
+            has_prev,
             speed,
             direction,
             u_id,
@@ -786,8 +803,8 @@ class Law:
             flags,
             nearest,
             count,
+            ok,
         )
-        ok = (flags & FLAG_BRAKE) == 0
         new_memory = ControlMemory(u_id, udot, ok)  # shared read-only with the output
         return LawOutput(speed, direction, u_id, udot, acc, flags, nearest, count), new_memory
 

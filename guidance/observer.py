@@ -33,6 +33,13 @@ F64 = NDArray[np.float64]
 def _observer_kernel(
     carr: ConstantsArray, r_hat: F64, u_hat: F64, e: F64, a: F64, dt: float, r_out: F64, u_out: F64
 ) -> None:
+    if not (
+        r_hat.shape[1] == 2
+        and u_hat.shape == r_hat.shape
+        and e.shape == r_hat.shape
+        and a.shape == r_hat.shape
+    ):
+        raise ValueError("observer_step: r_hat_m, u_hat_mps, e_m, a_mps2 must be (N, 2) each")
     c = load_constants(carr[0])
     for i in range(r_hat.shape[0]):
         ex, ey = e[i, 0], e[i, 1]
@@ -58,19 +65,13 @@ def observer_step(
 
     ``c``: the constants (``guidance.constants``), or what holds them (a ``guidance.law.Law``)."""
     r = np.ascontiguousarray(r_hat_m, dtype=np.float64)
+    u = np.ascontiguousarray(u_hat_mps, dtype=np.float64)
+    e = np.ascontiguousarray(e_m, dtype=np.float64)
+    a = np.ascontiguousarray(a_mps2, dtype=np.float64)
     r_out = np.empty_like(r)
     u_out = np.empty_like(r)
     dt = float(dt_s) if math.isfinite(dt_s) and dt_s > 0.0 else 0.0
-    _observer_kernel(
-        constants_of(c),
-        r,
-        np.ascontiguousarray(u_hat_mps, dtype=np.float64),
-        np.ascontiguousarray(e_m, dtype=np.float64),
-        np.ascontiguousarray(a_mps2, dtype=np.float64),
-        dt,
-        r_out,
-        u_out,
-    )
+    _observer_kernel(constants_of(c), r, u, e, a, dt, r_out, u_out)
     return r_out, u_out
 
 

@@ -127,5 +127,10 @@ def test_constants_record_holds_every_parameter_by_name() -> None:
     with pytest.raises(ValueError, match="read-only"):
         c.array[0]["d_s"] = 1.0  # bound once: the kernels' constants can't drift
     assert constants_of(rec) is c.array and constants_of(c) is c.array
-    with pytest.raises(TypeError, match="CONSTANTS_DTYPE"):
-        constants_of(np.zeros(1))
+    from numba.core.errors import TypingError
+
+    from guidance.observer import observer_step
+
+    z = np.zeros((1, 2))
+    with pytest.raises(TypingError):  # slots of a float array are not constants
+        observer_step(np.zeros(41), z, z, z, z, 0.02)
