@@ -493,3 +493,68 @@ def test_constants_tuple_never_keys_a_cached_function(law: Law) -> None:
     assert taking_c >= 15
     # from Python the functions take the record
     assert bump(law.c.d_r - 1.0, law.c) == 1.0
+
+
+def test_memory_of_another_fleet_size_is_refused(law: Law) -> None:
+    z2 = np.zeros((2, 2))
+    with pytest.raises(ValueError, match="memory"):
+        law(z2, z2, z2, z2 + 100.0, Neighbours.empty(2), 0.02, ControlMemory.initial(1))
+
+
+# ---- docs/equations.md and docs/decisions.md name real functions and tests ---------------------
+
+_CORE_MODULES = {"law", "params", "observer", "neighbours", "constants", "mapping", "sensing"}
+
+
+def _resolve(dotted: str) -> object:
+    import importlib
+
+    parts = dotted.split(".")
+    if parts[0] in _CORE_MODULES:
+        parts = ["guidance", *parts]
+    for cut in range(len(parts), 0, -1):
+        try:
+            obj: object = importlib.import_module(".".join(parts[:cut]))
+        except ImportError:
+            continue
+        for attr in parts[cut:]:
+            fields = getattr(obj, "__dataclass_fields__", {})
+            obj = fields[attr] if attr in fields else getattr(obj, attr)
+        return obj
+    raise ImportError(dotted)
+
+
+@pytest.mark.parametrize("doc", ["equations.md", "decisions.md"])
+def test_docs_name_functions_and_tests_that_exist(doc: str) -> None:
+    """Every dotted name in the code column resolves (bare names after a law/observer/constants
+    name resolve in that module), and every test named in the test column exists."""
+    import importlib
+    import re
+    import types
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    tests_text = "\n".join(p.read_text() for p in (root / "tests").rglob("test_*.py"))
+    rows = [r for r in (root / "docs" / doc).read_text().splitlines() if r.startswith("| ")]
+    checked = 0
+    for row in rows[1:]:
+        cells = [c.strip() for c in row.strip("|").split(" | ")]
+        if set(cells[0]) <= {"-"}:
+            continue
+        module = None
+        for tok in re.findall(r"`([^`]+)`", cells[-2]):
+            if re.fullmatch(r"[A-Za-z_]\w*(\.\w+)+", tok):
+                obj = _resolve(tok)
+                is_module = isinstance(obj, types.ModuleType)
+                module = obj if is_module else importlib.import_module(obj.__module__)
+                checked += 1
+            elif re.fullmatch(r"[A-Za-z_]\w*", tok) and module is not None:
+                if module.__name__ in ("guidance.law", "guidance.observer", "guidance.constants"):
+                    assert hasattr(module, tok), f"{doc}: {tok} not in {module.__name__}"
+                    checked += 1
+        for tok in re.findall(r"`(test_\w+)`", cells[-1]):
+            assert f"def {tok}(" in tests_text or (root / "tests" / f"{tok}.py").exists(), (
+                f"{doc}: test {tok} not found"
+            )
+            checked += 1
+    assert checked > 20

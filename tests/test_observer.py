@@ -117,3 +117,9 @@ def test_observer_matches_recorded_golden_outputs(name: str) -> None:
     and NaN equals the outputs recorded before the kernels were restructured."""
     p, inp, want = law_golden.recorded(name)
     law_golden.assert_matches(law_golden.evaluate(p, inp), want, "obs_")
+
+
+def test_arrays_of_different_shapes_are_refused(law: Law) -> None:
+    z = np.zeros((2, 2))
+    with pytest.raises(ValueError, match=r"must be \(N, 2\) each"):
+        observer_step(law, z, z[:1], z, z, 0.02)
