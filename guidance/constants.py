@@ -15,6 +15,10 @@ calls it cannot see through: 5-14 % slower per neighbour, measured. The function
 function has the tuple type in its signature: what keys the cache is the record type, whose
 field names and offsets change with any change of the field list.
 
+numba's disk cache keys a compiled function on its own file's time stamp, not on the files it
+calls into: after editing ``ft_gain`` or ``load_constants`` here (not the field list, which the
+record type carries), delete ``guidance/__pycache__/*.nbi`` so the kernels recompile.
+
 From Python, ``Constants.record`` (a ``numpy.record``, what ``Law.c`` is) gives ``c.d_s`` and is
 accepted by the compiled scalar functions too (``bump(d, law.c)``).
 

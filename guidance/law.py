@@ -738,7 +738,8 @@ class Law:
     """The bound law. ``law(r_hat, u_hat, e, goal, neighbours, dt_s, memory)``.
 
     r_hat_m, u_hat_mps, e_m (= y - r_hat, the output error), goal_m: ``(N, 2)``.
-    Returns ``(LawOutput, ControlMemory)``; the inputs are not modified.
+    Returns ``(LawOutput, ControlMemory)``; the inputs are not modified. ``constants`` holds the
+    kernels' constants (``guidance.constants``); ``c`` is their record, by name (``law.c.d_s``).
     """
 
     def __init__(self, params: LawParams) -> None:
