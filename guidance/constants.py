@@ -160,7 +160,7 @@ load_constants = cast("Callable[[Any], KernelConstants]", intrinsic(_load_consta
 """``ConstantsTuple`` of a constants record, in compiled code: one load per field."""
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def ft_gain(norm: float, power: float) -> float:
     """|x|^(p-1), the scalar factor of the finite-time term x |x|^(p-1) (Theorem 3; eqs. 18, 22,
     27); 0 at x = 0 (SPEC section 5)."""

@@ -81,9 +81,10 @@ def flag_names(flags: int) -> list[str]:
 # In the compiled functions below ``c`` is the constants (``guidance.constants``: a named tuple in
 # the kernel, the record from Python), ``pos``, ``vel`` one agent's neighbour slots ``(K, 2)`` and
 # ``mask`` their validity ``(K,)``. Vectors are (x, y) scalar pairs; functions that can raise a
-# FLAG_* return it for the caller to OR in. Every one is inlined into the kernel before typing
-# (``inline="always"``): one function for LLVM to optimise (the fleet step is ~20 % faster
-# than with calls), and the constants tuple never keys a cached function.
+# FLAG_* return it for the caller to OR in. Every one that takes ``c`` is inlined into the kernel
+# before typing (``inline="always"``): the constants tuple then never keys a cached function,
+# and the fleet step is ~20 % faster than with calls. The scalar helpers without ``c`` are left
+# to LLVM's inliner (same speed, a second less to compile from cold).
 
 # ---------------------------------------------------------------------------------------------
 # Scalar building blocks (callable from Python too, which the tests do)
@@ -110,7 +111,7 @@ def nominal_speed(dist_goal: float, c: KernelConstants) -> float:
     return c.k_2 * math.pow(dist_goal, c.alpha_r)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def softmin_push(m: float, acc: float, v: float, mu: float) -> tuple[float, float]:
     """Streaming soft-min (eq. 39, D13): state (m, acc) with acc = sum exp(-mu (v_k - m)), m = min
     so far. Every exponent is <= 0, so no mu overflows (SPEC section 7). Start from (inf, 0).
@@ -122,19 +123,19 @@ def softmin_push(m: float, acc: float, v: float, mu: float) -> tuple[float, floa
     return m, acc + math.exp(-mu * (v - m))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def softmin_value(m: float, acc: float, mu: float) -> float:
     """-(1/mu) log sum exp(-mu v_k), from the streaming state; within log(K)/mu below min."""
     return m - math.log(acc) / mu
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def softplus(x: float, mu: float) -> float:
     """(1/mu) log(1 + exp(mu x)), the smooth max(0, x) of eq. (24), without overflow (D12)."""
     return max(x, 0.0) + math.log1p(math.exp(-mu * abs(x))) / mu
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def clip_norm(x: float, y: float, limit: float) -> tuple[float, float, bool]:
     """D1: (x, y) scaled down to norm limit; True when it was."""
     n = math.sqrt(x * x + y * y)
