@@ -33,6 +33,7 @@ from guidance.law import (
 )
 from guidance.params import LawParams
 
+from . import law_golden
 from .conftest import rot
 
 Z = np.zeros((1, 2))
@@ -89,6 +90,7 @@ def test_nominal_speed_is_c1_at_R1(law: Law) -> None:
 # ---- soft-min (eq. 39) and softplus (eq. 24) --------------------------------------------------
 
 
+@settings(deadline=None)  # the first example compiles the function
 @given(
     st.lists(st.floats(-1e3, 1e3), min_size=1, max_size=200),
     st.sampled_from([1.0, 20.0, 1e3, 1e4]),
@@ -103,6 +105,7 @@ def test_softmin_bounds_and_no_overflow(values: list[float], mu: float) -> None:
     assert true_min - math.log(len(values)) / mu - 1e-9 <= s <= true_min + 1e-9
 
 
+@settings(deadline=None)  # the first example compiles the function
 @given(st.floats(-1e4, 1e4), st.sampled_from([1.0, 20.0, 1e4]))
 def test_softplus_stable(x: float, mu: float) -> None:
     y = softplus(x, mu)
@@ -450,3 +453,108 @@ def test_rotation_equivariance(calm_law: Law, theta: float, seed: int) -> None:
 def test_shapes_are_checked(law: Law) -> None:
     with pytest.raises(ValueError, match=r"goal_m must have shape \(1, 2\)"):
         law(Z, Z, Z, np.zeros((2, 2)), Neighbours.empty(1), 0.02, ControlMemory.initial(1))
+
+
+# ---- the kernel's structure may change, its numbers may not (issue 9) -------------------------
+
+
+@pytest.mark.parametrize("name", list(law_golden.PARAM_SETS))
+def test_law_matches_recorded_golden_outputs(name: str) -> None:
+    """Law.__call__ over 4 ticks (memory carried, dt = 0 and NaN included) on the recorded
+    random batch and edge cases equals the outputs recorded before the kernel was split."""
+    p, inp, want = law_golden.recorded(name)
+    law_keys = (*law_golden.OUT_FIELDS, "mem_")
+    got = law_golden.evaluate(p, inp)
+    for prefix in law_keys:
+        law_golden.assert_matches(got, want, prefix)
+
+
+def test_constants_tuple_never_keys_a_cached_function(law: Law) -> None:
+    """Every compiled function taking the constants is inlined into the kernel before typing, so
+    the ConstantsTuple type (whose cache key would not see a renamed field) never appears in a
+    compiled signature; only the record type (names and offsets in its key) does."""
+    import inspect
+
+    from numba.core.registry import CPUDispatcher
+
+    import guidance.law as law_module
+    import guidance.observer as observer_module
+
+    taking_c = 0
+    for module in (law_module, observer_module):
+        for name, f in vars(module).items():
+            if not isinstance(f, CPUDispatcher) or f.py_func.__module__ != module.__name__:
+                continue
+            if "c" in inspect.signature(f.py_func).parameters:
+                taking_c += 1
+                assert f.targetoptions.get("inline") == "always", name
+            for sig in f.signatures:
+                assert "ConstantsTuple" not in str(sig), (name, sig)
+    assert taking_c >= 15
+    # from Python the functions take the record
+    assert bump(law.c.d_r - 1.0, law.c) == 1.0
+
+
+def test_memory_of_another_fleet_size_is_refused(law: Law) -> None:
+    z2 = np.zeros((2, 2))
+    with pytest.raises(ValueError, match="memory"):
+        law(z2, z2, z2, z2 + 100.0, Neighbours.empty(2), 0.02, ControlMemory.initial(1))
+
+
+# ---- docs/equations.md and docs/decisions.md name real functions and tests ---------------------
+
+_CORE_MODULES = {"law", "params", "observer", "neighbours", "constants", "mapping", "sensing"}
+
+
+def _resolve(dotted: str) -> object:
+    import importlib
+
+    parts = dotted.split(".")
+    if parts[0] in _CORE_MODULES:
+        parts = ["guidance", *parts]
+    for cut in range(len(parts), 0, -1):
+        try:
+            obj: object = importlib.import_module(".".join(parts[:cut]))
+        except ImportError:
+            continue
+        for attr in parts[cut:]:
+            fields = getattr(obj, "__dataclass_fields__", {})
+            obj = fields[attr] if attr in fields else getattr(obj, attr)
+        return obj
+    raise ImportError(dotted)
+
+
+@pytest.mark.parametrize("doc", ["equations.md", "decisions.md"])
+def test_docs_name_functions_and_tests_that_exist(doc: str) -> None:
+    """Every dotted name in the code column resolves (bare names after a law/observer/constants
+    name resolve in that module), and every test named in the test column exists."""
+    import importlib
+    import re
+    import types
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    tests_text = "\n".join(p.read_text() for p in (root / "tests").rglob("test_*.py"))
+    rows = [r for r in (root / "docs" / doc).read_text().splitlines() if r.startswith("| ")]
+    checked = 0
+    for row in rows[1:]:
+        cells = [c.strip() for c in row.strip("|").split(" | ")]
+        if set(cells[0]) <= {"-"}:
+            continue
+        module = None
+        for tok in re.findall(r"`([^`]+)`", cells[-2]):
+            if re.fullmatch(r"[A-Za-z_]\w*(\.\w+)+", tok):
+                obj = _resolve(tok)
+                is_module = isinstance(obj, types.ModuleType)
+                module = obj if is_module else importlib.import_module(obj.__module__)
+                checked += 1
+            elif re.fullmatch(r"[A-Za-z_]\w*", tok) and module is not None:
+                if module.__name__ in ("guidance.law", "guidance.observer", "guidance.constants"):
+                    assert hasattr(module, tok), f"{doc}: {tok} not in {module.__name__}"
+                    checked += 1
+        for tok in re.findall(r"`(test_\w+)`", cells[-1]):
+            assert f"def {tok}(" in tests_text or (root / "tests" / f"{tok}.py").exists(), (
+                f"{doc}: test {tok} not found"
+            )
+            checked += 1
+    assert checked > 20
