@@ -16,10 +16,11 @@ from pathlib import Path
 
 import pytest
 
+from tests.test_purity import CORE, SHELL
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("guidance", "sim_bridge", "tools")
 RANK = {"core": 0, "support": 1, "service": 2, "testing": 2, "sim": 3, "tools": 4}
-SUPPORT = {"config", "wire", "ports", "exitcodes", "zenoh_session", "bench"}
 
 
 def layer(module: str) -> str:
@@ -32,9 +33,11 @@ def layer(module: str) -> str:
         return "service"
     if len(parts) >= 2 and parts[1] == "testing":
         return "testing"
-    if len(parts) >= 2 and parts[1] in SUPPORT:
+    if len(parts) == 1 or parts[1] == "__init__" or parts[1] in SHELL:
         return "support"
-    return "core"
+    if parts[1] in CORE:
+        return "core"
+    raise AssertionError(f"{module}: in neither CORE nor SHELL of tests/test_purity.py")
 
 
 def modules() -> list[tuple[str, Path]]:

@@ -33,6 +33,8 @@ SHELL = {
     "wire": "Zenoh payload schema (struct)",
     "ports": "free-port helper (socket, os)",
     "bench": "fts-bench: timing and CLI (time, argparse, importlib)",
+    "exitcodes": "the exit-code table of every CLI (enum)",
+    "zenoh_session": "the one Zenoh session opener (zenoh, json)",
 }
 # The standard library the core may use: no I/O, clock, threads, logging, sockets, subprocesses.
 STDLIB = {"__future__", "math", "dataclasses", "typing", "collections", "collections.abc"}
