@@ -16,6 +16,8 @@ from sim_bridge.mavsim.config import SimConfig
 from sim_bridge.mavsim.server import SimServer, builtin_world
 from sim_bridge.scenario import Scenario
 
+from .helpers import wait_for
+
 NAN = float("nan")
 VEL_ACC_YAWRATE = 0x0407  # 1031: velocity + acceleration + yaw rate
 VEL_ONLY = 3527  # velocity only (no yaw, no yaw rate)
@@ -63,21 +65,13 @@ def client(url: str) -> Iterator[Any]:
 def wait_msg(
     conn: Any, mtype: str, timeout_s: float = 5.0, cond: Callable[[Any], bool] | None = None
 ) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    """The next ``mtype`` message on ``conn`` (that satisfies ``cond``), within ``timeout_s``."""
+
+    def received() -> Any:
         m = conn.recv_match(type=mtype, blocking=True, timeout=0.2)
-        if m is not None and (cond is None or cond(m)):
-            return m
-    raise TimeoutError(f"no {mtype} within {timeout_s} s")
+        return m if m is not None and (cond is None or cond(m)) else None
 
-
-def wait_until(pred: Callable[[], bool], timeout_s: float = 5.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return
-        time.sleep(0.01)
-    raise TimeoutError(f"{what} not met within {timeout_s} s")
+    return wait_for(received, timeout_s, f"a {mtype} message", every_s=0.0)
 
 
 def command(conn: Any, sysid: int, cmd: int, *params: float, timeout_s: float = 3.0) -> int:

@@ -7,6 +7,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge.mavsim.vehicle import sw_version
 
+from .helpers import wait_for
 from .mavsim_helpers import (
     VEL_ACC_YAWRATE,
     VEL_ONLY,
@@ -15,7 +16,6 @@ from .mavsim_helpers import (
     running_sim,
     send_sp,
     wait_msg,
-    wait_until,
 )
 
 ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
@@ -70,14 +70,14 @@ def test_heartbeat_guided_ekf_gate_arm_takeoff_and_streams() -> None:
             ts = [wait_msg(c, "LOCAL_POSITION_NED").time_boot_ms for _ in range(60)]
             rate = 59 / ((ts[-1] - ts[0]) / 1000.0)
             assert 45.0 < rate < 55.0, rate
-            wait_until(lambda: sim.vehicles[1].behaviour == "hold", 10, "takeoff to 5 m")
+            wait_for(lambda: sim.vehicles[1].behaviour == "hold", 10, "takeoff to 5 m")
             assert abs(sim.vehicles[1].z_m + 5.0) < 0.2
             hb = wait_msg(c, "HEARTBEAT")
             assert mavutil.mode_string_v10(hb) == "GUIDED"
             # Velocity + acceleration (1031) accepted on 4.1+: moves north.
             for _ in range(10):
                 send_sp(c, 2, VEL_ACC_YAWRATE, vx=3.0)
-            wait_until(lambda: sim.vehicles[1].vel_ne[0] > 2.0, 5, "moving north")
+            wait_for(lambda: sim.vehicles[1].vel_ne[0] > 2.0, 5, "moving north")
             # The GCS port (5762+10i) is a second link with its own stream settings.
             with client(eps[1]["gcs"]) as g:
                 wait_msg(g, "HEARTBEAT")
@@ -93,19 +93,27 @@ def test_setpoints_dropped_outside_guided_and_old_firmware() -> None:
         with client(sim.endpoints()[0]["offboard"]) as c:
             wait_msg(c, "HEARTBEAT")
             send_sp(c, 1, VEL_ONLY, vx=1.0)  # STABILIZE: dropped silently
-            wait_until(lambda: v.stats["sp_dropped_mode"] == 1)
+            wait_for(
+                lambda: v.stats["sp_dropped_mode"] == 1, 5.0, "v.stats['sp_dropped_mode'] == 1"
+            )
             assert command(c, 1, SET_MODE, CUSTOM, GUIDED) == ACCEPTED
             send_sp(c, 1, VEL_ONLY, vx=1.0)  # velocity only: fine on 4.0
-            wait_until(lambda: v.stats["sp_accepted"] == 1)
+            wait_for(lambda: v.stats["sp_accepted"] == 1, 5.0, "v.stats['sp_accepted'] == 1")
             send_sp(c, 1, VEL_ACC_YAWRATE, vx=1.0)  # velocity + acceleration: not on 4.0
-            wait_until(lambda: v.stats["sp_stop_invalid"] == 1)
+            wait_for(
+                lambda: v.stats["sp_stop_invalid"] == 1, 5.0, "v.stats['sp_stop_invalid'] == 1"
+            )
             assert command(c, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 148) == ACCEPTED
             av = wait_msg(c, "AUTOPILOT_VERSION")
             assert av.flight_sw_version >> 8 == (4 << 16) | (0 << 8) | 7
             # Mis-addressed: counted, ignored. Garbage on the TCP stream: counted, link survives.
             c.mav.command_long_send(7, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0)
-            wait_until(lambda: v.stats["misaddressed"] == 1)
+            wait_for(lambda: v.stats["misaddressed"] == 1, 5.0, "v.stats['misaddressed'] == 1")
             assert not v.armed
             c.write(b"\xfd\x05\x00\x00\x00\x01\x01\x4c\x00\x00hello-garbage" + bytes(64))
-            wait_until(lambda: v.links[0].stats["malformed"] >= 1)
+            wait_for(
+                lambda: v.links[0].stats["malformed"] >= 1,
+                5.0,
+                "v.links[0].stats['malformed'] >= 1",
+            )
             assert command(c, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 148) == ACCEPTED

@@ -10,6 +10,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from sim_bridge.mavsim.dialect_px4 import encode_custom_mode
 from sim_bridge.mavsim.vehicle import sw_version
 
+from .helpers import wait_for
 from .mavsim_helpers import (
     VEL_ACC_YAWRATE,
     VEL_XY_ALT,
@@ -20,7 +21,6 @@ from .mavsim_helpers import (
     send_sp,
     stream_for,
     wait_msg,
-    wait_until,
 )
 
 ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
@@ -54,7 +54,7 @@ def test_arm_takeoff_land_and_mode_names() -> None:
     with running_sim("px4", 1, ekf_delay_s=0.2, descent_rate_mps=3.0, disarm_land_s=1.0) as sim:
         with client(sim.endpoints()[0]["offboard"]) as c:
             wait_msg(c, "HEARTBEAT")
-            wait_until(lambda: sim.t_s > 0.3)
+            wait_for(lambda: sim.t_s > 0.3, 5.0, "sim.t_s > 0.3")
             assert command(c, 1, ARM, 1) == ACCEPTED
             hb = wait_msg(c, "HEARTBEAT", cond=lambda m: m.base_mode & 128)
             assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -84,7 +84,7 @@ def test_offboard_refused_without_stream_then_engaged_arm_rules_and_loss_rtl() -
     with running_sim("px4", 1, ekf_delay_s=0.2) as sim:
         with client(sim.endpoints()[0]["offboard"]) as c:
             wait_msg(c, "HEARTBEAT")
-            wait_until(lambda: sim.t_s > 0.3)
+            wait_for(lambda: sim.t_s > 0.3, 5.0, "sim.t_s > 0.3")
             # No setpoints: OFFBOARD refused, mode unchanged.
             assert command(c, 1, SET_MODE, *px4_mode_params("OFFBOARD")) == REJECTED
             hb = wait_msg(c, "HEARTBEAT")
@@ -99,7 +99,11 @@ def test_offboard_refused_without_stream_then_engaged_arm_rules_and_loss_rtl() -
             hb = wait_msg(c, "HEARTBEAT")
             assert mavutil.mode_string_v10(hb) == "OFFBOARD"
             # Disarmed in OFFBOARD with the stream stopped: arming refused.
-            wait_until(lambda: sim.t_s - sim.vehicles[0].sp_time_s > 1.1, 3)
+            wait_for(
+                lambda: sim.t_s - sim.vehicles[0].sp_time_s > 1.1,
+                3,
+                "1.1 s since the last setpoint",
+            )
             assert command(c, 1, ARM, 1) == REJECTED
             stream(1.2)
             assert command(c, 1, ARM, 1) == ACCEPTED
@@ -111,7 +115,7 @@ def test_offboard_refused_without_stream_then_engaged_arm_rules_and_loss_rtl() -
             wait_msg(
                 c, "HEARTBEAT", cond=lambda m: mavutil.mode_string_v10(m) == "RTL", timeout_s=4
             )
-            wait_until(lambda: v.z_m < z_before - 3.0, 6, "RTL climb")
+            wait_for(lambda: v.z_m < z_before - 3.0, 6, "RTL climb")
             assert v.stats["offboard_lost"] == 1
 
 
@@ -122,27 +126,37 @@ def test_type_masks_frames_force_and_nan() -> None:
             wait_msg(c, "HEARTBEAT")
             # 1031 (velocity + acceleration + yaw rate) accepted.
             send_sp(c, 1, VEL_ACC_YAWRATE, vx=1.0)
-            wait_until(lambda: v.stats["sp_accepted"] == 1)
+            wait_for(lambda: v.stats["sp_accepted"] == 1, 5.0, "v.stats['sp_accepted'] == 1")
             # vz left out (velocity partly enabled, no z): ignored but keeps the signal alive.
             send_sp(c, 1, 3527 | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE, vx=1.0)
             # vy left out: ignored too.
             send_sp(c, 1, 3527 | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE, vx=1.0)
-            wait_until(lambda: v.stats["sp_ignored_invalid"] == 2)
+            wait_for(
+                lambda: v.stats["sp_ignored_invalid"] == 2,
+                5.0,
+                "v.stats['sp_ignored_invalid'] == 2",
+            )
             # NaN in an enabled velocity field = not set -> the same rule: ignored.
             send_sp(c, 1, 3527, vx=1.0, vy=float("nan"))
-            wait_until(lambda: v.stats["sp_ignored_invalid"] == 3)
+            wait_for(
+                lambda: v.stats["sp_ignored_invalid"] == 3,
+                5.0,
+                "v.stats['sp_ignored_invalid'] == 3",
+            )
             # Frame 7 (LOCAL_OFFSET_NED) rejected; force with acceleration rejected.
             send_sp(c, 1, 3527, frame=7, vx=1.0)
             send_sp(c, 1, VEL_ACC_YAWRATE | mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET, vx=1.0)
-            wait_until(
-                lambda: v.stats["sp_rejected_frame"] == 1 and v.stats["sp_rejected_force"] == 1
+            wait_for(
+                lambda: v.stats["sp_rejected_frame"] == 1 and v.stats["sp_rejected_force"] == 1,
+                5.0,
+                "frame 7 and the force bit rejected",
             )
             # BODY_NED accepted.
             send_sp(c, 1, 3527, frame=8, vx=1.0)
-            wait_until(lambda: v.stats["sp_accepted"] == 2)
+            wait_for(lambda: v.stats["sp_accepted"] == 2, 5.0, "v.stats['sp_accepted'] == 2")
             # Velocity partly enabled but z position given: valid (every axis has a setpoint).
             send_sp(c, 1, VEL_XY_ALT, z=-3.0, vx=1.0)
-            wait_until(lambda: v.stats["sp_accepted"] == 3)
+            wait_for(lambda: v.stats["sp_accepted"] == 3, 5.0, "v.stats['sp_accepted'] == 3")
 
 
 def test_invalid_mask_in_offboard_holds_silently() -> None:
@@ -219,8 +233,12 @@ def test_malformed_and_misaddressed_are_counted_not_fatal() -> None:
             # Addressed to system 2 on vehicle 1's link: ignored and counted.
             c.mav.command_long_send(2, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0)
             send_sp(c, 99, 3527, vx=1.0)
-            wait_until(lambda: v0.stats["misaddressed"] >= 2)
-            wait_until(lambda: v0.links[0].stats["malformed"] >= 1)
+            wait_for(lambda: v0.stats["misaddressed"] >= 2, 5.0, "v0.stats['misaddressed'] >= 2")
+            wait_for(
+                lambda: v0.links[0].stats["malformed"] >= 1,
+                5.0,
+                "v0.links[0].stats['malformed'] >= 1",
+            )
             assert not v0.armed and not sim.vehicles[1].armed
             # Still alive and answering.
             assert command(c, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 148) == ACCEPTED

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import socket
-import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -23,6 +22,7 @@ from guidance.service.link import (
     Version,
 )
 from guidance.testing.fakeap import MiniAutopilot
+from tests.helpers import wait_for
 
 
 def free_tcp_port() -> int:
@@ -44,12 +44,11 @@ def pair(request: pytest.FixtureRequest) -> Iterator[tuple[MiniAutopilot, Mavlin
 
 
 def next_event(link: MavlinkLink, kind: type, timeout_s: float = 5.0) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    def received() -> Any:
         ev = link.recv(0.1)
-        if isinstance(ev, kind):
-            return ev
-    raise AssertionError(f"no {kind.__name__} within {timeout_s} s")
+        return ev if isinstance(ev, kind) else None
+
+    return wait_for(received, timeout_s, f"a {kind.__name__} event", every_s=0.0)
 
 
 def test_detects_dialect_version_origin_and_positions(
@@ -70,9 +69,12 @@ def test_detects_dialect_version_origin_and_positions(
     assert s.down_m == pytest.approx(-20.0, abs=0.5)
     link.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50.0)
     interval = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
-    deadline = time.monotonic() + 5
-    while not any(c == interval for _, c, _ in ap.commands) and time.monotonic() < deadline:
+
+    def commanded() -> bool:
         link.recv(0.05)
+        return any(c == interval for _, c, _ in ap.commands)
+
+    wait_for(commanded, 5.0, "MAV_CMD_SET_MESSAGE_INTERVAL at the autopilot", every_s=0.0)
     (_, _, params) = next(c for c in ap.commands if c[1] == interval)
     assert params[0] == 32 and params[1] == pytest.approx(20000.0)  # LOCAL_POSITION_NED, in us
 
@@ -81,9 +83,7 @@ def test_setpoint_on_the_wire(pair: tuple[MiniAutopilot, MavlinkLink]) -> None:
     ap, link = pair
     link.open(5.0)
     link.send_setpoint(LocalSetpoint((1.5, -2.0, 0.25), (0.5, 0.0, 0.0), TYPE_MASK_VEL_ACCEL))
-    deadline = time.monotonic() + 5
-    while not ap.setpoints and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_for(lambda: ap.setpoints, 5.0, "a setpoint at the autopilot")
     msg = ap.setpoints[0][1]
     assert msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
     assert msg.type_mask == 1031 == 0x0407  # ignore x y z (bits 0-2) and yaw (bit 10)

@@ -29,6 +29,8 @@ from guidance.service.service import Service, State
 from guidance.testing.fakeap import MiniAutopilot
 from guidance.wire import NeighbourState, goal_key, state_key, status_key
 
+from .helpers import wait_for
+
 SMALL_LAW = [
     "law.w_av=[0, 0]",
     "law.delta_w=0.3",
@@ -52,15 +54,6 @@ SMALL_LAW = [
     "vehicles=[{id: a, altitude_m: 20, goal_m: [8, 0]}, {id: b, altitude_m: 25, goal_m: [-40, 0]}]",
 ]
 EXAMPLE = Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml"
-
-
-def wait_for(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 class Rig:
@@ -176,7 +169,7 @@ def test_px4_engage_fly_override_reengage_goal_and_hold(rig_factory: Callable[..
     assert rig.rc == [0]
     assert ap.mode == (4 << 16) | (3 << 24)  # AUTO.LOITER, which PX4 keeps without us
     n = len(ap.setpoints)
-    time.sleep(0.2)
+    time.sleep(0.2)  # a quiet link is the assertion: nothing is sent after the shutdown
     assert len(ap.setpoints) == n  # streaming stopped
     rec = load(rig.record)
     assert len(rec["t_s"]) > 100 and set(rec["active"]) == {0.0, 1.0}
@@ -237,7 +230,7 @@ def test_neighbour_ahead_keeps_distance_and_malformed_payload_is_counted(
         wait_for(lambda: svc.active, 15.0, "engaged")
         rig.bus.publish(state_key("demo", "b"), b"\x01garbage")
         min_d = 1e9
-        deadline = time.monotonic() + 8.0
+        deadline = time.monotonic() + 8.0  # the closest approach over 8 s is the assertion
         while time.monotonic() < deadline:
             min_d = min(min_d, ((ap.pos[0] - 4.0) ** 2 + ap.pos[1] ** 2) ** 0.5)
             time.sleep(0.01)

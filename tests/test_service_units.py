@@ -7,7 +7,6 @@ import itertools
 import json
 import math
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +26,7 @@ from guidance.service.service import Service, State
 from guidance.service.streamer import Streamer
 from guidance.testing.fakelink import FakeLink
 from guidance.wire import NeighbourState
+from tests.helpers import wait_for
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml"
 LAW = make_law(LawParams(w_av=(0.0, 0.0), delta_w=0.5))
@@ -247,38 +247,32 @@ def test_injected_error_is_bounded() -> None:
 # --- streamer ------------------------------------------------------------------------------
 
 
-def wait_for(cond: object, timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():  # type: ignore[operator]
-            return True
-        time.sleep(0.005)
-    return False
-
-
 def test_streamer_resends_then_brakes_when_stale() -> None:
     link = FakeLink()
     s = Streamer(link, rate_hz=50.0, stale_s=0.1, heartbeat_hz=10.0)
+    before = set(threading.enumerate())
     s.start()
+    (thread,) = (t for t in set(threading.enumerate()) - before if t.name == "setpoint-streamer")
     try:
         sp = LocalSetpoint((1.0, 2.0, 0.0), (0.1, 0.0, 0.0), TYPE_MASK_VEL_ACCEL)
         assert not s.submit(sp)  # not streaming yet: kept, not sent
         s.resume()
-        assert wait_for(lambda: len(link.sent_of("setpoint")) >= 3)
+        wait_for(lambda: len(link.sent_of("setpoint")) >= 3, 5.0, "3 setpoints sent")
         assert link.sent_of("setpoint")[0] == sp
-        assert wait_for(lambda: s.counters["stale_brake"] > 0)
+        wait_for(lambda: s.counters["stale_brake"] > 0, 5.0, "a stale brake")
         last = link.sent_of("setpoint")[-1]
         assert last.vel_ned_mps == (0.0, 0.0, 0.0) and last.acc_ned_mps2 == (0.0, 0.0, 0.0)
         s.pause()
         n = len(link.sent_of("setpoint"))
-        assert wait_for(lambda: len(link.sent_of("heartbeat")) >= 3)  # heartbeat goes on
+        # the heartbeat goes on
+        wait_for(lambda: len(link.sent_of("heartbeat")) >= 3, 5.0, "3 heartbeats")
         assert len(link.sent_of("setpoint")) == n
         link.fail_sends = True  # a failing link is counted, the thread lives on
         s.resume()
-        assert wait_for(lambda: s.counters["send_error"] > 0)
+        wait_for(lambda: s.counters["send_error"] > 0, 5.0, "a send error counted")
     finally:
         s.stop()
-    assert s._thread is not None and not s._thread.is_alive()
+    assert not thread.is_alive()  # stop() ends the thread
 
 
 # --- the request/status API (pure) ----------------------------------------------------------
@@ -438,19 +432,23 @@ def test_zenoh_polled_subscription_waits_for_poll() -> None:
             polled=True,
         )
         a.subscribe("t/pushed/*", lambda k, p: pushed.set())
-        deadline = time.monotonic() + 10.0
-        while not pushed.is_set() and time.monotonic() < deadline:  # until the link is up
+
+        def link_up() -> bool:
             b.publish("t/pushed/x", b"1")
-            pushed.wait(0.1)
-        assert pushed.is_set()
+            return pushed.wait(0.1)
+
+        wait_for(link_up, 10.0, "the sessions to connect", every_s=0.0)
         for i in range(5):
             b.publish("t/polled/x", bytes([i]))
         assert got == []  # nothing ran on arrival
-        n = 0
-        while n < 5 and time.monotonic() < deadline:
-            n += a.poll()
-            time.sleep(0.01)
-        assert n == 5 and [p for _, p, _ in got] == [bytes([i]) for i in range(5)]
+        n = [0]
+
+        def polled_five() -> bool:
+            n[0] += a.poll()
+            return n[0] >= 5
+
+        wait_for(polled_five, 10.0, "5 samples handled by poll()")
+        assert n[0] == 5 and [p for _, p, _ in got] == [bytes([i]) for i in range(5)]
         assert {t for _, _, t in got} == {threading.current_thread().name}
         assert a.poll() == 0
     finally:

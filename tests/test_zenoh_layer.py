@@ -10,7 +10,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -30,6 +29,7 @@ from guidance.wire import (
     status_wildcard,
 )
 from guidance.zenoh_session import BusError, ZenohConfig, session_config
+from tests.helpers import wait_for
 from tools.common import FleetView, ToolError, fleet_status, open_bus
 from tools.goal import check_goals
 
@@ -79,11 +79,12 @@ def test_connect_only_session_listens_on_loopback_only() -> None:
             got = threading.Event()
             tool.serve("t/q", lambda k, p: b"pong:" + p)
             hub.subscribe("t/s", lambda k, p: got.set())
-            deadline = time.monotonic() + 10.0
-            while not got.is_set() and time.monotonic() < deadline:
+
+            def linked() -> bool:
                 tool.publish("t/s", b"1")
-                got.wait(0.1)
-            assert got.is_set()
+                return got.wait(0.1)
+
+            wait_for(linked, 10.0, "a sample from the tool at the hub", every_s=0.0)
             assert hub.query("t/q", b"ping", 2.0) == [b"pong:ping"]
 
 
@@ -138,10 +139,12 @@ def test_tools_read_statuses_through_the_bus() -> None:
         svc.serve(status_key("f", "c"), lambda k, p: b'{"no": "id"}')
         svc.serve(status_key("f", "d"), lambda k, p: b"not json")
         with open_bus(ZenohConfig(connect=(ep,))) as tool:
-            deadline = time.monotonic() + 10.0
-            st: dict[str, dict[str, object]] = {}
-            while len(st) < 2 and time.monotonic() < deadline:
-                st = fleet_status(tool, "f", 1.0)
+            st = wait_for(
+                lambda: s if len(s := fleet_status(tool, "f", 1.0)) >= 2 else None,
+                10.0,
+                "the two well-formed statuses",
+                every_s=0.0,
+            )
     assert {k: v["x"] for k, v in st.items()} == {"a": 1, "b": 2}
 
 

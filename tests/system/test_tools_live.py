@@ -30,9 +30,10 @@ import yaml
 
 from guidance.exitcodes import ExitCode
 from guidance.ports import free_port, free_udp_base
+from tests.helpers import wait_for
 from tools.common import parse_sim_line, pid_alive
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 LAW = {
     "d_m": 1.0, "eps_s": 0.5, "delta_e": 0.5, "d_s": 3.0, "R_c": 10.0, "d_r": 3.5, "k_1": 4.0,
     "Delta_e": 0.3, "speed_max": 8.0, "velocity_max": 10.0, "accel_max": 6.0,
@@ -64,16 +65,6 @@ def tool(name: str, *args: str, timeout_s: float = 60.0) -> subprocess.Completed
         text=True,
         timeout=timeout_s,
     )
-
-
-def wait_for(cond: Callable[[], Any], timeout_s: float, what: str, every_s: float = 0.2) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(every_s)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def processes_mentioning(text: str) -> list[int]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -16,7 +15,8 @@ from mavsdk.plugins.action import Action  # noqa: E402
 from mavsdk.plugins.offboard import Offboard, VelocityNedYaw  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode, Telemetry  # noqa: E402
 
-from .mavsim_helpers import running_sim, wait_until  # noqa: E402
+from tests.helpers import wait_for  # noqa: E402
+from tests.mavsim_helpers import running_sim  # noqa: E402
 
 
 @contextmanager
@@ -31,23 +31,26 @@ def mavsdk_client(*urls: str) -> Iterator[Any]:
 
 
 def system_by_id(m: Any, sysid: int, timeout_s: float = 8.0) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        for s in m.get_systems():
-            if s.get_system_id() == sysid and s.has_autopilot():
-                return s
-        time.sleep(0.05)
-    raise TimeoutError(f"MAVSDK did not discover system {sysid}")
+    def found() -> Any:
+        return next(
+            (s for s in m.get_systems() if s.get_system_id() == sysid and s.has_autopilot()), None
+        )
+
+    return wait_for(found, timeout_s, f"MAVSDK to discover system {sysid}", every_s=0.05)
 
 
 def poll(fn: Any, pred: Any, timeout_s: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = fn()
-        if pred(value):
-            return value
-        time.sleep(0.05)
-    raise TimeoutError(f"{what}: last value {value}")
+    """``fn()`` once ``pred`` holds for it; the last value read is in the failure message."""
+    last: list[Any] = []
+
+    def holds() -> tuple[Any] | None:
+        last[:] = [fn()]
+        return (last[0],) if pred(last[0]) else None
+
+    try:
+        return wait_for(holds, timeout_s, what, every_s=0.05)[0]
+    except AssertionError as e:
+        raise AssertionError(f"{e}: last value {last}") from None
 
 
 def test_mavsdk_px4_discovery_health_arm_offboard_moves() -> None:
@@ -75,7 +78,7 @@ def test_mavsdk_px4_discovery_health_arm_offboard_moves() -> None:
             poll(tel.flight_mode, lambda fm: fm == FlightMode.OFFBOARD, 3, "flight mode")
             off.set_velocity_ned(VelocityNedYaw(2.0, 1.0, -1.0, 0.0))
             v = sim.vehicles[1]
-            wait_until(lambda: v.pos_ne[0] > 2.0 and v.z_m < -1.0, 8, "moving north-east, climbing")
+            wait_for(lambda: v.pos_ne[0] > 2.0 and v.z_m < -1.0, 8, "moving north-east, climbing")
             pv = tel.position_velocity_ned()
             assert abs(pv.velocity.north_m_s - 2.0) < 0.5 and abs(pv.velocity.east_m_s - 1.0) < 0.5
             assert sim.vehicles[0].pos_ne == pytest.approx((0.0, 0.0), abs=1e-6)  # the other stays
@@ -94,15 +97,15 @@ def test_mavsdk_ardupilot_discovery_arm_takeoff_guided_velocity() -> None:
             tel.set_rate_position(10.0)
             poll(tel.position, lambda p: math.isfinite(p.latitude_deg), 5, "position")
             v = sim.vehicles[0]
-            wait_until(lambda: v.armable(sim.t_s), 3, "EKF ready")
+            wait_for(lambda: v.armable(sim.t_s), 3, "EKF ready")
             act.arm()
             # Offboard on ArduPilot is GUIDED; NAV_TAKEOFF is accepted only armed in GUIDED.
             off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
             off.start()
-            wait_until(lambda: v.mode == "GUIDED", 3, "GUIDED")
+            wait_for(lambda: v.mode == "GUIDED", 3, "GUIDED")
             act.takeoff()
-            wait_until(lambda: v.behaviour != "takeoff" and v.z_m < -1.5, 10, "takeoff done")
+            wait_for(lambda: v.behaviour != "takeoff" and v.z_m < -1.5, 10, "takeoff done")
             off.set_velocity_ned(VelocityNedYaw(2.0, 0.0, 0.0, 0.0))
-            wait_until(lambda: v.vel_ne[0] > 1.5, 5, "GUIDED velocity")
+            wait_for(lambda: v.vel_ne[0] > 1.5, 5, "GUIDED velocity")
             assert v.mode == "GUIDED"
             off.stop()

@@ -14,10 +14,10 @@ import pytest
 import yaml
 
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec
+from tests.helpers import wait_for
+from tests.mavsim_helpers import running_sim
 
-from .mavsim_helpers import running_sim, wait_until
-
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 GOAL = (140.0, 10.0)
 START = (100.0, 0.0)
 
@@ -66,8 +66,8 @@ def test_service_flies_sim_vehicle_to_goal_and_hands_over_to_hold(tmp_path: Path
                 e = v.pos_ne[1] + v.home_ne_m[1]
                 return math.hypot(n - GOAL[0], e - GOAL[1])
 
-            wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
-            wait_until(lambda: fleet_err() < 1.5 and math.hypot(*v.vel_ne) < 0.5, 40, "at the goal")
+            wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
+            wait_for(lambda: fleet_err() < 1.5 and math.hypot(*v.vel_ne) < 0.5, 40, "at the goal")
             assert abs(v.z_m + 6.0) < 1.0
         finally:
             if svc.poll() is None:
@@ -79,6 +79,6 @@ def test_service_flies_sim_vehicle_to_goal_and_hands_over_to_hold(tmp_path: Path
                 out = svc.communicate()[0]
         assert svc.returncode == 0, out
         # On shutdown the service hands the vehicle to Hold before its stream stops: no RTL.
-        wait_until(lambda: v.mode == "LOITER", 5, "AUTO.LOITER after the service exits")
+        wait_for(lambda: v.mode == "LOITER", 5, "AUTO.LOITER after the service exits")
         assert v.stats["offboard_lost"] == 0
         assert v.stats["sp_ignored_invalid"] == 0 and v.stats["misaddressed"] == 0

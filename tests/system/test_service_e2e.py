@@ -30,8 +30,9 @@ from guidance.service.records import load
 from guidance.wire import goal_key, status_key
 from guidance.zenoh_session import ZenohConfig
 from sim_bridge.scenario import check_assumptions, load_scenario
+from tests.helpers import wait_for
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 # (id, start, goal, altitude band) in the fleet frame [m]: a head-on pair in lanes 20 m apart and
 # a crossing pair in lanes 16 m apart, through each other's lanes; a static obstacle within d_s of
 # one lane of each pair (2.5 m and 2 m off). Every assumption of the paper holds (checked below:
@@ -50,15 +51,6 @@ LAW = {
     "d_m": 1.0, "eps_s": 0.5, "delta_e": 0.5, "d_s": 3.0, "R_c": 10.0, "d_r": 3.5,
     "k_1": 4.0, "Delta_e": 0.3, "speed_max": 8.0, "velocity_max": 10.0, "accel_max": 6.0,
 }  # fmt: skip
-
-
-def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, every_s: float = 0.1) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(every_s)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 @dataclass

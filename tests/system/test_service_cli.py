@@ -9,8 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -21,8 +20,9 @@ from guidance.service.bus import ZenohBus
 from guidance.testing.fakeap import MiniAutopilot
 from guidance.wire import goal_key, state_key, status_key
 from guidance.zenoh_session import ZenohConfig
+from tests.helpers import wait_for
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "config" / "fleet-example.yaml"
 SMALL = [
     "law.w_av=[0, 0]", "law.delta_w=0.3", "law.d_m=1.0", "law.eps_s=0.5", "law.delta_e=0.5",
@@ -143,15 +143,6 @@ def zquery(bus: ZenohBus, key: str, req: object, timeout_s: float = 2.0) -> dict
     for reply in bus.query(key, json.dumps(req).encode(), timeout_s):
         return json.loads(reply)  # type: ignore[no-any-return]
     return {}
-
-
-def wait_for(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def test_full_run_goals_status_bad_payloads_and_sigterm(

@@ -10,7 +10,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -20,10 +19,10 @@ from guidance.service.bus import ZenohBus
 from guidance.wire import KIND_OBSTACLE, NeighbourState, state_wildcard
 from guidance.zenoh_session import ZenohConfig
 from sim_bridge.metrics import REQUIRED_KEYS
+from tests.helpers import wait_for
+from tests.mavsim_helpers import client, command, free_udp_base, wait_msg
 
-from .mavsim_helpers import client, command, free_udp_base, wait_msg
-
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def free_tcp_port() -> int:
@@ -165,9 +164,7 @@ def test_obstacles_over_zenoh_and_scenario_file(tmp_path: Path) -> None:
         read_lines_until_ready(p)
         with ZenohBus(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",))) as bus:
             bus.subscribe(state_wildcard("t1"), lambda k, p: got.append(NeighbourState.decode(p)))
-            deadline = time.monotonic() + 10
-            while len(got) < 30 and time.monotonic() < deadline:
-                time.sleep(0.05)
+            wait_for(lambda: len(got) >= 30, 10.0, "30 obstacle states", every_s=0.05)
     finally:
         rc = stop(p)
     assert rc == 0
