@@ -1,5 +1,5 @@
 """The live run's figures are drawn from data: fts-swarm flies the 2-vehicle scenario of
-tests/test_tools_live.py (PX4, a class-B body in range), merges the services' journals with
+tests/system/test_tools_live.py (PX4, a class-B body in range), merges the services' journals with
 fts-sim's ground truth, and every panel of every figure has samples to draw (the merged record
 opened through ``sim_bridge.figures.panel_data``, not just the PNG files)."""
 
@@ -7,17 +7,21 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from sim_bridge.figures import GIF_NAME, PNG_NAMES, load_run, panel_data
 from sim_bridge.trajectory import Trajectory
-from tests.test_tools_live import LAW, SwarmRun, swarm  # noqa: F401  (the fixture)
+from tests.system.fleet import SwarmRun
+from tests.system.test_tools_live import LAW, scenario
 
 
-def test_live_run_every_figure_panel_has_data(swarm: Callable[..., SwarmRun]) -> None:  # noqa: F811
-    run = swarm("--dialect", "px4", "--timeout", "120")
+def test_live_run_every_figure_panel_has_data(
+    swarm: Callable[..., SwarmRun], tmp_path: Path
+) -> None:
+    run = swarm(scenario(tmp_path), "--dialect", "px4", "--timeout", "120")
     info = run.info()
     rc = run.wait(150.0)
     assert rc == 0, run.text()

@@ -4,9 +4,6 @@ the simulator's ground truth is the referee. PX4 dialect, per-vehicle origin != 
 from __future__ import annotations
 
 import math
-import os
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
@@ -16,6 +13,7 @@ import yaml
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec
 from tests.helpers import wait_for
 from tests.mavsim_helpers import running_sim
+from tests.system.fleet import Processes
 
 ROOT = Path(__file__).resolve().parents[2]
 GOAL = (140.0, 10.0)
@@ -39,27 +37,14 @@ def test_service_flies_sim_vehicle_to_goal_and_hands_over_to_hold(tmp_path: Path
     with running_sim("px4", 1, world=sc, plant="autopilot", ekf_delay_s=0.5) as sim:
         v = sim.vehicles[0]
         url = sim.endpoints()[0]["offboard"]
-        svc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "guidance.service.cli",
-                "--config",
-                str(tmp_path / "fleet.yaml"),
-                "--vehicle",
-                "v0",
-                "--mavlink",
-                url,
-                "--no-zenoh",
-                "--arm-takeoff",
-            ],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
+        procs = Processes(tmp_path)
         try:
+            procs.start(
+                "v0",
+                [sys.executable, "-m", "guidance.service.cli", "--config",
+                 str(tmp_path / "fleet.yaml"), "--vehicle", "v0", "--mavlink", url,
+                 "--no-zenoh", "--arm-takeoff"],
+            )  # fmt: skip
 
             def fleet_err() -> float:
                 n = v.pos_ne[0] + v.home_ne_m[0]
@@ -69,15 +54,13 @@ def test_service_flies_sim_vehicle_to_goal_and_hands_over_to_hold(tmp_path: Path
             wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
             wait_for(lambda: fleet_err() < 1.5 and math.hypot(*v.vel_ne) < 0.5, 40, "at the goal")
             assert abs(v.z_m + 6.0) < 1.0
+            rc = procs.stop(timeout_s=15.0)["v0"]
+            assert rc == 0, procs.tails()
+        except BaseException:
+            print(procs.tails())
+            raise
         finally:
-            if svc.poll() is None:
-                svc.send_signal(signal.SIGTERM)
-            try:
-                out = svc.communicate(timeout=15)[0]
-            except subprocess.TimeoutExpired:
-                svc.kill()
-                out = svc.communicate()[0]
-        assert svc.returncode == 0, out
+            procs.close()
         # On shutdown the service hands the vehicle to Hold before its stream stops: no RTL.
         wait_for(lambda: v.mode == "LOITER", 5, "AUTO.LOITER after the service exits")
         assert v.stats["offboard_lost"] == 0

@@ -11,12 +11,7 @@ other two in parallel (ArduCopter 4.0.7: velocity-only setpoints).
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
-import sys
-import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,13 +19,13 @@ import numpy as np
 import pytest
 import yaml
 
-from guidance.ports import free_port, free_udp_base
 from guidance.service.bus import ZenohBus
 from guidance.service.records import load
 from guidance.wire import goal_key, status_key
 from guidance.zenoh_session import ZenohConfig
 from sim_bridge.scenario import check_assumptions, load_scenario
 from tests.helpers import wait_for
+from tests.system.fleet import LiveFleet
 
 ROOT = Path(__file__).resolve().parents[2]
 # (id, start, goal, altitude band) in the fleet frame [m]: a head-on pair in lanes 20 m apart and
@@ -53,22 +48,18 @@ LAW = {
 }  # fmt: skip
 
 
-@dataclass
 class Fleet:
-    dialect: str
-    plant: str
-    tmp: Path
-    w_av: tuple[float, float]
-    procs: dict[str, subprocess.Popen[str]] = field(default_factory=dict)
-    sim: subprocess.Popen[str] | None = None
-    bus: ZenohBus | None = None
-    sim_sets: tuple[str, ...] = ()
-    urls: dict[str, str] = field(default_factory=dict)
-    gcs: dict[str, str] = field(default_factory=dict)
-    sysid: dict[str, int] = field(default_factory=dict)
-    zports: dict[str, int] = field(default_factory=dict)
-    logs: dict[str, Path] = field(default_factory=dict)
-    records: dict[str, list[Path]] = field(default_factory=dict)
+    """The 4-vehicle scenario on a LiveFleet: fts-sim publishing on Zenoh, four fts-guidance
+    processes (--arm-takeoff, recording), a bus of the test's own for status and goals."""
+
+    def __init__(
+        self, live: LiveFleet, dialect: str, plant: str, w_av: tuple[float, float],
+        sim_sets: tuple[str, ...] = (),
+    ) -> None:  # fmt: skip
+        self.live, self.dialect, self.plant, self.w_av = live, dialect, plant, w_av
+        self.tmp = live.tmp
+        self.sim_sets = sim_sets
+        self.bus: ZenohBus | None = None
 
     @property
     def fleet(self) -> str:
@@ -80,17 +71,6 @@ class Fleet:
 
     def start(self) -> None:
         law = {**LAW, "w_av": list(self.w_av), "delta_w": 0.3}
-        sim_zenoh = free_port()
-        sets = [
-            "sim.zenoh=true", f"sim.fleet={self.fleet}",
-            f"sim.zenoh_listen=[tcp/127.0.0.1:{sim_zenoh}]", *self.sim_sets,
-        ]  # fmt: skip
-        if self.dialect == "px4":
-            base = free_udp_base(5)
-            sets += [f"sim.px4_offboard_remote_base={base}", f"sim.px4_gcs_remote_port={base + 4}",
-                     "sim.px4_offboard_local_base=0", "sim.px4_gcs_local_base=0"]  # fmt: skip
-        else:
-            sets += ["sim.ap_tcp_base=0"]
         agents = [
             {"id": vid, "start": list(s), "goal": list(g), "altitude_m": alt}
             for vid, s, g, alt in AGENTS
@@ -104,27 +84,12 @@ class Fleet:
         scen = self.tmp / "scenario.yaml"
         scen.write_text(yaml.safe_dump(scenario))
         assert check_assumptions(load_scenario(scen)[0]) == []
-        args = [sys.executable, "-m", "sim_bridge.mavsim.cli", "--scenario", str(scen),
-                "--dialect", self.dialect, "--plant", self.plant, "--record",
-                str(self.tmp / "sim")]  # fmt: skip
-        for x in sets:
-            args += ["--set", x]
-        self.sim = subprocess.Popen(
-            args, cwd=ROOT, stdout=subprocess.PIPE, stderr=(self.tmp / "sim.log").open("w"),
-            text=True,
+        links = self.live.start_sim(
+            scen, self.dialect, 4, zenoh_fleet=self.fleet, sets=self.sim_sets,
+            args=("--plant", self.plant, "--record", str(self.tmp / "sim")),
         )  # fmt: skip
-        assert self.sim.stdout is not None
-        urls: dict[str, str] = {}
-        for line in self.sim.stdout:
-            if line.strip() == "ready":
-                break
-            words = line.split()
-            if words and words[0] == "vehicle":
-                urls[words[1]] = words[words.index("mavlink") + 1]
-                self.gcs[words[1]] = words[words.index("gcs") + 1]
-                self.sysid[words[1]] = int(words[words.index("sysid") + 1])
-        assert len(urls) == 4, f"fts-sim did not start: {(self.tmp / 'sim.log').read_text()}"
-        self.urls = urls
+        self.gcs = {v: e["gcs"] for v, e in links.items()}
+        self.sysid = {v: int(e["sysid"]) for v, e in links.items()}
         cfg = {
             "schema_version": 1,
             "fleet": {"name": self.fleet, "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594,
@@ -138,32 +103,21 @@ class Fleet:
             "records": {"dir": ""},
             "law": law,
         }  # fmt: skip
-        self.cfg_path = self.tmp / "fleet.yaml"
-        self.cfg_path.write_text(yaml.safe_dump(cfg))
-        self.sim_endpoint = f"tcp/127.0.0.1:{sim_zenoh}"
+        self.live.write_config(cfg)
         for vid in self.ids:
-            self.zports[vid] = free_port()
+            self.live.zenoh_endpoint(vid)  # the peering order: v0 first
         for vid in self.ids:
             self.spawn(vid, arm=True)
-        self.bus = ZenohBus(ZenohConfig(connect=(self.sim_endpoint,)))
+        assert self.live.sim_endpoint is not None
+        self.bus = ZenohBus(ZenohConfig(connect=(self.live.sim_endpoint,)))
 
     def spawn(self, vid: str, arm: bool) -> None:
-        i = self.ids.index(vid)
-        url = self.urls[vid]
-        connect = [self.sim_endpoint] + [f"tcp/127.0.0.1:{self.zports[v]}" for v in self.ids[:i]]
-        n = len(self.records.setdefault(vid, []))
-        rec = self.tmp / f"{vid}-{n}.csv"
-        self.records[vid].append(rec)
-        log = self.tmp / f"{vid}-{n}.log"
-        self.logs[vid] = log
-        args = [sys.executable, "-m", "guidance.service.cli", "--config", str(self.cfg_path),
-                "--vehicle", vid, "--mavlink", url, "--zenoh", ",".join(connect),
-                "--listen", f"tcp/127.0.0.1:{self.zports[vid]}", "--record", str(rec)]  # fmt: skip
-        if arm:
-            args.append("--arm-takeoff")
-        self.procs[vid] = subprocess.Popen(
-            args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log.open("w"), text=True
-        )
+        self.live.spawn(vid, *(["--arm-takeoff"] if arm else []), record=True)
+
+    def kill(self, vid: str) -> None:
+        p = self.live.guidance(vid)
+        p.kill()
+        p.wait(5.0)
 
     def status(self, vid: str) -> dict[str, Any]:
         assert self.bus is not None
@@ -178,27 +132,10 @@ class Fleet:
             return json.loads(reply)  # type: ignore[no-any-return]
         return {}
 
-    def stop(self) -> dict[str, Any]:
-        rcs = {}
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for vid, p in self.procs.items():
-            try:
-                rcs[vid] = p.wait(20.0)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                rcs[vid] = p.wait(5.0)
-        if self.sim is not None and self.sim.poll() is None:
-            self.sim.send_signal(signal.SIGTERM)
-            self.sim.wait(30.0)
-        return rcs
+    def stop(self) -> dict[str, int]:
+        return self.live.stop()
 
     def close(self) -> None:
-        for p in [*self.procs.values(), self.sim]:
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.wait(5.0)
         if self.bus is not None:
             self.bus.close()
             self.bus = None
@@ -212,19 +149,15 @@ class Fleet:
                 return False
         return True
 
-    def debug(self) -> str:
-        return "\n".join(f"--- {v}\n{self.logs[v].read_text()[-3000:]}" for v in self.ids)
-
 
 @pytest.fixture
-def fleet_factory(tmp_path: Path) -> Iterator[Callable[..., Fleet]]:
+def fleet_factory(live_fleet: Callable[[str], LiveFleet]) -> Iterator[Callable[..., Fleet]]:
     made: list[Fleet] = []
 
     def make(
         dialect: str, plant: str, w_av: tuple[float, float], sim_sets: tuple[str, ...] = ()
     ) -> Fleet:
-        f = Fleet(dialect, plant, tmp_path / f"{dialect}-{plant}", w_av, sim_sets=sim_sets)
-        f.tmp.mkdir()
+        f = Fleet(live_fleet(f"{dialect}-{plant}"), dialect, plant, w_av, sim_sets=sim_sets)
         made.append(f)
         f.start()
         return f
@@ -246,15 +179,15 @@ def wait_heartbeat_mode(url: str, sysid: int, custom_mode: int, timeout_s: float
     from pymavlink import mavutil
 
     conn = mavutil.mavlink_connection(url, source_system=250, source_component=190)
+
+    def reported() -> bool:
+        msg = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+        return msg is not None and msg.get_srcSystem() == sysid and msg.custom_mode == custom_mode
+
     try:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            msg = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
-            if msg is not None and msg.get_srcSystem() == sysid and msg.custom_mode == custom_mode:
-                return
+        wait_for(reported, timeout_s, f"vehicle {sysid} to report custom_mode {custom_mode}", 0.0)
     finally:
         conn.close()
-    raise AssertionError(f"vehicle {sysid} never reported custom_mode {custom_mode}")
 
 
 PX4_RTL = (4 << 16) | (5 << 24)
@@ -263,27 +196,20 @@ PX4_LOITER = (4 << 16) | (3 << 24)
 
 def test_px4_autopilot_plant_goal_change_kill_restart(fleet_factory: Callable[..., Fleet]) -> None:
     f = fleet_factory("px4", "autopilot", (0.0, 0.0))
-    try:
-        wait_for(lambda: all(f.status(v).get("active") for v in f.ids), 60.0, "all engaged")
-        # mid-run: v1 gets a new goal (fleet frame); it flies it
-        new_goal = [-36.0, -20.0]
-        ack = f.goal("v1", *new_goal)
-        assert ack.get("accepted") is True, ack
-        f.agents[1]["goal"] = new_goal
-        wait_for(
-            lambda: (f.status("v2").get("distance_to_goal_m") or 999) < 60.0, 20.0, "v2 moving"
-        )
-        # mid-run: v2's guidance dies; PX4's offboard-loss failsafe (no RC: RTL) takes the vehicle
-        f.procs["v2"].kill()
-        f.procs["v2"].wait(5.0)
-        wait_heartbeat_mode(f.gcs["v2"], f.sysid["v2"], PX4_RTL, 15.0)
-        f.spawn("v2", arm=False)  # restarted: the vehicle is armed and flying; it takes over
-        wait_for(lambda: bool(f.status("v2").get("active")), 40.0, "v2 re-engaged")
-        wait_for(lambda: f.all_near_goals(0.5), 90.0, "every vehicle at its goal")
-        rcs = f.stop()
-    except BaseException:
-        print(f.debug())
-        raise
+    wait_for(lambda: all(f.status(v).get("active") for v in f.ids), 60.0, "all engaged")
+    # mid-run: v1 gets a new goal (fleet frame); it flies it
+    new_goal = [-36.0, -20.0]
+    ack = f.goal("v1", *new_goal)
+    assert ack.get("accepted") is True, ack
+    f.agents[1]["goal"] = new_goal
+    wait_for(lambda: (f.status("v2").get("distance_to_goal_m") or 999) < 60.0, 20.0, "v2 moving")
+    # mid-run: v2's guidance dies; PX4's offboard-loss failsafe (no RC: RTL) takes the vehicle
+    f.kill("v2")
+    wait_heartbeat_mode(f.gcs["v2"], f.sysid["v2"], PX4_RTL, 15.0)
+    f.spawn("v2", arm=False)  # restarted: the vehicle is armed and flying; it takes over
+    wait_for(lambda: bool(f.status("v2").get("active")), 40.0, "v2 re-engaged")
+    wait_for(lambda: f.all_near_goals(0.5), 90.0, "every vehicle at its goal")
+    rcs = f.stop()
     assert set(rcs.values()) == {0}, rcs
     metrics, tr = truth(f)
     assert metrics["min_separation_m"] >= LAW["d_m"], metrics
@@ -292,7 +218,7 @@ def test_px4_autopilot_plant_goal_change_kill_restart(fleet_factory: Callable[..
         assert np.hypot(*(pos[i] - np.array(a["goal"]))) < 1.0, (i, pos[i], a["goal"])
     assert (tr["custom_mode"][:, 2] == PX4_RTL).any()
     assert (tr["custom_mode"][-1] == PX4_LOITER).all()  # handed to AUTO.LOITER on SIGTERM
-    _no_jump(f.records["v2"][1])
+    _no_jump(f.live.record_path("v2", 1))
 
 
 def _no_jump(path: Path) -> None:
@@ -317,22 +243,15 @@ def _no_jump(path: Path) -> None:
 
 def test_ardupilot_paper_plant_wind_kill_restart(fleet_factory: Callable[..., Fleet]) -> None:
     f = fleet_factory("ardupilot", "paper", (0.4, 0.2))
-    try:
-        wait_for(lambda: all(f.status(v).get("active") for v in f.ids), 60.0, "all engaged")
-        st = f.status("v0")
-        assert st["autopilot"] == "ardupilot" and st["mode"] == "GUIDED"
-        wait_for(
-            lambda: (f.status("v3").get("distance_to_goal_m") or 999) < 64.0, 20.0, "v3 moving"
-        )
-        f.procs["v3"].kill()  # mid-run: GUID_TIMEOUT (3 s) brakes the vehicle, still GUIDED
-        f.procs["v3"].wait(5.0)
-        f.spawn("v3", arm=False)
-        wait_for(lambda: bool(f.status("v3").get("active")), 40.0, "v3 re-engaged")
-        wait_for(lambda: f.all_near_goals(0.5), 90.0, "every vehicle at its goal")
-        rcs = f.stop()
-    except BaseException:
-        print(f.debug())
-        raise
+    wait_for(lambda: all(f.status(v).get("active") for v in f.ids), 60.0, "all engaged")
+    st = f.status("v0")
+    assert st["autopilot"] == "ardupilot" and st["mode"] == "GUIDED"
+    wait_for(lambda: (f.status("v3").get("distance_to_goal_m") or 999) < 64.0, 20.0, "v3 moving")
+    f.kill("v3")  # mid-run: GUID_TIMEOUT (3 s) brakes the vehicle, still GUIDED
+    f.spawn("v3", arm=False)
+    wait_for(lambda: bool(f.status("v3").get("active")), 40.0, "v3 re-engaged")
+    wait_for(lambda: f.all_near_goals(0.5), 90.0, "every vehicle at its goal")
+    rcs = f.stop()
     assert set(rcs.values()) == {0}, rcs
     metrics, tr = truth(f)
     assert metrics["min_separation_m"] >= LAW["d_m"], metrics
@@ -340,7 +259,7 @@ def test_ardupilot_paper_plant_wind_kill_restart(fleet_factory: Callable[..., Fl
     for i, a in enumerate(f.agents):
         assert np.hypot(*(pos[i] - np.array(a["goal"]))) < 1.0
     assert (tr["custom_mode"][-1] == 17).all()  # BRAKE after the clean shutdown
-    _no_jump(f.records["v3"][1])
+    _no_jump(f.live.record_path("v3", 1))
 
 
 def test_other_two_combinations_in_parallel(fleet_factory: Callable[..., Fleet]) -> None:
@@ -350,16 +269,11 @@ def test_other_two_combinations_in_parallel(fleet_factory: Callable[..., Fleet])
         fleet_factory("px4", "paper", (0.4, 0.2)),
         fleet_factory("ardupilot", "autopilot", (0.0, 0.0), ("sim.ardupilot_version=4.0.7",)),
     ]
-    try:
-        for f in fleets:
-            wait_for(lambda f=f: all(f.status(v).get("active") for v in f.ids), 60.0, "engaged")
-        for f in fleets:
-            wait_for(lambda f=f: f.all_near_goals(0.5), 90.0, f"{f.fleet} at its goals")
-        rcs = [f.stop() for f in fleets]
-    except BaseException:
-        for f in fleets:
-            print(f.debug())
-        raise
+    for f in fleets:
+        wait_for(lambda f=f: all(f.status(v).get("active") for v in f.ids), 60.0, "engaged")
+    for f in fleets:
+        wait_for(lambda f=f: f.all_near_goals(0.5), 90.0, f"{f.fleet} at its goals")
+    rcs = [f.stop() for f in fleets]
     assert all(set(r.values()) == {0} for r in rcs), rcs
     for f in fleets:
         metrics, tr = truth(f)
@@ -367,6 +281,6 @@ def test_other_two_combinations_in_parallel(fleet_factory: Callable[..., Fleet])
         pos = tr["pos_a_m"][-1]
         for i, a in enumerate(f.agents):
             assert np.hypot(*(pos[i] - np.array(a["goal"]))) < 1.0, (f.fleet, i, pos[i])
-    rec = load(fleets[1].records["v0"][0])
+    rec = load(fleets[1].live.record_path("v0", 0))
     assert rec["active"].any()
-    assert "velocity-only setpoints (type_mask 3527)" in fleets[1].logs["v0"].read_text()
+    assert "velocity-only setpoints (type_mask 3527)" in fleets[1].live.log("v0").read_text()

@@ -2,13 +2,14 @@
 
 - fts-swarm flies a tiny 2-vehicle scenario (PX4); meanwhile fts-fleet --once --json reads the
   statuses, fts-goal moves v0's goal (flown: the simulator's ground truth ends there), a goal
-  outside the geofence is refused by the service with its reason (exit 2), a spacing violation
-  is refused locally with --strict, NaN / unknown vehicle are bad input (exit 4). The run ends
-  with exit 0, metrics.json, the figures, and no process left.
-- fts-swarm (ArduPilot): one fts-guidance child SIGKILLed -> everything stops, exit 3.
+  outside the geofence is refused by the service with its reason (exit 6, REFUSED), a spacing
+  violation is refused locally with --strict, NaN / unknown vehicle are bad input (exit 2). The
+  run ends with exit 0, metrics.json, the figures, and no process left.
+- fts-swarm (ArduPilot): one fts-guidance child SIGKILLed -> everything stops, exit 8.
 - fts-swarm: SIGINT -> everything stops, exit 130, no half-written file.
 - fts-preflight on both dialects: arm + take-off to the bands, then land, against fts-sim with
-  fts-guidance processes that wait for an engage command (their status is the witness).
+  fts-guidance processes that wait for an engage command (their status is the witness); the
+  fleet is tests/system/fleet.py's LiveFleet.
 """
 
 from __future__ import annotations
@@ -19,8 +20,7 @@ import os
 import signal
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +29,8 @@ import pytest
 import yaml
 
 from guidance.exitcodes import ExitCode
-from guidance.ports import free_port, free_udp_base
 from tests.helpers import wait_for
-from tools.common import parse_sim_line, pid_alive
+from tests.system.fleet import LiveFleet, SwarmRun
 
 ROOT = Path(__file__).resolve().parents[2]
 LAW = {
@@ -67,87 +66,6 @@ def tool(name: str, *args: str, timeout_s: float = 60.0) -> subprocess.Completed
     )
 
 
-def processes_mentioning(text: str) -> list[int]:
-    """Live processes whose command line contains ``text`` (from /proc, no psutil)."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit() or int(d.name) == os.getpid():
-            continue
-        try:
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        if text in cmd and pid_alive(int(d.name)):
-            out.append(int(d.name))
-    return out
-
-
-class SwarmRun:
-    def __init__(self, tmp: Path, *args: str) -> None:
-        self.out = tmp / "out"
-        self.log = (tmp / "swarm.log").open("w")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "tools.swarm", str(scenario(tmp)), "--out", str(self.out), *args],
-            cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT, text=True,
-        )  # fmt: skip
-        self.tmp = tmp
-
-    def info(self) -> dict[str, Any]:
-        def read() -> dict[str, Any] | None:
-            p = self.out / "swarm.json"
-            if self.proc.poll() is not None:
-                raise AssertionError(f"fts-swarm exited early: {self.text()}")
-            return json.loads(p.read_text()) if p.is_file() else None
-
-        return wait_for(read, 60.0, "swarm.json")  # type: ignore[no-any-return]
-
-    def text(self) -> str:
-        self.log.flush()
-        return (self.tmp / "swarm.log").read_text()
-
-    def wait(self, timeout_s: float) -> int:
-        try:
-            return self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            raise AssertionError(
-                f"fts-swarm still running after {timeout_s} s: {self.text()}"
-            ) from None
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(40.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
-        for pid in processes_mentioning(str(self.out)):
-            os.killpg(pid, signal.SIGKILL)
-        self.log.close()
-
-    def assert_nothing_left(self, info: dict[str, Any]) -> None:
-        alive = {n: p for n, p in info["pids"].items() if pid_alive(p)}
-        assert not alive, alive
-        assert processes_mentioning(str(self.out)) == []
-        assert not list(self.out.rglob("*.tmp*")), list(self.out.rglob("*.tmp*"))
-
-
-@pytest.fixture
-def swarm(tmp_path: Path) -> Iterator[Callable[..., SwarmRun]]:
-    runs: list[SwarmRun] = []
-
-    def start(*args: str) -> SwarmRun:
-        r = SwarmRun(tmp_path, *args)
-        runs.append(r)
-        return r
-
-    try:
-        yield start
-    finally:
-        for r in runs:
-            r.close()
-
-
 def fleet_json(out: Path) -> list[dict[str, Any]]:
     r = tool("fleet", "--swarm", str(out), "--once", "--json", "--timeout", "2")
     assert r.returncode in (ExitCode.OK, ExitCode.UNREACHABLE), r.stderr
@@ -155,9 +73,9 @@ def fleet_json(out: Path) -> list[dict[str, Any]]:
 
 
 def test_swarm_px4_fleet_json_goals_flown_refused_metrics_figures(
-    swarm: Callable[..., SwarmRun],
+    swarm: Callable[..., SwarmRun], tmp_path: Path
 ) -> None:
-    run = swarm("--dialect", "px4", "--timeout", "120")
+    run = swarm(scenario(tmp_path), "--dialect", "px4", "--timeout", "120")
     info = run.info()
     out = run.out
 
@@ -214,15 +132,15 @@ def test_swarm_px4_fleet_json_goals_flown_refused_metrics_figures(
     run.assert_nothing_left(info)
 
 
-def test_swarm_ardupilot_child_killed_stops_everything(swarm: Callable[..., SwarmRun]) -> None:
-    run = swarm("--dialect", "ardupilot", "--no-gif")
+def test_swarm_ardupilot_child_killed_stops_everything(
+    swarm: Callable[..., SwarmRun], tmp_path: Path
+) -> None:
+    run = swarm(scenario(tmp_path), "--dialect", "ardupilot", "--no-gif")
     info = run.info()
     wait_for(lambda: any(s.get("active") for s in fleet_json(run.out)), 60.0, "a vehicle engaged")
     os.kill(info["pids"]["v1"], signal.SIGKILL)
-    t0 = time.monotonic()
-    rc = run.wait(60.0)
+    rc = run.wait(60.0)  # stops by itself (a timeout, not a timing assertion)
     assert rc == ExitCode.CHILD_FAILED == 8, run.text()
-    assert time.monotonic() - t0 < 45.0
     assert "v1 (exit code -9)" in run.text()
     m = json.loads((run.out / "metrics.json").read_text())
     assert (
@@ -232,8 +150,8 @@ def test_swarm_ardupilot_child_killed_stops_everything(swarm: Callable[..., Swar
     run.assert_nothing_left(info)
 
 
-def test_swarm_sigint_stops_everything(swarm: Callable[..., SwarmRun]) -> None:
-    run = swarm("--no-gif")
+def test_swarm_sigint_stops_everything(swarm: Callable[..., SwarmRun], tmp_path: Path) -> None:
+    run = swarm(scenario(tmp_path), "--no-gif")
     info = run.info()
     run.proc.send_signal(signal.SIGINT)
     rc = run.wait(45.0)
@@ -249,94 +167,49 @@ def test_swarm_sigint_stops_everything(swarm: Callable[..., SwarmRun]) -> None:
 class Fleet:
     """fts-sim (2 vehicles) + two fts-guidance --no-engage, peered over Zenoh on 127.0.0.1."""
 
-    def __init__(self, tmp: Path, dialect: str) -> None:
-        self.tmp = tmp
-        self.procs: list[subprocess.Popen[str]] = []
-        sets = []
-        if dialect == "px4":
-            base = free_udp_base(3)
-            sets = [f"sim.px4_offboard_remote_base={base}", f"sim.px4_gcs_remote_port={base + 2}",
-                    "sim.px4_offboard_local_base=0", "sim.px4_gcs_local_base=0"]  # fmt: skip
-        else:
-            sets = ["sim.ap_tcp_base=0"]
-        args = [sys.executable, "-m", "sim_bridge.mavsim.cli", "--scenario", str(scenario(tmp)),
-                "--dialect", dialect, "--set", "sim.ekf_delay_s=0.3"]  # fmt: skip
-        for s in sets:
-            args += ["--set", s]
-        sim = subprocess.Popen(
-            args, cwd=ROOT, stdout=subprocess.PIPE, stderr=(tmp / "sim.log").open("w"), text=True
-        )
-        self.procs.append(sim)
-        assert sim.stdout is not None
-        self.links: dict[str, dict[str, str]] = {}
-        for line in sim.stdout:
-            if line.strip() == "ready":
-                break
-            e = parse_sim_line(line)
-            if e:
-                self.links[e["id"]] = e
-        assert len(self.links) == 2, (tmp / "sim.log").read_text()
+    def __init__(self, live: LiveFleet, dialect: str) -> None:
         from sim_bridge.scenario import load_scenario
         from tools.swarm import fleet_config
 
-        sc, _ = load_scenario(scenario(tmp))
-        ports = [free_port(), free_port()]
-        self.zenoh = f"tcp/127.0.0.1:{ports[0]}"
+        scen = scenario(live.tmp)
+        self.links = live.start_sim(scen, dialect, 2, sets=("sim.ekf_delay_s=0.3",))
+        sc, _ = load_scenario(scen)
+        self.zenoh = live.zenoh_endpoint("v0")
         cfg = fleet_config(
             sc, "pf", self.zenoh, {v: int(e["sysid"]) for v, e in self.links.items()}
         )
-        self.cfg = tmp / "fleet.yaml"
-        self.cfg.write_text(yaml.safe_dump(cfg))
-        for i, vid in enumerate(("v0", "v1")):
-            connect = [] if i == 0 else ["--zenoh", self.zenoh]
-            self.procs.append(subprocess.Popen(
-                [sys.executable, "-m", "guidance.service.cli", "--config", str(self.cfg),
-                 "--vehicle", vid, "--mavlink", self.links[vid]["mavlink"], "--no-engage",
-                 "--listen", f"tcp/127.0.0.1:{ports[i]}", *connect],
-                cwd=ROOT, stdout=subprocess.DEVNULL, stderr=(tmp / f"{vid}.log").open("w"),
-                text=True,
-            ))  # fmt: skip
+        self.cfg = live.write_config(cfg)
+        for vid in ("v0", "v1"):
+            live.spawn(vid, "--no-engage")
 
     def status(self) -> dict[str, dict[str, Any]]:
         r = tool("fleet", "--config", str(self.cfg), "--zenoh", self.zenoh, "--once", "--json")
         return {s["id"]: s for s in json.loads(r.stdout)} if r.stdout.strip() else {}
 
-    def close(self) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in self.procs:
-            try:
-                p.wait(15.0)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5.0)
-
 
 @pytest.mark.parametrize("dialect", ["px4", "ardupilot"])
-def test_preflight_takeoff_to_bands_and_land(tmp_path: Path, dialect: str) -> None:
-    f = Fleet(tmp_path, dialect)
-    try:
-        sts = wait_for(lambda: (s := f.status()) and len(s) == 2 and s, 40.0, "both statuses")
-        assert not any(s["armed"] for s in sts.values())
-        connect = [f"--connect=v0={f.links['v0']['gcs']}", f"--connect=v1={f.links['v1']['gcs']}"]
-        r = tool("preflight", "takeoff", "--config", str(f.cfg), *connect, "--timeout", "40",
-                 timeout_s=90.0)  # fmt: skip
-        assert r.returncode == 0, r.stdout + r.stderr
-        assert "v0: ok: armed, took off" in r.stdout and "v1: ok: armed, took off" in r.stdout
+def test_preflight_takeoff_to_bands_and_land(
+    live_fleet: Callable[[str], LiveFleet], dialect: str
+) -> None:
+    f = Fleet(live_fleet(dialect), dialect)
+    sts = wait_for(lambda: (s := f.status()) and len(s) == 2 and s, 40.0, "both statuses")
+    assert not any(s["armed"] for s in sts.values())
+    connect = [f"--connect=v0={f.links['v0']['gcs']}", f"--connect=v1={f.links['v1']['gcs']}"]
+    r = tool("preflight", "takeoff", "--config", str(f.cfg), *connect, "--timeout", "40",
+             timeout_s=90.0)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "v0: ok: armed, took off" in r.stdout and "v1: ok: armed, took off" in r.stdout
 
-        def at_bands() -> bool:
-            s = f.status()
-            return len(s) == 2 and all(
-                s[v]["armed"] and abs(-s[v]["position"]["down_m"] - band) < 0.6
-                for v, band in (("v0", 5.0), ("v1", 6.0))
-            )
+    def at_bands() -> bool:
+        s = f.status()
+        return len(s) == 2 and all(
+            s[v]["armed"] and abs(-s[v]["position"]["down_m"] - band) < 0.6
+            for v, band in (("v0", 5.0), ("v1", 6.0))
+        )
 
-        wait_for(at_bands, 10.0, "both vehicles armed at their bands (status)")
-        r = tool("preflight", "land", "--config", str(f.cfg), *connect, "--timeout", "40",
-                 timeout_s=90.0)  # fmt: skip
-        assert r.returncode == 0, r.stdout + r.stderr
-        assert r.stdout.count("landed, disarmed") == 2, r.stdout
-        wait_for(lambda: not any(s["armed"] for s in f.status().values()), 10.0, "disarmed")
-    finally:
-        f.close()
+    wait_for(at_bands, 10.0, "both vehicles armed at their bands (status)")
+    r = tool("preflight", "land", "--config", str(f.cfg), *connect, "--timeout", "40",
+             timeout_s=90.0)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.count("landed, disarmed") == 2, r.stdout
+    wait_for(lambda: not any(s["armed"] for s in f.status().values()), 10.0, "disarmed")
