@@ -8,7 +8,6 @@ import json
 import logging
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -224,14 +223,12 @@ def test_agent_and_snapshot_choices(tmp_path: Path) -> None:
     assert out.read_bytes()[:8] == PNG_SIGNATURE
 
 
-def test_large_run_is_fast(tmp_path: Path) -> None:
-    """Scenario 5's size: 48 agents, 720 s at 10 Hz (7200 records), plus 20 class-B bodies."""
+def test_large_run_draws_every_figure(tmp_path: Path) -> None:
+    """Scenario 5's size: 48 agents, 720 s at 10 Hz (7200 records), plus 20 class-B bodies.
+    (How long that takes is a benchmark's question, not a test's.)"""
     run = make_run(tmp_path / "run", n_a=48, n_b=20, n_t=7200)
-    t0 = time.perf_counter()
     paths = write_figures(run, tmp_path / "figs")
-    wall_s = time.perf_counter() - t0
     assert_figures(tmp_path / "figs", paths)
-    assert wall_s < 30.0, f"figures took {wall_s:.1f} s"  # ~6 s measured; margin for a busy CI
 
 
 def test_real_short_run(tmp_path: Path) -> None:

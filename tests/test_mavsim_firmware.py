@@ -437,9 +437,23 @@ def test_golden_heartbeat_bytes(dialect: str, mode: str, golden: str) -> None:
     m = MemSim(dialect=dialect)
     try:
         v = m.v()
-        v.mode, v.armed = mode, True
-        codec = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-        assert v._heartbeat(0.0).pack(codec).hex() == golden
+        # into the mode, armed, the way a ground station gets there (no state set by hand)
+        hover = lambda: m.sp(0, VEL_ONLY)  # noqa: E731
+        if dialect == "px4":
+            m.run(0.5, 0.05, hover)
+            assert m.cmd(0, mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0) == 0
+            assert m.cmd(0, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+        else:
+            airborne_guided(m)
+        m.out(0)  # drain: the next HEARTBEAT on the link is one of this state
+        sent: list[Any] = []
+        for _ in range(round(1.5 / 0.05)):  # heartbeats go out at 1 Hz
+            m.run(0.05, 0.05, hover)
+            if sent := [x for x in m.out(0) if x.get_type() == "HEARTBEAT"]:
+                break
+        assert sent and v.mode == mode and v.armed
+        codec = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)  # seq 0, as the golden bytes
+        assert sent[-1].pack(codec).hex() == golden
         back = codec.parse_buffer(bytes.fromhex(golden))[0]
         assert mavutil.mode_string_v10(back) == mode
     finally:
