@@ -10,6 +10,8 @@ import pytest
 
 from tests.system.fleet import LiveFleet, SwarmRun
 
+CALL_FAILED = pytest.StashKey[bool]()  # set by the hook below: did the test's call phase fail?
+
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Generator[None]:
@@ -17,9 +19,6 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
     rep = outcome.get_result()
     if rep.when == "call":
         item.stash[CALL_FAILED] = rep.failed
-
-
-CALL_FAILED = pytest.StashKey[bool]()
 
 
 @pytest.fixture

@@ -3,10 +3,12 @@ Zenoh session (peer mode, multicast scouting off, explicit tcp/127.0.0.1 endpoin
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import threading
@@ -177,8 +179,10 @@ def test_obstacles_over_zenoh_and_scenario_file(tmp_path: Path) -> None:
         and last.ve_mps == pytest.approx(-2.0)
     )
     assert last.east_m < first.east_m
-    # 50 Hz (control rate): seq advances by the physics ticks per control tick.
-    dt = (last.stamp_s - first.stamp_s) / max(1, len(got) - 1)
-    assert 0.01 < dt < 0.04
+    # published at the control rate (50 Hz): seq (the physics tick, 100 Hz) advances by the physics
+    # ticks per control tick, 2 (simulated time: no wall-clock rate is asserted)
+    steps = [b.seq - a.seq for a, b in itertools.pairwise(got)]
+    assert all(d > 0 and d % 2 == 0 for d in steps), steps
+    assert statistics.median(steps) == 2, steps
     met = json.loads((tmp_path / "rec" / "metrics.json").read_text())
     assert met["n_class_b"] == 1 and met["scenario"] == "obs"
