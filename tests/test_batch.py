@@ -179,7 +179,7 @@ def test_autopilot_plant_same_law(overrides: list[str]) -> None:
 
 
 def _trap_scenario(tmp_path: Path, o2: tuple[float, float]) -> Path:
-    """One agent, two static bodies; the e2e test's geometry (tests/test_service_e2e.py)."""
+    """One agent, two static bodies; the e2e test's geometry (tests/system/test_service_e2e.py)."""
     text = f"""
 schema_version: 1
 name: trap
