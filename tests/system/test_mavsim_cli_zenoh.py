@@ -3,14 +3,15 @@ Zenoh session (peer mode, multicast scouting off, explicit tcp/127.0.0.1 endpoin
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -20,10 +21,10 @@ from guidance.service.bus import ZenohBus
 from guidance.wire import KIND_OBSTACLE, NeighbourState, state_wildcard
 from guidance.zenoh_session import ZenohConfig
 from sim_bridge.metrics import REQUIRED_KEYS
+from tests.helpers import wait_for
+from tests.mavsim_helpers import client, command, free_udp_base, wait_msg
 
-from .mavsim_helpers import client, command, free_udp_base, wait_msg
-
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def free_tcp_port() -> int:
@@ -165,9 +166,7 @@ def test_obstacles_over_zenoh_and_scenario_file(tmp_path: Path) -> None:
         read_lines_until_ready(p)
         with ZenohBus(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",))) as bus:
             bus.subscribe(state_wildcard("t1"), lambda k, p: got.append(NeighbourState.decode(p)))
-            deadline = time.monotonic() + 10
-            while len(got) < 30 and time.monotonic() < deadline:
-                time.sleep(0.05)
+            wait_for(lambda: len(got) >= 30, 10.0, "30 obstacle states", every_s=0.05)
     finally:
         rc = stop(p)
     assert rc == 0
@@ -180,8 +179,10 @@ def test_obstacles_over_zenoh_and_scenario_file(tmp_path: Path) -> None:
         and last.ve_mps == pytest.approx(-2.0)
     )
     assert last.east_m < first.east_m
-    # 50 Hz (control rate): seq advances by the physics ticks per control tick.
-    dt = (last.stamp_s - first.stamp_s) / max(1, len(got) - 1)
-    assert 0.01 < dt < 0.04
+    # published at the control rate (50 Hz): seq (the physics tick, 100 Hz) advances by the physics
+    # ticks per control tick, 2 (simulated time: no wall-clock rate is asserted)
+    steps = [b.seq - a.seq for a, b in itertools.pairwise(got)]
+    assert all(d > 0 and d % 2 == 0 for d in steps), steps
+    assert statistics.median(steps) == 2, steps
     met = json.loads((tmp_path / "rec" / "metrics.json").read_text())
     assert met["n_class_b"] == 1 and met["scenario"] == "obs"
