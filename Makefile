@@ -8,6 +8,17 @@ STAMP := $(VENV)/.installed
 
 .PHONY: setup demo demo-batch test lint typecheck bench clean
 
+# Real firmware for tests/sitl (README "SITL tests"): ../shared/sitl/ when it exists. A user's
+# own FTS_PX4_SITL / FTS_ARDUPILOT_SITL (paths to the launch scripts) win; without either, the
+# SITL tests are skipped with the reason.
+SITL_DIR ?= $(abspath ../shared/sitl)
+ifneq ($(wildcard $(SITL_DIR)/px4-sitl),)
+export FTS_PX4_SITL ?= $(SITL_DIR)/px4-sitl
+endif
+ifneq ($(wildcard $(SITL_DIR)/arducopter-sitl),)
+export FTS_ARDUPILOT_SITL ?= $(SITL_DIR)/arducopter-sitl
+endif
+
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip

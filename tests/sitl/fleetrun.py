@@ -1,0 +1,234 @@
+"""One module's fleet run on real SITL: boot, services, legs flown, state shared by its tests."""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from tests.test_tools_live import tool
+
+from .conftest import LAW, RING_M
+from .harness import (
+    BOOT_TIMEOUTS,
+    Leg,
+    Services,
+    SitlFleet,
+    Vehicle,
+    booted,
+    fly_leg,
+    hold_drift,
+    kill9,
+    nav_error,
+    observer_error,
+    rejoin_step,
+    ring,
+    wait_until,
+    write_figures,
+)
+
+
+@dataclass
+class Run:
+    fleet: SitlFleet
+    svc: Services
+    legs: dict[str, Leg] = field(default_factory=dict)
+    state: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ids(self) -> list[str]:
+        return list(self.fleet.vehicles)
+
+    def v(self, vid: str) -> Vehicle:
+        return self.fleet.vehicles[vid]
+
+    def debug(self) -> str:
+        lines = [self.svc.debug()]
+        for vid, v in self.fleet.vehicles.items():
+            texts = [t for _, t in v.t.texts][-15:]
+            lines.append(f"--- {vid} ({v.kind} {v.instance}) modes {v.t.modes[-6:]} texts {texts}")
+        return "\n".join(lines)
+
+    def leg(self, name: str) -> Leg:
+        if name not in self.legs:
+            pytest.skip(f"leg {name!r} was not flown (an earlier test of this module failed)")
+        return self.legs[name]
+
+
+def crossing_vehicles(kinds: list[str], prefix: str) -> list[Vehicle]:
+    homes = ring(len(kinds), RING_M, phase_deg=10.0)
+    return [
+        Vehicle(f"{prefix}{k}", kind, home, 10.0 + 2.0 * k, (-home[0], -home[1]))
+        for k, (kind, home) in enumerate(zip(kinds, homes, strict=True))
+    ]
+
+
+def in_band(st: dict[str, Any], v: Vehicle) -> bool:
+    pos = st.get("position") or {}
+    return bool(st.get("armed")) and abs(pos.get("down_m", 1e9) + v.altitude_m) < 1.0
+
+
+@contextmanager
+def fleet_run(
+    tmp: Path, name: str, vehicles: list[Vehicle], sync_engage: bool = False
+) -> Iterator[Run]:
+    """Boot every SITL at once, start one fts-guidance per vehicle with --arm-takeoff; the
+    services get the defaults first, and a service that exits 4 (setup timed out on a booting
+    autopilot, issue 13) is started again with BOOT_TIMEOUTS; the crossing leg is flown.
+    ``sync_engage``: the services take off with --no-engage and get the `engage` command
+    together once every vehicle is in its band (a mixed fleet boots at two speeds)."""
+    with booted(vehicles, tmp) as fleet:
+        svc = Services(name, fleet, LAW)
+        run = Run(fleet, svc)
+        extra = ("--no-engage",) if sync_engage else ()
+        try:
+            for vid in run.ids:
+                svc.spawn(vid, arm_takeoff=True, sets=(), extra=extra)
+            exits: dict[str, int] = {}
+            engage_sent = False
+
+            def engaged_or_restarted() -> bool:
+                svc.poll_engaged()
+                for vid in run.ids:
+                    rc = svc.procs[vid].poll()
+                    if rc is not None and vid not in exits:
+                        exits[vid] = rc
+                        if rc == 4:
+                            svc.spawn(vid, arm_takeoff=True, sets=BOOT_TIMEOUTS, extra=extra)
+                assert not fleet.failed(), fleet.failed()
+                nonlocal engage_sent
+                if sync_engage and not engage_sent:
+                    if all(in_band(svc.status(vid), run.v(vid)) for vid in run.ids):
+                        for vid in run.ids:
+                            svc.command(vid, "engage")
+                        engage_sent = True
+                return len(svc.engaged_wall_s) == len(run.ids)
+
+            run.state["all_engaged"] = wait_until(engaged_or_restarted, 200.0, 0.3)
+            run.state["default_timeout_exits"] = exits
+            run.state["start_to_engaged_s"] = {
+                vid: round(t - fleet.vehicles[vid].started_wall_s, 1)
+                for vid, t in svc.engaged_wall_s.items()
+            }
+            if run.state["all_engaged"]:
+                t0 = min(svc.engaged_wall_s.values())
+                goals = {v.vid: v.goal_m for v in vehicles}
+                run.legs["crossing"] = fly_leg(fleet, svc, Leg("crossing", goals, t0), LAW, 150.0)
+            yield run
+        finally:
+            try:
+                svc.close()
+            finally:
+                fleet.sup.stop_all(10.0)
+
+
+def figures(run: Run, leg: Leg) -> dict[str, Any]:
+    out = dict(leg.figures)
+    out["observer"] = {vid: observer_error(run.svc.records[vid], leg.t0, leg.t1) for vid in run.ids}
+    for vid in run.ids:
+        out["vehicles"][vid]["nav_error_m"] = nav_error(run.svc.records[vid], run.v(vid).t, leg.t1)
+    out["start_to_engaged_s"] = run.state.get("start_to_engaged_s")
+    return out
+
+
+def set_goals(run: Run, goals: dict[str, tuple[float, float]]) -> Leg:
+    """fts-goal --file: every goal at once; the services' acks are the tool's exit code."""
+    path = run.svc.dir / f"goals-{len(run.legs)}.yaml"
+    path.write_text(yaml.safe_dump({"goals": {k: list(v) for k, v in goals.items()}}))
+    t0 = time.time()
+    r = tool("goal", "--config", str(run.svc.cfg_path), "--zenoh", run.svc.router,
+             "--file", str(path), timeout_s=30.0)  # fmt: skip
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    return Leg(f"goals-{len(run.legs)}", goals, t0)
+
+
+def goal_change(run: Run, name: str) -> Leg:
+    """Every vehicle back to its home, set with fts-goal while they hover at their goals."""
+    run.leg("crossing")
+    leg = set_goals(run, {vid: run.v(vid).home_m for vid in run.ids})
+    leg.name = name
+    for vid in run.ids:
+        st = run.svc.status(vid)
+        assert st["goal"] == {"north_m": run.v(vid).home_m[0], "east_m": run.v(vid).home_m[1]}
+    run.legs[name] = fly_leg(run.fleet, run.svc, leg, LAW, 150.0)
+    write_figures(name, figures(run, run.legs[name]))
+    return run.legs[name]
+
+
+def kill_restart(run: Run, victim: str, failsafe_modes: set[int], after: str) -> Leg:
+    """Goals rotated (each to the next home: not the config goal), set with fts-goal; the
+    victim's service is SIGKILLed while its vehicle flies > 2 m/s, the autopilot's own failsafe
+    takes over, and a new service (no --arm-takeoff: the vehicle is airborne) rejoins; the
+    runtime goal is sent again (a restarted service starts from the config goal, issue 13)."""
+    run.leg(after)
+    ids = run.ids
+    goals = {vid: run.v(ids[(k + 1) % len(ids)]).home_m for k, vid in enumerate(ids)}
+    leg = set_goals(run, goals)
+    leg.name = "kill_restart"
+    truth = run.v(victim).t
+    assert wait_until(lambda: truth.speed_mps(0.5) > 2.0, 40.0), "the victim never got moving"
+    t_kill = time.time()
+    kill9(run.svc, victim)
+    got = wait_until(lambda: (truth.mode() or (0, False))[0] in failsafe_modes, 15.0)
+    run.state["failsafe_mode_seen"] = got
+    run.state["failsafe_modes"] = [m for t, m, _ in truth.modes if t >= t_kill]
+    # rejoin while the failsafe moves the vehicle (PX4 RTL flies home after its climb); an
+    # ArduCopter GUID_TIMEOUT stops it, so this wait ends without motion there
+    run.state["moving_at_restart"] = wait_until(lambda: truth.speed_mps(0.5) > 2.0, 25.0)
+    run.svc.spawn(victim, arm_takeoff=False)
+    assert wait_until(lambda: bool(run.svc.status(victim).get("active")), 60.0), run.debug()
+    st = run.svc.status(victim)
+    run.state["restarted_goal"] = st.get("goal")
+    run.state["runtime_goal"] = {"north_m": goals[victim][0], "east_m": goals[victim][1]}
+    # what an operator must do today: send the runtime goal again
+    r = tool("goal", "--config", str(run.svc.cfg_path), "--zenoh", run.svc.router,
+             "--vehicle", victim, "--goal", *map(str, goals[victim]), timeout_s=30.0)  # fmt: skip
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    run.state["rejoin"] = rejoin_step(run.svc.records[victim][-1], truth, LAW["accel_max"])
+    run.legs["kill_restart"] = fly_leg(run.fleet, run.svc, leg, LAW, 150.0)
+    fig = figures(run, run.legs["kill_restart"])
+    fig["rejoin"] = run.state["rejoin"]
+    fig["failsafe_modes"] = run.state["failsafe_modes"]
+    write_figures("kill_restart", fig)
+    return run.legs["kill_restart"]
+
+
+def ctrl_c_hold(run: Run) -> dict[str, Any]:
+    """SIGINT every service; each hands its vehicle to the hold mode and exits 0; the truth
+    then shows the vehicle in that mode, still, for ~5 s of samples."""
+    t0 = time.time()
+    rcs = {vid: run.svc.signal(vid, signal.SIGINT) for vid in run.ids}
+    out: dict[str, Any] = {"rcs": rcs, "vehicles": {}}
+    for vid in run.ids:
+        v = run.v(vid)
+        in_hold = wait_until(lambda v=v: (v.t.mode() or (0, False))[0] == v.hold_mode, 10.0)
+        drift, yaw = hold_drift(v.t, t0, 100)
+        out["vehicles"][vid] = {"hold_mode": in_hold, "mode": v.t.mode(),
+                                "drift_m": round(drift, 2), "heading_change_deg": round(yaw, 1)}  # fmt: skip
+    write_figures("ctrl_c_hold", out)
+    run.state["hold"] = out
+    return out
+
+
+def max_heading(leg: Leg) -> float:
+    return max(v["heading_drift_deg"] for v in leg.figures["vehicles"].values())
+
+
+def arrivals(leg: Leg) -> dict[str, float]:
+    return {vid: v["goal_error_m"] for vid, v in leg.figures["vehicles"].items()}
+
+
+def overshoots(leg: Leg) -> dict[str, float]:
+    return {vid: v["overshoot_m"] for vid, v in leg.figures["vehicles"].items()}
+
+
+def nan_to_none(x: float) -> float | None:
+    return None if math.isnan(x) else x

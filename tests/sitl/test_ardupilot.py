@@ -1,0 +1,105 @@
+"""ArduCopter SITL (real ArduCopter 4.7 firmware, built-in "+" quad physics) from a cold boot:
+three vehicles, three fts-guidance processes started together with the SITL (each SITL boots
+only once its SERIAL0 is connected: the service's link), one Zenoh router. In order, on the
+same three instances: the crossing from take-off, a kill -9 and restart while moving, Ctrl-C ->
+BRAKE. Every figure is the SITL physics' own truth (SIMSTATE on SERIAL1).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from .conftest import LAW, require
+from .fleetrun import (
+    Run,
+    arrivals,
+    crossing_vehicles,
+    ctrl_c_hold,
+    figures,
+    fleet_run,
+    kill_restart,
+    max_heading,
+    overshoots,
+)
+from .harness import AP_BRAKE, AP_GUIDED, write_figures
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Run]:
+    require("ardupilot")
+    tmp: Path = tmp_path_factory.mktemp("sitl-ap")
+    with fleet_run(tmp, "sitl-ap", crossing_vehicles(["ardupilot"] * 3, "a")) as r:
+        if "crossing" in r.legs:
+            fig = figures(r, r.legs["crossing"])
+            fig["default_timeout_exits"] = r.state["default_timeout_exits"]
+            write_figures("ardupilot_crossing", fig)
+        yield r
+
+
+@pytest.mark.xfail(strict=True, reason="issue 13: with the default timeouts (10 s) a service "
+                   "exits 4 on a booting ArduCopter (origin ~20-28 s, LOCAL_POSITION_NED ~41-45 s)")  # fmt: skip
+def test_ardupilot_cold_boot_with_default_timeouts(run: Run) -> None:
+    assert run.state["default_timeout_exits"] == {}, run.state["default_timeout_exits"]
+
+
+def test_ardupilot_crossing_from_cold_boot_is_safe(run: Run) -> None:
+    assert run.state["all_engaged"], run.debug()
+    leg = run.leg("crossing")
+    assert leg.settled, (leg.figures, run.debug())
+    assert leg.figures["min_separation_m"] >= LAW["d_m"], leg.figures
+
+
+def test_ardupilot_crossing_arrivals_within_Delta_e(run: Run) -> None:
+    errs = arrivals(run.leg("crossing"))
+    assert max(errs.values()) <= LAW["Delta_e"], errs
+
+
+@pytest.mark.xfail(strict=True, reason="issue 13: overshoot at arrival (2.1-2.8 m measured: the "
+                   "law brakes harder than ArduCopter's shaped velocity loop follows)")  # fmt: skip
+def test_ardupilot_crossing_no_overshoot(run: Run) -> None:
+    o = overshoots(run.leg("crossing"))
+    assert max(o.values()) <= 0.5, o
+
+
+@pytest.mark.xfail(strict=True, reason="issue 13: heading not held (yaw NaN + yaw rate 0 in "
+                   "every setpoint)")  # fmt: skip
+def test_ardupilot_heading_held_through_crossing(run: Run) -> None:
+    assert max_heading(run.leg("crossing")) <= 5.0, run.leg("crossing").figures
+
+
+@pytest.mark.xfail(strict=True, reason="issue 13: observer bound broken on ArduCopter: the "
+                   "observer integrates the commanded acceleration, the vehicle lags it by ~1 s; "
+                   "|y - r_hat| 12-14 m measured against delta_e = 3 m")  # fmt: skip
+def test_ardupilot_observer_within_its_bound(run: Run) -> None:
+    run.leg("crossing")
+    obs = figures(run, run.leg("crossing"))["observer"]
+    assert all(o["max_y_minus_rhat_m"] < LAW["delta_e"] for o in obs.values()), obs
+
+
+def test_ardupilot_kill9_and_restart_while_moving(run: Run) -> None:
+    # GUID_TIMEOUT (3 s without setpoints) stops the vehicle; it stays in GUIDED
+    leg = kill_restart(run, "a1", {AP_GUIDED, AP_BRAKE}, after="crossing")
+    assert leg.settled, (leg.figures, run.debug())
+    assert leg.figures["min_separation_m"] >= LAW["d_m"], leg.figures
+
+
+@pytest.mark.xfail(strict=True, reason="issue 13: rejoin starts from zero velocity while the "
+                   "vehicle still flies its last setpoint (GUID_TIMEOUT): 8 m/s step measured")  # fmt: skip
+def test_ardupilot_rejoin_without_setpoint_step(run: Run) -> None:
+    if "rejoin" not in run.state:
+        pytest.skip("the kill/restart leg did not run")
+    rj = run.state["rejoin"]
+    assert rj["first_setpoint_error_mps"] <= LAW["accel_max"] * 0.02 + 0.5, rj
+    assert rj["max_step_over_limit"] <= 1.1, rj
+
+
+def test_ardupilot_ctrl_c_hands_over_to_brake(run: Run) -> None:
+    run.leg("crossing")
+    out = ctrl_c_hold(run)
+    assert set(out["rcs"].values()) == {0}, (out, run.debug())
+    for vid, v in out["vehicles"].items():
+        assert v["hold_mode"], (vid, v, run.debug())
+        assert v["drift_m"] < 1.5, (vid, v)
