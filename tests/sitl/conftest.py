@@ -19,10 +19,12 @@ from .harness import sitl_script, skip_reason
 
 # The law at the scale a real multirotor flies in a minute (fleet config `law:`). Every rule of
 # guidance.params.validate holds, and the Thm 5 bound: r_e (eq. 36) with |u_ide(0)| <= 6 m/s
-# (a hovering start, k_1 = 5) is 2.39 m, d_m + r_e + delta_e + eps_s = 9.39 <= d_s = 10;
-# R_c = 24 > 2 d_s; goals >= 2 R_c = 48 m apart (docs/decisions.md D16) on a 40 m ring.
+# (a hovering start, k_1 = 5) is 2.39 m, d_m + r_e + delta_e + eps_s = 10.39 <= d_s = 12;
+# R_c = 26 > 2 d_s; goals >= 2 R_c = 52 m apart (docs/decisions.md D16) on a 40 m ring (3: 69 m,
+# 4: 57 m). delta_e = 4 m covers the observer error measured on PX4 SIH (1.6-3.1 m); on
+# ArduCopter it is 12-16 m (a defect, test_ardupilot.py).
 LAW: dict[str, Any] = {
-    "d_m": 3.0, "eps_s": 1.0, "delta_e": 3.0, "d_s": 10.0, "R_c": 24.0, "d_r": 11.0,
+    "d_m": 3.0, "eps_s": 1.0, "delta_e": 4.0, "d_s": 12.0, "R_c": 26.0, "d_r": 13.0,
     "Delta_e": 0.8824, "k_1": 5.0, "speed_max": 8.0, "velocity_max": 10.0, "accel_max": 6.0,
     "u_ide0_max": 6.0, "w_av": [0.0, 0.0], "delta_w": 0.5,
 }  # fmt: skip

@@ -11,9 +11,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
+from sim_bridge.scenario import check_assumptions, load_scenario
 from tests.test_tools_live import tool
 
 from .conftest import LAW, RING_M
@@ -63,6 +65,24 @@ class Run:
         return self.legs[name]
 
 
+def check_geometry(
+    tmp: Path, starts: dict[str, tuple[float, float]], goals: dict[str, tuple[float, float]]
+) -> None:
+    """The leg keeps the paper's assumptions (sim_bridge.scenario.check_assumptions: starts
+    > d_s apart, goals >= 2 R_c apart; docs/decisions.md D16/D17), and the law validates."""
+    sc = {
+        "schema_version": 1, "name": "sitl-leg", "duration_s": 120.0,
+        "agents": [{"id": v, "start": [float(x) for x in starts[v]], "goal": list(goals[v]),
+                    "altitude_m": 10.0} for v in goals],
+        "obstacles": [], "wind": {"kind": "constant"}, "sensing": {"model": "none"}, "law": LAW,
+    }  # fmt: skip
+    path = tmp / "leg-scenario.yaml"
+    path.write_text(yaml.safe_dump(sc))
+    scenario, warnings = load_scenario(path)
+    assert warnings == [], warnings
+    assert check_assumptions(scenario) == [], check_assumptions(scenario)
+
+
 def crossing_vehicles(kinds: list[str], prefix: str) -> list[Vehicle]:
     homes = ring(len(kinds), RING_M, phase_deg=10.0)
     return [
@@ -85,6 +105,7 @@ def fleet_run(
     autopilot, issue 13) is started again with BOOT_TIMEOUTS; the crossing leg is flown.
     ``sync_engage``: the services take off with --no-engage and get the `engage` command
     together once every vehicle is in its band (a mixed fleet boots at two speeds)."""
+    check_geometry(tmp, {v.vid: v.home_m for v in vehicles}, {v.vid: v.goal_m for v in vehicles})
     with booted(vehicles, tmp) as fleet:
         svc = Services(name, fleet, LAW)
         run = Run(fleet, svc)
@@ -141,6 +162,13 @@ def figures(run: Run, leg: Leg) -> dict[str, Any]:
 
 def set_goals(run: Run, goals: dict[str, tuple[float, float]]) -> Leg:
     """fts-goal --file: every goal at once; the services' acks are the tool's exit code."""
+    starts = {vid: run.v(vid).t.position() for vid in goals}
+    assert all(p is not None for p in starts.values()), "no truth position"
+    check_geometry(
+        run.svc.dir,
+        {k: (float(p[0]), float(p[1])) for k, p in starts.items() if p is not None},
+        goals,
+    )
     path = run.svc.dir / f"goals-{len(run.legs)}.yaml"
     path.write_text(yaml.safe_dump({"goals": {k: list(v) for k, v in goals.items()}}))
     t0 = time.time()
@@ -173,8 +201,13 @@ def kill_restart(run: Run, victim: str, failsafe_modes: set[int], after: str) ->
     goals = {vid: run.v(ids[(k + 1) % len(ids)]).home_m for k, vid in enumerate(ids)}
     leg = set_goals(run, goals)
     leg.name = "kill_restart"
-    truth = run.v(victim).t
-    assert wait_until(lambda: truth.speed_mps(0.5) > 2.0, 40.0), "the victim never got moving"
+    truth, home = run.v(victim).t, np.array(run.v(victim).home_m)
+
+    def far_and_fast() -> bool:  # far from home: PX4's RTL then flies back at speed
+        p = truth.position()
+        return p is not None and np.hypot(*(p - home)) > 25.0 and truth.speed_mps(0.5) > 2.0
+
+    assert wait_until(far_and_fast, 60.0), "the victim never got 25 m from home at > 2 m/s"
     t_kill = time.time()
     kill9(run.svc, victim)
     got = wait_until(lambda: (truth.mode() or (0, False))[0] in failsafe_modes, 15.0)

@@ -88,7 +88,7 @@ def _bindable(udp: Sequence[int], tcp: Sequence[int]) -> bool:
             for p in ports:
                 s = socket.socket(socket.AF_INET, kind)
                 socks.append(s)
-                s.bind(("0.0.0.0", p))
+                s.bind(("127.0.0.1", p))  # also refused when another socket holds 0.0.0.0:p
         return True
     except OSError:
         return False
