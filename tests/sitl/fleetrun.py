@@ -191,14 +191,19 @@ def goal_change(run: Run, name: str) -> Leg:
     return run.legs[name]
 
 
+def rotate(p: tuple[float, float], deg: float) -> tuple[float, float]:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return (round(c * p[0] - s * p[1], 3), round(s * p[0] + c * p[1], 3))
+
+
 def kill_restart(run: Run, victim: str, failsafe_modes: set[int], after: str) -> Leg:
-    """Goals rotated (each to the next home: not the config goal), set with fts-goal; the
+    """Goals rotated 60 deg about the fleet origin from where the vehicles are (not the victim's
+    config goal, and not its home: its RTL does not park on a neighbour's goal), set with fts-goal; the
     victim's service is SIGKILLed while its vehicle flies > 2 m/s, the autopilot's own failsafe
     takes over, and a new service (no --arm-takeoff: the vehicle is airborne) rejoins; the
     runtime goal is sent again (a restarted service starts from the config goal, issue 13)."""
     run.leg(after)
-    ids = run.ids
-    goals = {vid: run.v(ids[(k + 1) % len(ids)]).home_m for k, vid in enumerate(ids)}
+    goals = {vid: rotate(run.legs[after].goals[vid], 60.0) for vid in run.ids}
     leg = set_goals(run, goals)
     leg.name = "kill_restart"
     truth, home = run.v(victim).t, np.array(run.v(victim).home_m)
@@ -230,6 +235,7 @@ def kill_restart(run: Run, victim: str, failsafe_modes: set[int], after: str) ->
     fig = figures(run, run.legs["kill_restart"])
     fig["rejoin"] = run.state["rejoin"]
     fig["failsafe_modes"] = run.state["failsafe_modes"]
+    fig["moving_at_restart"] = run.state["moving_at_restart"]
     write_figures("kill_restart", fig)
     return run.legs["kill_restart"]
 

@@ -156,8 +156,9 @@ class Truth(threading.Thread):
                 except OSError:
                     self.halt.wait(0.2)
         dialect = "common" if self.kind == "px4" else "ardupilotmega"
+        kw = {"autoreconnect": True} if self.kind == "ardupilot" else {}  # SERIAL1 may drop us
         return mavutil.mavlink_connection(
-            self.url, source_system=245, source_component=190, dialect=dialect
+            self.url, source_system=245, source_component=190, dialect=dialect, **kw
         )
 
     def run(self) -> None:
@@ -170,8 +171,15 @@ class Truth(threading.Thread):
         try:
             while not self.halt.is_set():
                 now = time.monotonic()
-                if self.kind == "ardupilot" and now - last_req > 2.0 and not self.samples:
-                    # SIMSTATE (164) at 20 Hz; repeated until it streams (SITL may still boot)
+                with self.lock:
+                    last_sample = self.samples[-1].wall_s if self.samples else -math.inf
+                if (
+                    self.kind == "ardupilot"
+                    and now - last_req > 2.0
+                    and time.time() - last_sample > 2.0
+                ):
+                    # SIMSTATE (164) at 20 Hz; again while it does not stream (SITL booting,
+                    # or the link was re-established)
                     conn.mav.command_long_send(self.sysid, 1, 511, 0, 164, 50000, 0, 0, 0, 0, 0)
                     last_req = now
                 m = conn.recv_match(blocking=True, timeout=0.2)
@@ -509,6 +517,11 @@ def fly_leg(fleet: SitlFleet, svc: Services, leg: Leg, law: dict[str, Any],
 
 def analyse(fleet: SitlFleet, leg: Leg, law: dict[str, Any]) -> dict[str, Any]:
     tracks = {vid: fleet.vehicles[vid].t.track(leg.t0 - 1.0, leg.t1) for vid in leg.goals}
+    missing = [vid for vid, tr in tracks.items() if len(tr) < 2]
+    if missing:
+        errs = {vid: fleet.vehicles[vid].t.error for vid in missing}
+        return {"error": f"no truth from {missing} ({errs})", "min_separation_m": math.nan,
+                "settled": leg.settled, "vehicles": {}}  # fmt: skip
     lo = max(tr[0, 0] for tr in tracks.values())
     hi = min(tr[-1, 0] for tr in tracks.values())
     grid = np.arange(lo, hi, 0.02)

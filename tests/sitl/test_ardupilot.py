@@ -48,6 +48,7 @@ def test_ardupilot_cold_boot_with_default_timeouts(run: Run) -> None:
 def test_ardupilot_crossing_from_cold_boot(run: Run) -> None:
     assert run.state["all_engaged"], run.debug()
     leg = run.leg("crossing")
+    assert "error" not in leg.figures, leg.figures
     assert leg.settled, (leg.figures, run.debug())
 
 
@@ -91,6 +92,7 @@ def test_ardupilot_observer_within_its_bound(run: Run) -> None:
 def test_ardupilot_kill9_and_restart_while_moving(run: Run) -> None:
     # GUID_TIMEOUT (3 s without setpoints) stops the vehicle; it stays in GUIDED
     leg = kill_restart(run, "a1", {AP_GUIDED, AP_BRAKE}, after="crossing")
+    assert "error" not in leg.figures, leg.figures
     assert leg.settled, (leg.figures, run.debug())
     assert leg.figures["min_separation_m"] >= LAW["d_m"], leg.figures
 

@@ -33,6 +33,7 @@ def test_mixed_fleet_crossing_is_safe(run: Run) -> None:
     autopilots = {vid: run.svc.status(vid).get("autopilot") for vid in run.ids}
     assert autopilots == {"m0": "px4", "m1": "ardupilot", "m2": "px4", "m3": "ardupilot"}
     leg = run.leg("crossing")
+    assert "error" not in leg.figures, leg.figures
     assert leg.settled, (leg.figures, run.debug())
     assert leg.figures["min_separation_m"] >= LAW["d_m"], leg.figures
 

@@ -40,6 +40,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Run]:
 def test_px4_crossing_from_takeoff_is_safe(run: Run) -> None:
     assert run.state["all_engaged"], run.debug()
     leg = run.leg("crossing")
+    assert "error" not in leg.figures, leg.figures
     assert leg.settled, (leg.figures, run.debug())
     assert leg.figures["min_separation_m"] >= LAW["d_m"], leg.figures
 
@@ -79,6 +80,7 @@ def test_px4_observer_within_its_bound(run: Run) -> None:
 
 def test_px4_goal_change_with_fts_goal(run: Run) -> None:
     leg = goal_change(run, "goal_change")
+    assert "error" not in leg.figures, leg.figures
     assert leg.settled, (leg.figures, run.debug())
     assert leg.figures["min_separation_m"] >= LAW["d_m"], leg.figures
 
@@ -92,6 +94,7 @@ def test_px4_goal_change_arrivals_within_Delta_e(run: Run) -> None:
 def test_px4_kill9_and_restart_while_moving(run: Run) -> None:
     leg = kill_restart(run, "p1", {PX4_RTL, PX4_LOITER}, after="goal_change")
     assert run.state["failsafe_mode_seen"], run.state["failsafe_modes"]
+    assert "error" not in leg.figures, leg.figures
     assert leg.settled, (leg.figures, run.debug())
     assert leg.figures["min_separation_m"] >= LAW["d_m"], leg.figures
 
