@@ -83,10 +83,19 @@ def check_geometry(
     assert check_assumptions(scenario) == [], check_assumptions(scenario)
 
 
+def rotate(p: tuple[float, float], deg: float) -> tuple[float, float]:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return (round(c * p[0] - s * p[1], 3), round(s * p[0] + c * p[1], 3))
+
+
 def crossing_vehicles(kinds: list[str], prefix: str) -> list[Vehicle]:
+    """Homes on the ring, each goal opposite turned 30 deg: the paths pass ~10 m from the
+    centre, inside one another's R_c. Exactly opposite goals (every path through the centre)
+    let three ArduCopters stop for good ~9 m apart at the centre (a stable zero of the field,
+    docs/decisions.md D17; measured: 150 s without progress)."""
     homes = ring(len(kinds), RING_M, phase_deg=10.0)
     return [
-        Vehicle(f"{prefix}{k}", kind, home, 10.0 + 2.0 * k, (-home[0], -home[1]))
+        Vehicle(f"{prefix}{k}", kind, home, 10.0 + 2.0 * k, rotate((-home[0], -home[1]), 30.0))
         for k, (kind, home) in enumerate(zip(kinds, homes, strict=True))
     ]
 
@@ -189,11 +198,6 @@ def goal_change(run: Run, name: str) -> Leg:
     run.legs[name] = fly_leg(run.fleet, run.svc, leg, LAW, 150.0)
     write_figures(name, figures(run, run.legs[name]))
     return run.legs[name]
-
-
-def rotate(p: tuple[float, float], deg: float) -> tuple[float, float]:
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    return (round(c * p[0] - s * p[1], 3), round(s * p[0] + c * p[1], 3))
 
 
 def kill_restart(run: Run, victim: str, failsafe_modes: set[int], after: str) -> Leg:
