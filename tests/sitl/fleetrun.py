@@ -37,6 +37,14 @@ from .harness import (
     write_figures,
 )
 
+# PX4 arrivals judged by the SIH truth (test_px4.py, test_mixed.py; docs/sitl.md defect 5)
+ARRIVAL_REASON = (
+    "issue 13: PX4 arrivals by SIH truth end 0.2-1.3 m from the goal (outside Delta_e = 0.88 m in "
+    "about a quarter of the arrivals): r_hat sits on the goal while LOCAL_POSITION_NED lags "
+    "0.3-1.2 m and creeps in at < 5 cm/s, plus 0.1-0.4 m between the EKF (in the fleet frame) and "
+    "the truth that the service cannot see; intermittent, so not strict"
+)
+
 
 @dataclass
 class Run:

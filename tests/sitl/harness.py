@@ -496,10 +496,10 @@ class Leg:
 
 def settled(fleet: SitlFleet, svc: Services, goals: dict[str, tuple[float, float]],
             tol_m: float) -> bool:  # fmt: skip
-    """Every vehicle still (truth: < 5 cm/s over 2 s; the last metre is a slow creep) and its
-    service says it is within tol of the goal."""
+    """Every vehicle still (truth: < 0.2 m/s over 2 s; a hovering PX4 SIH wanders 0.03-0.25 m/s
+    in any mode) and its service says it is within tol of the goal."""
     for vid in goals:
-        if fleet.vehicles[vid].t.speed_mps(2.0) > 0.05:
+        if fleet.vehicles[vid].t.speed_mps(2.0) > 0.2:
             return False
         d = svc.status(vid).get("distance_to_goal_m")
         if d is None or d > tol_m:

@@ -13,6 +13,7 @@ import pytest
 
 from .conftest import LAW, require
 from .fleetrun import (
+    ARRIVAL_REASON,
     Run,
     arrivals,
     crossing_vehicles,
@@ -43,14 +44,6 @@ def test_px4_crossing_from_takeoff_is_safe(run: Run) -> None:
     assert "error" not in leg.figures, leg.figures
     assert leg.settled, (leg.figures, run.debug())
     assert leg.figures["min_separation_m"] >= LAW["d_m"], leg.figures
-
-
-ARRIVAL_REASON = (
-    "issue 13: PX4 arrivals by SIH truth end 0.2-1.3 m from the goal (5 of 18 legs' arrivals "
-    "measured outside Delta_e = 0.88 m): r_hat sits on the goal while LOCAL_POSITION_NED lags "
-    "0.3-1.2 m and creeps in at < 5 cm/s, plus 0.1-0.4 m between the EKF (in the fleet frame) and "
-    "the truth that the service cannot see; intermittent, so not strict"
-)
 
 
 @pytest.mark.xfail(strict=False, reason=ARRIVAL_REASON)
