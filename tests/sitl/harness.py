@@ -182,7 +182,12 @@ class Truth(threading.Thread):
                     # or the link was re-established)
                     conn.mav.command_long_send(self.sysid, 1, 511, 0, 164, 50000, 0, 0, 0, 0, 0)
                     last_req = now
-                m = conn.recv_match(blocking=True, timeout=0.2)
+                try:
+                    m = conn.recv_match(blocking=True, timeout=0.2)
+                except OSError:  # the SITL went away (its teardown) or reset the link
+                    if self.halt.wait(0.2):
+                        break
+                    continue
                 if m is None or m.get_srcSystem() != self.sysid or m.get_srcComponent() != 1:
                     continue
                 self._on(m, time.time())
