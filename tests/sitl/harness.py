@@ -192,7 +192,8 @@ class Truth(threading.Thread):
                     continue
                 self._on(m, time.time())
         finally:
-            conn.close()
+            with contextlib.suppress(Exception):  # pymavlink's close after a failed reconnect
+                conn.close()
 
     def _on(self, m: Any, wall: float) -> None:
         t = m.get_type()
