@@ -52,11 +52,11 @@ def test_ardupilot_crossing_from_cold_boot(run: Run) -> None:
     assert leg.settled, (leg.figures, run.debug())
 
 
-# Not strict: the outcome depends on how the three meet (0.05 m, 0.13 m, then 8.23 m in three
+# Not strict: the outcome depends on how the three meet (0.05, 0.13, 8.2, 4.6, 19.1 m in five
 # runs); the deterministic witness of the defect is test_ardupilot_observer_within_its_bound.
 @pytest.mark.xfail(strict=False, reason="issue 13: observer bound broken on ArduCopter (|y - r_hat| "
-                   "12-16 m > delta_e, the margin d_s rests on): true separation 0.05 m and "
-                   "0.13 m in two of three runs (d_m = 3 m, delta_e = 3 m)")  # fmt: skip
+                   "7.5-16 m > delta_e, the margin d_s rests on): true separation 0.05 m and "
+                   "0.13 m in two of five crossings (paths through the centre, d_m = 3 m, delta_e = 3 m)")  # fmt: skip
 def test_ardupilot_crossing_true_separation(run: Run) -> None:
     leg = run.leg("crossing")
     assert leg.figures["min_separation_m"] >= LAW["d_m"], leg.figures
@@ -67,7 +67,7 @@ def test_ardupilot_crossing_arrivals_within_Delta_e(run: Run) -> None:
     assert max(errs.values()) <= LAW["Delta_e"], errs
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: overshoot at arrival (2.1-2.8 m measured: the "
+@pytest.mark.xfail(strict=True, reason="issue 13: overshoot at arrival (1.5-2.8 m measured: the "
                    "law brakes harder than ArduCopter's shaped velocity loop follows)")  # fmt: skip
 def test_ardupilot_crossing_no_overshoot(run: Run) -> None:
     o = overshoots(run.leg("crossing"))
@@ -82,7 +82,7 @@ def test_ardupilot_heading_held_through_crossing(run: Run) -> None:
 
 @pytest.mark.xfail(strict=True, reason="issue 13: observer bound broken on ArduCopter: the "
                    "observer integrates the commanded acceleration, the vehicle lags it by ~1 s; "
-                   "|y - r_hat| 12-16 m measured against delta_e = 3-4 m")  # fmt: skip
+                   "|y - r_hat| 7.5-16 m measured against delta_e = 3-4 m")  # fmt: skip
 def test_ardupilot_observer_within_its_bound(run: Run) -> None:
     run.leg("crossing")
     obs = figures(run, run.leg("crossing"))["observer"]
@@ -98,7 +98,7 @@ def test_ardupilot_kill9_and_restart_while_moving(run: Run) -> None:
 
 
 @pytest.mark.xfail(strict=True, reason="issue 13: rejoin starts from zero velocity while the "
-                   "vehicle still flies its last setpoint (GUID_TIMEOUT): 8 m/s step measured")  # fmt: skip
+                   "vehicle still flies its last setpoint (GUID_TIMEOUT): 4.4-9.4 m/s steps measured")  # fmt: skip
 def test_ardupilot_rejoin_without_setpoint_step(run: Run) -> None:
     if "rejoin" not in run.state:
         pytest.skip("the kill/restart leg did not run")
