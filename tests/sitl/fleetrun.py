@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 from sim_bridge.scenario import check_assumptions, load_scenario
-from tests.test_tools_live import tool
+from tests.system.fleet import tool
 
 from .conftest import LAW, RING_M
 from .harness import (

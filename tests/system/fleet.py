@@ -292,3 +292,14 @@ class SwarmRun:
         assert not alive, alive
         assert processes_mentioning(str(self.out)) == []
         assert not list(self.out.rglob("*.tmp*")), list(self.out.rglob("*.tmp*"))
+
+
+def tool(name: str, *args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
+    """Run a ground-station tool (``python -m tools.NAME ARGS``) to completion."""
+    return subprocess.run(
+        [sys.executable, "-m", f"tools.{name}", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )

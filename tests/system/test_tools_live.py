@@ -18,8 +18,6 @@ import json
 import math
 import os
 import signal
-import subprocess
-import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -30,7 +28,7 @@ import yaml
 
 from guidance.exitcodes import ExitCode
 from tests.helpers import wait_for
-from tests.system.fleet import LiveFleet, SwarmRun
+from tests.system.fleet import LiveFleet, SwarmRun, tool
 
 ROOT = Path(__file__).resolve().parents[2]
 LAW = {
@@ -54,16 +52,6 @@ def scenario(tmp: Path, duration_s: float = 90.0) -> Path:
     p = tmp / "scenario.yaml"
     p.write_text(yaml.safe_dump(sc))
     return p
-
-
-def tool(name: str, *args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", f"tools.{name}", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout_s,
-    )
 
 
 def fleet_json(out: Path) -> list[dict[str, Any]]:
