@@ -20,6 +20,15 @@ def wait_for(cond: Callable[[], T | None], timeout_s: float, what: str, every_s:
     deadline). An exception raised by ``cond`` propagates (a process that died early, say).
 
     ``every_s`` may be 0 when ``cond`` blocks by itself (a ``recv`` with a timeout)."""
+    value = poll(cond, timeout_s, every_s)
+    if not value:
+        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+    return value
+
+
+def poll(cond: Callable[[], T | None], timeout_s: float, every_s: float = 0.02) -> T | None:
+    """The loop of ``wait_for`` without the verdict: ``cond``'s first truthy value, or its last
+    falsy one at the deadline (for a test that records an outcome and asserts on it later)."""
     deadline = time.monotonic() + timeout_s
     while True:
         value = cond()
@@ -27,6 +36,6 @@ def wait_for(cond: Callable[[], T | None], timeout_s: float, what: str, every_s:
             return value
         left = deadline - time.monotonic()
         if left <= 0:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+            return value
         if every_s > 0:
             time.sleep(min(every_s, left))

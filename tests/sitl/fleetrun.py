@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
+from guidance.exitcodes import ExitCode
 from sim_bridge.scenario import check_assumptions, load_scenario
 from tests.system.fleet import tool
 
@@ -118,7 +119,7 @@ def fleet_run(
     tmp: Path, name: str, vehicles: list[Vehicle], sync_engage: bool = False
 ) -> Iterator[Run]:
     """Boot every SITL at once, start one fts-guidance per vehicle with --arm-takeoff; the
-    services get the defaults first, and a service that exits 4 (setup timed out on a booting
+    services get the defaults first, and a service that exits 7 (SETUP_FAILED: setup timed out on a booting
     autopilot, issue 13) is started again with BOOT_TIMEOUTS; the crossing leg is flown.
     ``sync_engage``: the services take off with --no-engage and get the `engage` command
     together once every vehicle is in its band (a mixed fleet boots at two speeds)."""
@@ -139,7 +140,7 @@ def fleet_run(
                     rc = svc.procs[vid].poll()
                     if rc is not None and vid not in exits:
                         exits[vid] = rc
-                        if rc == 4:
+                        if rc == ExitCode.SETUP_FAILED:
                             svc.spawn(vid, arm_takeoff=True, sets=BOOT_TIMEOUTS, extra=extra)
                 assert not fleet.failed(), fleet.failed()
                 nonlocal engage_sent

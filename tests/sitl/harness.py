@@ -40,8 +40,10 @@ import yaml
 from guidance.geo import GeoPoint, geodetic_to_ned, ned_to_geodetic
 from guidance.ports import free_port
 from guidance.service.records import load
-from guidance.wire import status_key
-from tools.common import Supervisor, open_session, query_json
+from guidance.wire import cmd_key, status_key
+from guidance.zenoh_session import ZenohConfig
+from tests.helpers import poll
+from tools.common import Supervisor, open_bus, query_json
 
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {"px4": "FTS_PX4_SITL", "ardupilot": "FTS_ARDUPILOT_SITL"}
@@ -395,7 +397,7 @@ class Services:
             yaml.safe_dump(fleet_config(name, list(fleet.vehicles.values()), law))
         )
         self.router = f"tcp/127.0.0.1:{free_port()}"
-        self.session = open_session(listen=[self.router], mode="router")
+        self.session = open_bus(ZenohConfig(listen=(self.router,)), mode="router")
         self.procs: dict[str, subprocess.Popen[str]] = {}
         self.records: dict[str, list[Path]] = {}
         self.logs: dict[str, list[Path]] = {}
@@ -425,12 +427,11 @@ class Services:
 
     def status(self, vid: str) -> dict[str, Any]:
         replies = query_json(self.session, status_key(self.name, vid), None, 1.0)
-        return replies[0][1] if replies else {}
+        return replies[0] if replies else {}
 
     def command(self, vid: str, cmd: str) -> dict[str, Any]:
-        key = f"fts/{self.name}/cmd/{vid}"  # docs/service.md: the service's own command key
-        replies = query_json(self.session, key, {"cmd": cmd}, 3.0)
-        return replies[0][1] if replies else {}
+        replies = query_json(self.session, cmd_key(self.name, vid), {"cmd": cmd}, 3.0)
+        return replies[0] if replies else {}
 
     def poll_engaged(self) -> None:
         for vid in self.procs:
@@ -471,14 +472,9 @@ def booted(vehicles: Sequence[Vehicle], workdir: Path) -> Iterator[SitlFleet]:
 
 
 def wait_until(cond: Any, timeout_s: float, every_s: float = 0.2) -> bool:
-    """Poll cond until true or timeout; returns whether it held (no exception: the caller
-    records the outcome and the tests assert on it)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(every_s)
-    return bool(cond())
+    """Whether cond held within timeout_s (no exception: the caller records the outcome and
+    the tests assert on it); the suite's one polling loop, ``tests.helpers.poll``."""
+    return bool(poll(cond, timeout_s, every_s))
 
 
 # ------------------------------------------------------------------------------ analysis

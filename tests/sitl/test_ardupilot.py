@@ -40,7 +40,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Run]:
 
 
 @pytest.mark.xfail(strict=True, reason="issue 13: with the default timeouts (10 s) a service "
-                   "exits 4 on a booting ArduCopter (origin ~20-28 s, LOCAL_POSITION_NED ~41-45 s)")  # fmt: skip
+                   "exits 7 (SETUP_FAILED) on a booting ArduCopter (origin ~20-28 s, LOCAL_POSITION_NED ~41-45 s)")  # fmt: skip
 def test_ardupilot_cold_boot_with_default_timeouts(run: Run) -> None:
     assert run.state["default_timeout_exits"] == {}, run.state["default_timeout_exits"]
 
