@@ -21,6 +21,7 @@ from guidance.service import api, modes
 from guidance.service.bus import MemoryBus, MemoryHub
 from guidance.service.config import eps_s_warnings, load_service_config
 from guidance.service.controller import FLAG_INACTIVE, FLAG_RESTARTED, Controller
+from guidance.service.envelope import Limits
 from guidance.service.link import TYPE_MASK_VEL_ACCEL, LocalSetpoint, PositionSample
 from guidance.service.neighbours import NeighbourTable, StaleRule
 from guidance.service.service import Service, State
@@ -258,7 +259,8 @@ def wait_for(cond: object, timeout_s: float = 5.0) -> bool:
 
 def test_streamer_resends_then_brakes_when_stale() -> None:
     link = FakeLink()
-    s = Streamer(link, rate_hz=50.0, stale_s=0.1, heartbeat_hz=10.0)
+    lim = Limits(speed_mps=20.0, accel_mps2=12.0, vz_mps=2.0, down_target_m=0.0, band_m=5.0)
+    s = Streamer(link, rate_hz=50.0, stale_s=0.1, heartbeat_hz=10.0, limits=lim)
     s.start()
     try:
         sp = LocalSetpoint((1.0, 2.0, 0.0), (0.1, 0.0, 0.0), TYPE_MASK_VEL_ACCEL)

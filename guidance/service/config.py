@@ -27,6 +27,7 @@ from ..geo import GeoPoint
 from ..params import LawParams
 from ..sensing import SENSING_MODELS
 from ..wire import WireError, check_chunk
+from .envelope import Limits
 
 
 @dataclass(frozen=True)
@@ -119,6 +120,16 @@ class Altitude:
 
 
 @dataclass(frozen=True)
+class Envelope:
+    """The setpoint envelope (``envelope.clamp``), the last stage before the MAVLink write.
+    The vertical speed bound is ``altitude.max_speed_mps``."""
+
+    speed_mps: float = 0.0  # horizontal speed bound [m/s]; 0: law.velocity_max + |law.w_av|
+    accel_mps2: float = 0.0  # horizontal acceleration feed-forward bound [m/s^2]; 0: law.accel_max
+    band_m: float = 5.0  # altitude band half-width [m]: outside it, only back toward it
+
+
+@dataclass(frozen=True)
 class NeighbourRule:
     """Staleness rule (docs/service.md): fresh <= stale_s; inflated <= hold_s; beyond: brake if
     it could be within R_c; forgotten after forget_s."""
@@ -164,6 +175,7 @@ class ServiceConfig:
     sensing: Sensing = field(default_factory=Sensing)
     records: Records = field(default_factory=Records)
     link: LinkOptions = field(default_factory=LinkOptions)
+    envelope: Envelope = field(default_factory=Envelope)
     law: LawParams = field(default_factory=LawParams)
 
     def vehicle(self, vehicle_id: str) -> VehicleConfig:
@@ -176,6 +188,17 @@ class ServiceConfig:
     @property
     def position_hz(self) -> float:
         return self.rates.position_hz or self.law.control_rate_hz
+
+    def envelope_limits(self, vehicle_id: str) -> Limits:
+        """The setpoint envelope of one vehicle (its altitude band), defaults filled in."""
+        e, w = self.envelope, self.law.w_av_vec
+        return Limits(
+            speed_mps=e.speed_mps or self.law.velocity_max + math.hypot(*w),
+            accel_mps2=e.accel_mps2 or self.law.accel_max,
+            vz_mps=self.altitude.max_speed_mps,
+            down_target_m=-self.vehicle(vehicle_id).altitude_m,
+            band_m=e.band_m,
+        )
 
 
 def _positive(key: str, v: float, marks: Marks) -> None:
@@ -223,6 +246,10 @@ def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
             if section == "rates" and name == "position_hz" and value == 0.0:
                 continue
             _positive(f"{section}.{name}", value, marks)
+    for name, value in vars(cfg.envelope).items():
+        if not (math.isfinite(value) and value >= 0.0):
+            raise ConfigError(f"envelope.{name}", value, "must be >= 0 (0: the default)",
+                              marks.get(f"envelope.{name}"))  # fmt: skip
     n = cfg.neighbours
     if not n.stale_s <= n.hold_s <= n.forget_s:
         raise ConfigError("neighbours.hold_s", n.hold_s, "needs stale_s <= hold_s <= forget_s")

@@ -80,6 +80,8 @@ class Service:
             cfg.timeouts.command_stale_s,
             cfg.rates.heartbeat_hz,
             clock,
+            limits=cfg.envelope_limits(vehicle_id),
+            down_m=lambda: self.loop.down_m(),
         )
         self.session = AutopilotSession(cfg, vehicle_id, link, self.streamer, clock,
                                         self.stop_event)  # fmt: skip
@@ -178,6 +180,7 @@ class Service:
             counters.update(part)
         counters.update({f"neighbours.{k}": v for k, v in lp.table.counters.items()})
         counters.update({f"streamer.{k}": v for k, v in self.streamer.counters.items()})
+        counters.update({f"envelope.{k}": v for k, v in self.streamer.envelope_counters.items()})
         if lp.controller is not None:
             counters.update({f"samples.{k}": v for k, v in lp.controller.counters.items()})
         link_counters = getattr(self.link, "counters", None)
@@ -198,10 +201,21 @@ class Service:
             heartbeat_age_s=api.age_s(now, s.health.last_heartbeat_s),
             position_age_s=api.age_s(now, s.health.last_sample_s),
             neighbour_ages_s=lp.table.ages(self.wall()),
-            flags=sorted(s.status_flags() | lp.flags | set(flag_names(last.flags if last else 0))),
+            flags=sorted(
+                s.status_flags()
+                | lp.flags
+                | self._own_flags()
+                | set(flag_names(last.flags if last else 0))
+            ),
             latency_us=list(lp.latency_us),
             counters=dict(counters),
         )
+
+    def _own_flags(self) -> set[str]:
+        out = set()
+        if self.streamer.last_clamps:
+            out.add("setpoint_clamped")  # the latest setpoint sent was clamped by the envelope
+        return out
 
     # ------------------------------------------------------------------------------------------
     # main thread: setup, commands, shutdown

@@ -7,6 +7,10 @@ sent for a period (deadline scheduling, next_t += period), so the autopilot sees
 ``stale_s`` is replaced by the brake setpoint (zero velocity on all three axes, velocity only), counted. The
 same thread sends our HEARTBEAT at ``heartbeat_hz``. ``pause`` stops the setpoints (the heartbeat
 goes on): that is how the service stops commanding.
+
+Every setpoint, the law's, a re-send or the brake, goes through ``envelope.clamp`` in ``_send``,
+just before the write: a clamp that acts is counted (``envelope_counters``, ``envelope.<name>`` in
+the status) and the latest send's clamps are ``last_clamps`` (status flag ``setpoint_clamped``).
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 
+from .envelope import Limits, clamp
 from .link import BRAKE, Link, LinkError, LocalSetpoint
 
 log = logging.getLogger(__name__)
@@ -30,6 +35,9 @@ class Streamer:
         stale_s: float,
         heartbeat_hz: float = 1.0,
         clock: Callable[[], float] = time.monotonic,
+        *,
+        limits: Limits,
+        down_m: Callable[[], float | None] = lambda: None,
     ) -> None:
         self.link = link
         self.period_s = 1.0 / rate_hz
@@ -44,6 +52,10 @@ class Streamer:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.counters: Counter[str] = Counter()
+        self.limits = limits
+        self.down_m = down_m  # latest measured down [m, fleet frame], for the altitude band
+        self.envelope_counters: Counter[str] = Counter()
+        self.last_clamps: tuple[str, ...] = ()
         self.streaming_since: float | None = None
 
     @property
@@ -85,6 +97,12 @@ class Streamer:
         return self._send(sp)
 
     def _send(self, sp: LocalSetpoint) -> bool:
+        sp, acted = clamp(sp, self.down_m(), self.limits)
+        self.last_clamps = acted
+        for name in acted:
+            self.envelope_counters[name] += 1
+        if acted and self.envelope_counters[acted[0]] == 1:  # first time each: say so once
+            log.warning("setpoint clamped by the envelope (%s): sent %s", ", ".join(acted), sp)
         try:
             self.link.send_setpoint(sp)
         except (LinkError, ValueError) as exc:
