@@ -32,8 +32,54 @@ Marks = dict[str, str]
 SCHEMA_VERSION = 1
 
 
-class _MarkLoader(yaml.SafeLoader):
-    """SafeLoader that also records where every mapping key was written."""
+MAX_YAML_BYTES = 1 << 20  # a config file larger than 1 MiB is refused before it is parsed
+
+
+class _Refused(yaml.YAMLError):
+    """A YAML feature the strict loader refuses (aliases, anchors, duplicate keys)."""
+
+    def __init__(self, rule: str, line: int) -> None:
+        super().__init__(rule)
+        self.rule = rule
+        self.line = line  # 1-based
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """SafeLoader that refuses anchors and aliases (an alias bomb expands a few lines into
+    gigabytes; a config never needs them) at the composer, before anything is expanded."""
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        event = self.peek_event()  # type: ignore[no-untyped-call]
+        line = event.start_mark.line + 1 if event.start_mark is not None else 0
+        if isinstance(event, yaml.AliasEvent):
+            raise _Refused(f"YAML alias *{event.anchor} is refused (write the value out)", line)
+        anchor = getattr(event, "anchor", None)
+        if anchor is not None:
+            raise _Refused(f"YAML anchor &{anchor} is refused (write the value out)", line)
+        return super().compose_node(parent, index)
+
+
+def _check_duplicates(node: yaml.Node, prefix: str, source: str) -> None:
+    """A key written twice in one mapping is an error naming both lines (YAML says keys are
+    unique; PyYAML silently keeps the last)."""
+    if isinstance(node, yaml.MappingNode):
+        first: dict[str, int] = {}
+        for key_node, value_node in node.value:
+            key = str(key_node.value)
+            dotted = f"{prefix}.{key}" if prefix else key
+            line = key_node.start_mark.line + 1
+            if key in first:
+                raise ConfigError(
+                    dotted,
+                    key,
+                    f"is written twice: {source}:{first[key]} and {source}:{line}",
+                    f"{source}:{line}",
+                )
+            first[key] = line
+            _check_duplicates(value_node, dotted, source)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _check_duplicates(item, f"{prefix}[{i}]", source)
 
 
 def _compose_marks(node: yaml.Node, prefix: str, source: str, marks: Marks) -> None:
@@ -57,14 +103,23 @@ def load_yaml(path: str | Path) -> tuple[dict[str, Any], Marks]:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError("config", str(p), f"cannot be read ({exc.strerror})") from None
+    if len(text) > MAX_YAML_BYTES:
+        raise ConfigError("config", str(p), f"is larger than {MAX_YAML_BYTES} bytes", str(p))
     marks: Marks = {}
+    loader = _StrictLoader(text)
     try:
-        node = yaml.compose(text, Loader=_MarkLoader)
-        data = yaml.safe_load(text)
+        node = loader.get_single_node()
+        if node is not None:
+            _check_duplicates(node, "", str(p))
+        data = loader.construct_document(node) if node is not None else None
+    except _Refused as exc:
+        raise ConfigError("config", str(p), exc.rule, f"{p}:{exc.line}") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"{p}:{mark.line + 1}" if mark is not None else str(p)
         raise ConfigError("config", str(p), f"is not valid YAML ({exc})", where) from None
+    finally:
+        loader.dispose()
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -85,10 +140,16 @@ def apply_overrides(
         key = key.strip()
         if not key or any(not part for part in key.split(".")):
             raise ConfigError("--set", item, "key must be a dotted name like law.mu")
+        loader = _StrictLoader(raw)
         try:
-            value = yaml.safe_load(raw)
+            vnode = loader.get_single_node()
+            value = loader.construct_document(vnode) if vnode is not None else None
+        except _Refused as exc:
+            raise ConfigError(key, raw, f"--set value: {exc.rule}", "--set") from None
         except yaml.YAMLError as exc:
             raise ConfigError(key, raw, f"--set value is not valid YAML ({exc})") from None
+        finally:
+            loader.dispose()
         node: dict[str, Any] = data
         parts = key.split(".")
         for part in parts[:-1]:

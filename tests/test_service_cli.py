@@ -125,10 +125,10 @@ def test_unexpected_error_is_internal_exit_70(
     assert "internal error" in caplog.text and "injected bug" in caplog.text
 
 
-def test_malformed_zenoh_endpoint_exit_5() -> None:
+def test_malformed_zenoh_endpoint_is_a_config_error_exit_2() -> None:
     r = run_cli("--config", str(EXAMPLE), "--vehicle", "v0", "--mavlink", "udpin:127.0.0.1:9",
                 "--zenoh", "nonsense", "--set", "records.dir=''")  # fmt: skip
-    assert r.returncode == ExitCode.BUS == 5 and "nonsense" in r.stderr
+    assert r.returncode == ExitCode.BAD_INPUT == 2 and "--zenoh = 'nonsense'" in r.stderr
 
 
 @pytest.fixture

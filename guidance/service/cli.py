@@ -5,9 +5,10 @@
 
 Exit codes (``guidance.exitcodes.ExitCode``, the README's table; scripts rely on them):
     0  clean shutdown (SIGINT / SIGTERM: brake, hold mode, stop streaming)
-    2  configuration error (bad file, unknown key, value out of range, unknown vehicle)
+    2  configuration error (bad file, unknown key, value out of range, unknown vehicle, a
+       malformed Zenoh endpoint in the config or --zenoh / --listen)
     3  autopilot unreachable (cannot open the URL, or no heartbeat within timeouts.heartbeat_s)
-    5  Zenoh session could not be opened
+    5  Zenoh session could not be opened (a well-formed endpoint that does not work)
     7  setup failed (no origin, no position samples)
     70 internal error (a bug: please report with the log)
 """
@@ -27,7 +28,7 @@ from types import FrameType
 from ..errors import ConfigError
 from ..exitcodes import ExitCode
 from .bus import BusError, ZenohBus
-from .config import load_service_config
+from .config import check_endpoint, load_service_config
 from .link import LinkError, MavlinkLink
 from .service import Service, SetupError
 
@@ -88,6 +89,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         cfg, warnings = load_service_config(args.config, args.set)
         cfg.vehicle(args.vehicle)
+        for flag, text in (("--zenoh", args.zenoh), ("--listen", args.listen)):
+            for ep in _split(text) or ():
+                check_endpoint(flag, ep)
     except ConfigError as exc:
         log.error("config error: %s", exc)
         return ExitCode.BAD_INPUT

@@ -16,6 +16,7 @@ Ranges are checked here (``validate_service``) and name the dotted key and its f
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -201,9 +202,132 @@ class ServiceConfig:
         )
 
 
-def _positive(key: str, v: float, marks: Marks) -> None:
-    if not (math.isfinite(v) and v > 0.0):
-        raise ConfigError(key, v, "must be > 0", marks.get(key))
+# Every numeric key of the service config and its range: (low, high, low is excluded). The
+# ``[i]`` keys apply to each vehicle and to each component of a vector. docs/service.md lists them.
+INF = math.inf
+RANGES: dict[str, tuple[float, float, bool]] = {
+    "schema_version": (1, 1, False),
+    "fleet.origin.lat_deg": (-90.0, 90.0, False),
+    "fleet.origin.lon_deg": (-180.0, 180.0, False),
+    "fleet.origin.alt_m": (-500.0, 9000.0, False),
+    "fleet.geofence.north_min_m": (-1e5, 1e5, False),
+    "fleet.geofence.north_max_m": (-1e5, 1e5, False),
+    "fleet.geofence.east_min_m": (-1e5, 1e5, False),
+    "fleet.geofence.east_max_m": (-1e5, 1e5, False),
+    "vehicles[].altitude_m": (0.0, 10000.0, True),
+    "vehicles[].goal_m[]": (-1e5, 1e5, False),
+    "vehicles[].origin_offset_m[]": (-1e5, 1e5, False),
+    "vehicles[].target_system": (0, 255, False),
+    "rates.setpoint_hz": (0.0, 1000.0, True),
+    "rates.heartbeat_hz": (0.0, 100.0, True),
+    "rates.position_hz": (0.0, 1000.0, False),  # 0: law.control_rate_hz
+    "rates.record_flush_hz": (0.0, 100.0, True),
+    "timeouts.heartbeat_s": (0.0, 3600.0, True),
+    "timeouts.origin_s": (0.0, 3600.0, True),
+    "timeouts.version_s": (0.0, 3600.0, True),
+    "timeouts.first_sample_s": (0.0, 3600.0, True),
+    "timeouts.sample_s": (0.0, 60.0, True),
+    "timeouts.command_stale_s": (0.0, 60.0, True),
+    "timeouts.engage_stream_s": (0.0, 60.0, True),
+    "timeouts.mode_ack_s": (0.0, 600.0, True),
+    "timeouts.arm_s": (0.0, 3600.0, True),
+    "timeouts.takeoff_s": (0.0, 3600.0, True),
+    "timeouts.link_lost_s": (0.0, 3600.0, True),
+    "altitude.gain_per_s": (0.0, 100.0, True),
+    "altitude.max_speed_mps": (0.0, 50.0, True),
+    "envelope.speed_mps": (0.0, 1000.0, False),  # 0: the default
+    "envelope.accel_mps2": (0.0, 1000.0, False),
+    "envelope.band_m": (0.0, 10000.0, False),
+    "neighbours.stale_s": (0.0, 3600.0, True),
+    "neighbours.hold_s": (0.0, 3600.0, True),
+    "neighbours.forget_s": (0.0, 86400.0, True),
+    "neighbours.max_speed_mps": (0.0, 1000.0, True),
+    "neighbours.latency_s": (0.0, 10.0, True),
+    "sensing.pos_bound_m": (0.0, INF, False),
+    "sensing.vel_bound_mps": (0.0, INF, False),
+    "sensing.seed": (0, 2**32 - 1, False),
+    # upper bounds on the law's keys (guidance.params.validate has the paper's rules)
+    "law.control_rate_hz": (0.0, 1000.0, True),
+    "law.velocity_max": (0.0, 1000.0, True),
+    "law.accel_max": (0.0, 1000.0, True),
+    "law.speed_max": (0.0, 1000.0, True),
+    "law.R_c": (0.0, 1e5, True),
+}
+
+
+def _numbers(prefix: str, pattern: str, value: object) -> list[tuple[str, str, float]]:
+    """(dotted key, RANGES pattern, number) of every number under ``value``."""
+    out: list[tuple[str, str, float]] = []
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return out
+    if isinstance(value, (int, float)):
+        return [(prefix, pattern, value)]
+    if isinstance(value, (tuple, list)):
+        for i, item in enumerate(value):
+            out += _numbers(f"{prefix}[{i}]", f"{pattern}[]", item)
+        return out
+    if hasattr(value, "__dataclass_fields__"):
+        for name in value.__dataclass_fields__:
+            yaml_name = name.rstrip("_")
+            sub = f"{prefix}.{yaml_name}" if prefix else yaml_name
+            pat = f"{pattern}.{yaml_name}" if pattern else yaml_name
+            out += _numbers(sub, pat, getattr(value, name))
+    return out
+
+
+def numeric_values(cfg: ServiceConfig) -> list[tuple[str, float]]:
+    """Every numeric key of the service config (law excluded) and its value, RANGES-checked;
+    a numeric key without a range is a programming error (a test checks there is none)."""
+    out = []
+    for key, pattern, value in _numbers("", "", cfg):
+        if pattern.startswith("law.") and pattern not in RANGES:
+            continue  # the paper's rules: guidance.params.validate
+        out.append((key, value))
+    return out
+
+
+def range_pattern(key: str) -> str:
+    """``vehicles[2].goal_m[0]`` -> ``vehicles[].goal_m[]``."""
+    return re.sub(r"\[\d+\]", "[]", key)
+
+
+def check_range(key: str, value: float, marks: Marks) -> None:
+    pattern = range_pattern(key)
+    if pattern not in RANGES:
+        raise ConfigError(key, value, "has no range (a bug: add it to RANGES)", marks.get(key))
+    lo, hi, lo_open = RANGES[pattern]
+    ok = math.isfinite(value) and (lo < value if lo_open else lo <= value) and value <= hi
+    if not ok:
+        left = "(" if lo_open else "["
+        raise ConfigError(key, value, f"must be in {left}{lo:g}, {hi:g}]", marks.get(key))
+
+
+ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial")
+_HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+):(\d{1,5})$")
+
+
+def check_endpoint(key: str, endpoint: object, source: str | None = None) -> str:
+    """A Zenoh locator ``proto/address[?metadata][#config]``: a known protocol and, for the IP
+    ones, ``host:port`` with the port in 1..65535. ConfigError naming the key otherwise."""
+    if not isinstance(endpoint, str):
+        raise ConfigError(key, endpoint, "must be a string like tcp/127.0.0.1:7447", source)
+    proto, sep, rest = endpoint.partition("/")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    if not sep or proto not in ZENOH_PROTOCOLS or not address:
+        raise ConfigError(
+            key,
+            endpoint,
+            f"must be a Zenoh endpoint PROTOCOL/ADDRESS (like tcp/127.0.0.1:7447) with PROTOCOL "
+            f"one of {', '.join(ZENOH_PROTOCOLS)}",
+            source,
+        )
+    if proto in ("tcp", "udp", "tls", "quic", "ws"):
+        m = _HOST_PORT.match(address)
+        if m is None or not 1 <= int(m.group(2)) <= 65535:
+            raise ConfigError(
+                key, endpoint, f"{proto} needs HOST:PORT with PORT in 1..65535", source
+            )
+    return endpoint
 
 
 def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
@@ -213,11 +337,14 @@ def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
         check_chunk("fleet.name", cfg.fleet.name)
     except WireError as exc:
         raise ConfigError("fleet.name", cfg.fleet.name, str(exc), marks.get("fleet.name")) from None
-    if not -90.0 <= cfg.fleet.origin.lat_deg <= 90.0:
-        raise ConfigError("fleet.origin.lat_deg", cfg.fleet.origin.lat_deg, "must be in [-90, 90]")
     g = cfg.fleet.geofence
     if not (g.north_min_m < g.north_max_m and g.east_min_m < g.east_max_m):
-        raise ConfigError("fleet.geofence", g, "min must be < max", marks.get("fleet.geofence"))
+        raise ConfigError(
+            "fleet.geofence",
+            g,
+            "needs north_min_m < north_max_m and east_min_m < east_max_m",
+            marks.get("fleet.geofence"),
+        )
     if not cfg.vehicles:
         raise ConfigError("vehicles", [], "needs at least one vehicle", marks.get("vehicles"))
     seen: set[str] = set()
@@ -234,30 +361,24 @@ def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
             raise ConfigError(
                 f"{key}.goal_m", v.goal_m, "is outside fleet.geofence", marks.get(f"{key}.goal_m")
             )
-        if not 0 <= v.target_system <= 255:
-            raise ConfigError(f"{key}.target_system", v.target_system, "must be 0..255")
-    for section, obj in (
-        ("rates", cfg.rates),
-        ("timeouts", cfg.timeouts),
-        ("altitude", cfg.altitude),
-        ("neighbours", cfg.neighbours),
-    ):
-        for name, value in vars(obj).items():
-            if section == "rates" and name == "position_hz" and value == 0.0:
-                continue
-            _positive(f"{section}.{name}", value, marks)
-    for name, value in vars(cfg.envelope).items():
-        if not (math.isfinite(value) and value >= 0.0):
-            raise ConfigError(f"envelope.{name}", value, "must be >= 0 (0: the default)",
-                              marks.get(f"envelope.{name}"))  # fmt: skip
+    for key, value in numeric_values(cfg):
+        check_range(key, value, marks)
+    for section in ("connect", "listen"):
+        for i, ep in enumerate(getattr(cfg.zenoh, section)):
+            k = f"zenoh.{section}[{i}]"
+            check_endpoint(k, ep, marks.get(k, marks.get(f"zenoh.{section}")))
     n = cfg.neighbours
     if not n.stale_s <= n.hold_s <= n.forget_s:
-        raise ConfigError("neighbours.hold_s", n.hold_s, "needs stale_s <= hold_s <= forget_s")
+        raise ConfigError(
+            "neighbours.hold_s",
+            (n.stale_s, n.hold_s, n.forget_s),
+            "needs neighbours.stale_s <= neighbours.hold_s <= neighbours.forget_s",
+            marks.get("neighbours.hold_s", marks.get("neighbours")),
+        )
     s = cfg.sensing
     if s.model not in SENSING_MODELS:
-        raise ConfigError("sensing.model", s.model, f"must be one of {SENSING_MODELS}")
-    if not (s.pos_bound_m >= 0.0 and s.vel_bound_mps >= 0.0):
-        raise ConfigError("sensing.pos_bound_m", s.pos_bound_m, "bounds must be >= 0")
+        raise ConfigError("sensing.model", s.model, f"must be one of {SENSING_MODELS}",
+                          marks.get("sensing.model"))  # fmt: skip
     if s.pos_bound_m > cfg.law.eps_s or s.vel_bound_mps > cfg.law.eps_s:
         raise ConfigError(
             "sensing.pos_bound_m",
