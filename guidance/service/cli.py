@@ -140,8 +140,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SetupError as exc:
         log.error("setup failed: %s", exc)
         return ExitCode.SETUP_FAILED
-    except Exception:  # a bug: say so with the traceback, and an exit code that says it
+    except Exception as exc:  # a bug: say so with the traceback, and an exit code that says it
         log.exception("internal error (please report with this log)")
+        log.error("stopped on an internal error (%s: %s); vehicle %s; exit %d",
+                  type(exc).__name__, exc,
+                  "handed to hold" if svc.hold_confirmed else "not confirmed in hold",
+                  ExitCode.INTERNAL)  # fmt: skip
         return ExitCode.INTERNAL
     finally:
         if bus is not None:

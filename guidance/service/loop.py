@@ -112,7 +112,41 @@ class TickLoop:
         self.last = res
         self._publish_state(res)
         if self.record is not None:
-            self.record.write(res, self.wall(), active, ctl.goal_m)
+            try:
+                self.record.write(res, self.wall(), active, ctl.goal_m)
+            except (OSError, ValueError) as exc:
+                self.record_failed(exc)
+
+    # -- the record: a degradation when it cannot be written, never a crash -------------------
+    def record_failed(self, exc: BaseException, path: object = None) -> None:
+        """The record cannot be written (disk full, file gone): stop recording, say so once,
+        flag ``record_failed`` and count ``record_error``; the vehicle flies on."""
+        self.counters["record_error"] += 1
+        if "record_failed" not in self.flags:
+            self.flags.add("record_failed")
+            path = path if path is not None else getattr(self.record, "path", "?")
+            log.error("%s: record %s cannot be written (%s): recording stopped, flying on",
+                      self.id, path, exc)  # fmt: skip
+        rec, self.record = self.record, None
+        if rec is not None:
+            try:
+                rec.close()
+            except (OSError, ValueError):
+                pass
+
+    def flush_record(self) -> None:
+        if self.record is not None:
+            try:
+                self.record.flush()
+            except (OSError, ValueError) as exc:
+                self.record_failed(exc)
+
+    def close_record(self) -> None:
+        if self.record is not None:
+            try:
+                self.record.close()
+            except (OSError, ValueError) as exc:
+                self.record_failed(exc)
 
     def _publish_state(self, r: TickResult) -> None:
         if self.bus is None:

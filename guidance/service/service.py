@@ -31,7 +31,7 @@ from . import api
 from .bus import Bus, cmd_key, goal_wildcard
 from .config import ServiceConfig
 from .controller import Controller
-from .link import CommandAck, Event, Heartbeat, Link, Origin, PositionSample, Version
+from .link import BRAKE, CommandAck, Event, Heartbeat, Link, Origin, PositionSample, Version
 from .loop import TickLoop
 from .modes import mode_name
 from .records import RunRecord
@@ -82,15 +82,27 @@ class Service:
             clock,
             limits=cfg.envelope_limits(vehicle_id),
             down_m=lambda: self.loop.down_m(),
+            on_fault=lambda exc: self.on_fault("setpoint streamer", exc),
         )
         self.session = AutopilotSession(cfg, vehicle_id, link, self.streamer, clock,
                                         self.stop_event)  # fmt: skip
-        record = RunRecord(record_path) if record_path is not None else None
+        record, record_error = None, None
+        if record_path is not None:
+            try:
+                record = RunRecord(record_path)
+            except OSError as exc:  # a degradation, not a reason not to fly
+                record_error = exc
         self.loop = TickLoop(cfg, vehicle_id, link, bus, self.streamer, record, wall)
+        if record_error is not None:
+            self.loop.record_failed(record_error, record_path)
         self.goals = api.Goals(cfg, vehicle_id)
         self._cmds: queue.Queue[str] = queue.Queue()
         self._rx_thread: threading.Thread | None = None
         self._rx_stop = threading.Event()
+        # An unexpected exception in the tick (a bug): the reason, one line; the vehicle is then
+        # braked and handed to hold and the process exits ExitCode.INTERNAL (docs/service.md).
+        self.fault: str | None = None
+        self.hold_confirmed: bool | None = None
 
     @property
     def state(self) -> State:
@@ -105,17 +117,43 @@ class Service:
     # ------------------------------------------------------------------------------------------
     def _rx_loop(self) -> None:
         while not self._rx_stop.is_set():
-            ev = self.link.recv(0.1)
-            if ev is not None:
-                self.on_event(ev)
+            try:
+                ev = self.link.recv(0.1)
+                if ev is not None:
+                    self.on_event(ev)
+            except Exception as exc:  # a bug: brake, hand over to hold, exit 70 (never silent)
+                self.on_fault("receive thread", exc)
+
+    def on_fault(self, where: str, exc: BaseException) -> None:
+        """An unexpected exception: brake at once, stop ticking, and have the main thread hand
+        the vehicle to hold and exit ExitCode.INTERNAL. The receive thread goes on (the hold
+        needs the heartbeats), without ticks."""
+        if self.fault is not None:
+            self.counters["fault_repeat"] += 1
+            return
+        self.fault = f"{type(exc).__name__} in the {where}: {exc}"
+        self.counters["internal_error"] += 1
+        log.error("%s: internal error: %s", self.id, self.fault, exc_info=exc)
+        try:
+            self.streamer.submit(BRAKE)
+        except Exception:  # the brake is best effort; the hold follows
+            log.debug("brake after the fault not sent", exc_info=True)
+        self.stop_event.set()
 
     def on_event(self, ev: Event) -> None:
-        """Dispatch one link event; a failing handler is counted, never kills the loop."""
-        try:
-            if isinstance(ev, PositionSample):
-                self.session.on_sample_seen()
+        """Dispatch one link event; a failing handler is counted, never kills the loop; an
+        unexpected exception in the control tick is a fault (``on_fault``)."""
+        if isinstance(ev, PositionSample):
+            self.session.on_sample_seen()
+            if self.fault is not None:
+                return  # no ticks after a fault: the brake stands until the hold
+            try:
                 self.loop.on_sample(ev, self.session.active)
-            elif isinstance(ev, Heartbeat):
+            except Exception as exc:
+                self.on_fault("control tick", exc)
+            return
+        try:
+            if isinstance(ev, Heartbeat):
                 self.session.on_heartbeat(ev)
             elif isinstance(ev, Origin):
                 self.session.on_origin(ev)
@@ -215,6 +253,8 @@ class Service:
         out = set()
         if self.streamer.last_clamps:
             out.add("setpoint_clamped")  # the latest setpoint sent was clamped by the envelope
+        if self.fault is not None:
+            out.add("internal_error")
         return out
 
     # ------------------------------------------------------------------------------------------
@@ -303,17 +343,23 @@ class Service:
                 if self.bus is not None and self.clock() - s.health.last_sample_s > IDLE_POLL_S:
                     self.bus.poll()  # no ticks polling: keep the neighbour table current
                 s.check_health()
-                if self.loop.record is not None and self.clock() - last_flush > flush_every_s:
-                    self.loop.record.flush()
+                if self.clock() - last_flush > flush_every_s:
+                    self.loop.flush_record()
                     last_flush = self.clock()
         finally:
             self.shutdown()
+        if self.fault is not None:
+            held = {True: "handed to hold", False: "hold not confirmed (the autopilot failsafe "
+                    "acts)", None: "not commanded"}[self.hold_confirmed]  # fmt: skip
+            log.error("%s: stopped on an internal error (%s); vehicle %s; exit %d",
+                      self.id, self.fault, held, ExitCode.INTERNAL)  # fmt: skip
+            return ExitCode.INTERNAL
         return ExitCode.OK
 
     def shutdown(self) -> None:
         try:
             if self.streamer.streaming:
-                self.session.hold()
+                self.hold_confirmed = self.session.hold()
         finally:
             self.streamer.pause()
             self.streamer.stop()
@@ -321,7 +367,6 @@ class Service:
             if self._rx_thread is not None:
                 self._rx_thread.join(JOIN_S)
             self.link.close()
-            if self.loop.record is not None:
-                self.loop.record.close()
+            self.loop.close_record()
             self.session.state = State.STOPPED
             log.info("%s: stopped; counters %s", self.id, dict(self.status()["counters"]))

@@ -38,6 +38,7 @@ class Streamer:
         *,
         limits: Limits,
         down_m: Callable[[], float | None] = lambda: None,
+        on_fault: Callable[[BaseException], None] | None = None,
     ) -> None:
         self.link = link
         self.period_s = 1.0 / rate_hz
@@ -56,6 +57,7 @@ class Streamer:
         self.down_m = down_m  # latest measured down [m, fleet frame], for the altitude band
         self.envelope_counters: Counter[str] = Counter()
         self.last_clamps: tuple[str, ...] = ()
+        self.on_fault = on_fault  # an unexpected exception in the thread (a bug) goes here
         self.streaming_since: float | None = None
 
     @property
@@ -113,6 +115,14 @@ class Streamer:
         return True
 
     def _run(self) -> None:
+        try:
+            self._loop()
+        except Exception as exc:  # a bug: never a silent dead thread
+            if self.on_fault is None:
+                raise
+            self.on_fault(exc)
+
+    def _loop(self) -> None:
         next_sp = self.clock()
         next_hb = next_sp
         while not self._stop.is_set():
