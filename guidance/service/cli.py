@@ -28,7 +28,7 @@ from types import FrameType
 from ..errors import ConfigError
 from ..exitcodes import ExitCode
 from .bus import BusError, ZenohBus
-from .config import check_endpoint, load_service_config
+from .config import check_endpoint, load_service_config, load_signing_key
 from .link import LinkError, MavlinkLink
 from .service import Service, SetupError
 
@@ -92,6 +92,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for flag, text in (("--zenoh", args.zenoh), ("--listen", args.listen)):
             for ep in _split(text) or ():
                 check_endpoint(flag, ep)
+        key_file = cfg.mavlink.signing_key_file
+        signing_key = load_signing_key(key_file) if key_file else None
     except ConfigError as exc:
         log.error("config error: %s", exc)
         return ExitCode.BAD_INPUT
@@ -119,7 +121,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         except BusError as exc:
             log.error("%s", exc)
             return ExitCode.BUS
-    link = MavlinkLink(args.mavlink, cfg.vehicle(args.vehicle).target_system)
+    vcfg = cfg.vehicle(args.vehicle)
+    link = MavlinkLink(
+        args.mavlink,
+        vcfg.target_system,
+        target_component=vcfg.target_component,
+        signing_key=signing_key,
+    )
     svc = Service(
         cfg,
         args.vehicle,

@@ -77,7 +77,8 @@ class VehicleConfig:
     altitude_m: float  # altitude band: height above the fleet origin held by the service
     goal_m: tuple[float, float]  # initial goal (north, east), fleet frame
     origin_offset_m: tuple[float, float, float] | None = None
-    target_system: int = 0  # autopilot MAVLink sysid; 0: take the first autopilot heard
+    target_system: int = 0  # autopilot MAVLink sysid; 0: lock the first autopilot heard
+    target_component: int = 0  # autopilot MAVLink compid; 0: the locked heartbeat's
 
 
 @dataclass(frozen=True)
@@ -164,6 +165,15 @@ class LinkOptions:
 
 
 @dataclass(frozen=True)
+class MavlinkOptions:
+    """MAVLink 2 message signing: ``signing_key_file`` holds the 32-byte secret as 64 hex
+    digits (the key set in PX4 / ArduPilot); "" (default): unsigned. With a key, every frame we
+    send is signed and every incoming frame unsigned or wrongly signed is dropped, counted."""
+
+    signing_key_file: str = ""
+
+
+@dataclass(frozen=True)
 class ServiceConfig:
     fleet: FleetConfig
     vehicles: tuple[VehicleConfig, ...]
@@ -177,6 +187,7 @@ class ServiceConfig:
     records: Records = field(default_factory=Records)
     link: LinkOptions = field(default_factory=LinkOptions)
     envelope: Envelope = field(default_factory=Envelope)
+    mavlink: MavlinkOptions = field(default_factory=MavlinkOptions)
     law: LawParams = field(default_factory=LawParams)
 
     def vehicle(self, vehicle_id: str) -> VehicleConfig:
@@ -218,6 +229,7 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     "vehicles[].goal_m[]": (-1e5, 1e5, False),
     "vehicles[].origin_offset_m[]": (-1e5, 1e5, False),
     "vehicles[].target_system": (0, 255, False),
+    "vehicles[].target_component": (0, 255, False),
     "rates.setpoint_hz": (0.0, 1000.0, True),
     "rates.heartbeat_hz": (0.0, 100.0, True),
     "rates.position_hz": (0.0, 1000.0, False),  # 0: law.control_rate_hz
@@ -300,6 +312,22 @@ def check_range(key: str, value: float, marks: Marks) -> None:
     if not ok:
         left = "(" if lo_open else "["
         raise ConfigError(key, value, f"must be in {left}{lo:g}, {hi:g}]", marks.get(key))
+
+
+def load_signing_key(path: str, key: str = "mavlink.signing_key_file") -> bytes:
+    """The 32-byte MAVLink 2 signing secret from a file of 64 hex digits (whitespace ignored).
+    ConfigError naming the key and the file otherwise (the secret itself is never printed)."""
+    try:
+        text = Path(path).read_text(encoding="ascii").strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(key, path, f"cannot be read ({exc})") from None
+    try:
+        secret = bytes.fromhex("".join(text.split()))
+    except ValueError:
+        secret = b""
+    if len(secret) != 32:
+        raise ConfigError(key, path, "must hold the 32-byte secret as 64 hex digits")
+    return secret
 
 
 ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial")

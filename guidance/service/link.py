@@ -170,6 +170,21 @@ class Link(Protocol):
     def close(self) -> None: ...
 
 
+UDP_PRELOCK_PEERS = 4  # udpin before the autopilot is locked: answer this many senders at most
+
+
+def _refuse_unsigned(mav: Any, msg_id: int) -> bool:
+    """MAVLink 2 signing: no unsigned frame is accepted (pymavlink counts the refusals)."""
+    return False
+
+
+def _is_autopilot(msg: Any) -> bool:
+    return bool(
+        msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID
+        and msg.type not in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER)
+    )
+
+
 def autopilot_kind(code: int) -> Autopilot:
     if code == mavlink.MAV_AUTOPILOT_PX4:
         return "px4"
@@ -186,10 +201,27 @@ def autopilot_kind(code: int) -> Autopilot:
 class MavlinkLink:
     """pymavlink connection (``udpin:0.0.0.0:14540``, ``tcp:127.0.0.1:5760``, serial)."""
 
-    def __init__(self, url: str, target_system: int = 0, source_system: int = 0) -> None:
+    def __init__(
+        self,
+        url: str,
+        target_system: int = 0,
+        source_system: int = 0,
+        *,
+        target_component: int = 0,
+        signing_key: bytes | None = None,
+    ) -> None:
         self.url = url
         self._target_system = target_system
+        self._target_component = target_component
         self._source_system = source_system
+        self._signing_key = signing_key
+        self.flags: set[str] = set()  # link alarms for the status (second_autopilot)
+        self._other_autopilots: set[tuple[int, int]] = set()
+        # udpin: the autopilot's address, locked with its identity; datagrams from any other
+        # address are dropped (pymavlink's own udpin keeps every sender in a growing set and
+        # writes every packet to each of them)
+        self.udp_peer: tuple[str, int] | None = None
+        self._udp_last: tuple[str, int] | None = None
         self._conn: Any = None
         self._send_lock = threading.Lock()
         self._boot = time.monotonic()
@@ -241,6 +273,17 @@ class MavlinkLink:
             raise LinkError(f"{self.url}: cannot open MAVLink connection ({exc})") from None
         except Exception as exc:  # pymavlink raises bare Exception / SerialException for bad URLs
             raise LinkError(f"{self.url}: cannot open MAVLink connection ({exc})") from None
+        if self._signing_key is not None:
+            # MAVLink 2 signing: every frame we send is signed; an incoming frame unsigned or
+            # wrongly signed is refused by the parser (BAD_DATA, counted in dispatch). pymavlink
+            # starts in MAVLink 1 and replaces its codec (and so its signing state) at the first
+            # MAVLink 2 byte: switch to MAVLink 2 now, then set the key.
+            if self._conn.WIRE_PROTOCOL_VERSION != "2.0":
+                self._conn.auto_mavlink_version(b"\xfd")
+            self._conn.setup_signing(
+                self._signing_key, sign_outgoing=True, allow_unsigned_callback=_refuse_unsigned
+            )
+        self._guard_udp()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if cancel is not None and cancel.is_set():
@@ -253,29 +296,86 @@ class MavlinkLink:
             if msg is None or msg.get_type() != "HEARTBEAT":
                 continue
             sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
-            if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID or msg.type in (
-                mavlink.MAV_TYPE_GCS,
-                mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-            ):
+            if not _is_autopilot(msg):
                 continue
             if self._target_system and sysid != self._target_system:
                 continue
+            if self._target_component and compid != self._target_component:
+                continue
             self.info = AutopilotInfo(sysid, compid, autopilot_kind(msg.autopilot))
+            self._lock_udp_peer()
             first = self._on_heartbeat(msg)
             if first is not None:
                 self._pending.append(first)
             if not self._source_system:
                 self._conn.mav.srcSystem = sysid  # an onboard computer shares its vehicle's id
             log.info(
-                "autopilot %s sysid %d compid %d on %s",
+                "autopilot %s sysid %d compid %d on %s locked (%s%s%s)",
                 self.info.autopilot,
                 sysid,
                 compid,
                 self.url,
+                "from the config" if self._target_system else "first valid HEARTBEAT",
+                f", address {self.udp_peer[0]}:{self.udp_peer[1]}" if self.udp_peer else "",
+                ", signed" if self._signing_key is not None else "",
             )
             return self.info
+        refused = self._refused_text()
         self.close()
-        raise LinkError(f"{self.url}: no autopilot heartbeat within {timeout_s:g} s")
+        raise LinkError(f"{self.url}: no autopilot heartbeat within {timeout_s:g} s{refused}")
+
+    def _refused_text(self) -> str:
+        """What signing refused while we waited (a key mismatch looks like silence)."""
+        conn = self._conn
+        if self._signing_key is None or conn is None:
+            return ""
+        sg = conn.mav.signing
+        if not sg.reject_count:
+            return ""
+        return (f" ({sg.reject_count} frames refused by MAVLink 2 signing: "
+                f"{sg.badsig_count} wrongly signed, {sg.reject_count - sg.badsig_count} unsigned;"
+                " check mavlink.signing_key_file)")  # fmt: skip
+
+    def _guard_udp(self) -> None:
+        """udpin: replace pymavlink's ``recv`` by one that keeps one peer once it is locked."""
+        from pymavlink import mavutil
+
+        conn = self._conn
+        if not isinstance(conn, mavutil.mavudp) or not conn.udp_server:
+            return
+        port = conn.port
+
+        def recv(n: int | None = None) -> bytes | str:
+            try:
+                data, addr = port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+            except BlockingIOError:
+                return ""
+            except ConnectionRefusedError:
+                return ""
+            peer = self.udp_peer
+            if peer is not None:
+                if addr != peer:
+                    self.counters["udp_foreign"] += 1
+                    return ""
+            else:  # before the lock: answer the latest few senders only (the hello heartbeat)
+                conn.clients.add(addr)
+                conn.clients_last_alive[addr] = time.time()
+                while len(conn.clients) > UDP_PRELOCK_PEERS:
+                    oldest = min(conn.clients, key=lambda a: conn.clients_last_alive.get(a, 0.0))
+                    conn.clients.discard(oldest)
+                    conn.clients_last_alive.pop(oldest, None)
+            self._udp_last = addr
+            return data  # type: ignore[no-any-return]
+
+        conn.recv = recv
+
+    def _lock_udp_peer(self) -> None:
+        conn = self._conn
+        if self._udp_last is None or conn is None or not hasattr(conn, "clients"):
+            return
+        self.udp_peer = self._udp_last
+        conn.clients = {self.udp_peer}
+        conn.clients_last_alive = {self.udp_peer: time.time()}
 
     def close(self) -> None:
         conn, self._conn = self._conn, None
@@ -305,7 +405,7 @@ class MavlinkLink:
             else:
                 self.rx_t = time.perf_counter()
             return msg
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, mavlink.MAVError) as exc:
             self.counters["recv_error"] += 1
             log.debug("recv error on %s: %s", self.url, exc)
             time.sleep(min(timeout_s, 0.05))
@@ -331,14 +431,16 @@ class MavlinkLink:
         info = self.info
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
-            self.counters["bad_data"] += 1
+            if "signature" in str(getattr(msg, "reason", "")):
+                self._count_signing()
+            else:
+                self.counters["bad_data"] += 1
             return None
-        if (
-            info is None
-            or msg.get_srcSystem() != info.sysid
-            or (msg.get_srcComponent() != info.compid)
-        ):
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if info is None or src != (info.sysid, info.compid):
             self.counters["foreign"] += 1
+            if info is not None and mtype == "HEARTBEAT" and _is_autopilot(msg):
+                self._second_autopilot(src, msg)
             return None
         handler = self._dispatch.get(mtype)
         if handler is None:
@@ -353,6 +455,30 @@ class MavlinkLink:
 
     def _noop(self, msg: Any) -> Event | None:
         return None
+
+    def _count_signing(self) -> None:
+        """An incoming frame refused by MAVLink 2 signing: counted from the parser's own
+        counts (wrong signature or replayed timestamp; unsigned)."""
+        conn = self._conn
+        sg = conn.mav.signing if conn is not None else None
+        self.counters["signing_rejected"] += 1
+        if sg is not None:
+            self.counters["signing_bad_signature"] = sg.badsig_count
+            self.counters["signing_unsigned"] = max(sg.reject_count - sg.badsig_count, 0)
+
+    def _second_autopilot(self, src: tuple[int, int], msg: Any) -> None:
+        """Another autopilot identity on our link: an alarm (counted, flagged), never a switch;
+        its heartbeats (modes) are not ours."""
+        self.counters["second_autopilot"] += 1
+        self.flags.add("second_autopilot")
+        if src not in self._other_autopilots and len(self._other_autopilots) < 16:
+            self._other_autopilots.add(src)
+            assert self.info is not None
+            log.warning(
+                "%s: a second autopilot identity sysid %d compid %d (type %d) is heard; "
+                "ignored: we fly sysid %d compid %d",
+                self.url, src[0], src[1], int(msg.type), self.info.sysid, self.info.compid,
+            )  # fmt: skip
 
     def _on_heartbeat(self, msg: Any) -> Event | None:
         return Heartbeat(

@@ -255,6 +255,7 @@ class Service:
             out.add("setpoint_clamped")  # the latest setpoint sent was clamped by the envelope
         if self.fault is not None:
             out.add("internal_error")
+        out |= set(getattr(self.link, "flags", ()))  # link alarms: second_autopilot
         return out
 
     # ------------------------------------------------------------------------------------------

@@ -133,6 +133,9 @@ class SimConfig:
     zenoh_listen: tuple[str, ...] = ()
     zenoh_connect: tuple[str, ...] = ()
     fleet: str = "fleet"
+    # MAVLink 2 signing (PX4 MAV_SIGN_CFG / ArduPilot SIGNING key): the 32-byte secret as 64 hex
+    # digits; "" = unsigned. Set: every link signs and drops unsigned or wrongly signed frames.
+    signing_key: str = ""
     # Faults: vehicle index -> VehicleFaults (YAML mapping {0: {...}}); "all" faults every vehicle.
     faults: dict[str, VehicleFaults] = field(default_factory=dict)
 
@@ -176,6 +179,18 @@ class SimConfig:
             if key != "all" and not key.isdigit():
                 raise ConfigError(f"sim.faults.{key}", key, "must be a vehicle index or 'all'")
         stream_rates(self.streams)
+        self.signing_secret()
+
+    def signing_secret(self) -> bytes | None:
+        if not self.signing_key:
+            return None
+        try:
+            secret = bytes.fromhex(self.signing_key)
+        except ValueError:
+            secret = b""
+        if len(secret) != 32:
+            raise ConfigError("sim.signing_key", "<secret>", "must be 64 hex digits (32 bytes)")
+        return secret
 
     def faults_for(self, index: int) -> VehicleFaults:
         return self.faults.get(str(index), self.faults.get("all", VehicleFaults()))

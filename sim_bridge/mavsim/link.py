@@ -11,6 +11,7 @@ import heapq
 import logging
 import random
 import socket
+import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,10 +27,30 @@ MAX_DATAGRAM = 65535
 MAX_TCP_CLIENTS = 4
 
 
-def new_mav(sysid: int, compid: int = mavlink.MAV_COMP_ID_AUTOPILOT1) -> Any:
-    """A pymavlink MAVLink 2 codec (packing: seq per link; parsing: robust, never raises)."""
+SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps: 10 us units since 2015-01-01
+UNSIGNED_OK = frozenset({mavlink.MAVLINK_MSG_ID_RADIO_STATUS})  # as PX4 and ArduPilot accept
+
+
+def _accept_unsigned(mav: Any, msg_id: int) -> bool:
+    """With a key set, PX4 (MAV_SIGN_CFG) and ArduPilot accept only RADIO_STATUS unsigned."""
+    return msg_id in UNSIGNED_OK
+
+
+def new_mav(
+    sysid: int, compid: int = mavlink.MAV_COMP_ID_AUTOPILOT1, signing_key: bytes | None = None
+) -> Any:
+    """A pymavlink MAVLink 2 codec (packing: seq per link; parsing: robust, never raises).
+    With ``signing_key`` (32 bytes) it signs what it packs and its parser refuses frames
+    unsigned (RADIO_STATUS excepted) or wrongly signed, as the firmware does once a key is set."""
     m = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
     m.robust_parsing = True
+    if signing_key is not None:
+        if len(signing_key) != 32:
+            raise ValueError("a MAVLink 2 signing key is 32 bytes")
+        m.signing.secret_key = signing_key
+        m.signing.sign_outgoing = True
+        m.signing.allow_unsigned_callback = _accept_unsigned
+        m.signing.timestamp = int((max(time.time(), SIGNING_EPOCH_S) - SIGNING_EPOCH_S) * 1e5)
     return m
 
 
@@ -94,13 +115,15 @@ class LinkBase:
         streams: StreamSchedule,
         faults: LinkFaults,
         rng: random.Random,
+        signing_key: bytes | None = None,
     ) -> None:
         self.name = name
+        self.signing_key = signing_key
         self.kind = kind
         self.streams = streams
         self.faults = faults
         self.rng = rng
-        self.tx = new_mav(sysid)
+        self.tx = new_mav(sysid, signing_key=signing_key)
         self.stats: Counter[str] = Counter()
         self._delayed: list[tuple[float, int, bytes]] = []
         self._seq = 0
@@ -138,6 +161,10 @@ class LinkBase:
     def _write(self, data: bytes) -> None:
         raise NotImplementedError
 
+    def new_parser(self) -> Any:
+        """A parser for one peer (with this link's signing key, if any)."""
+        return new_mav(255, 190, self.signing_key)
+
     # --- inbound ---
     def deliver(self, data: bytes, parser: Any, now_s: float) -> None:
         """Parse bytes from one peer and hand each message to ``on_message``."""
@@ -156,7 +183,10 @@ class LinkBase:
             return
         for m in msgs:
             if m.get_type() == "BAD_DATA":
-                self.stats["malformed"] += 1
+                if "signature" in str(getattr(m, "reason", "")):
+                    self.stats["signing_rejected"] += 1  # unsigned or wrongly signed: dropped
+                else:
+                    self.stats["malformed"] += 1
                 continue
             self.stats["in_msgs"] += 1
             if self.on_message is not None:
@@ -169,8 +199,8 @@ class MemoryLink(LinkBase):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.sent: list[bytes] = []
-        self.parser = new_mav(255, 190)
-        self._rx = new_mav(255, 190)
+        self.parser = self.new_parser()
+        self._rx = self.new_parser()
 
     def _write(self, data: bytes) -> None:
         self.stats["out_pkts"] += 1
@@ -208,7 +238,7 @@ class UdpLink(LinkBase):
             raise OSError(exc.errno, f"{self.name}: cannot bind UDP {bind[0]}:{bind[1]}") from exc
         self.local = self.sock.getsockname()
         self.remote = remote
-        self.parser = new_mav(255, 190)
+        self.parser = self.new_parser()
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -268,7 +298,7 @@ class TcpServerLink(LinkBase):
             return None
         c.setblocking(False)
         c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.clients[c.fileno()] = (c, new_mav(255, 190))
+        self.clients[c.fileno()] = (c, self.new_parser())
         self.stats["tcp_accepted"] += 1
         return c
 

@@ -165,8 +165,9 @@ class SimServer:
         name = f"{v.id}/{kind}"
         rng = random.Random(self._rng.random())
         link: LinkBase
+        key = cfg.signing_secret()
         if self.transport == "memory":
-            link = MemoryLink(name, kind, v.sysid, streams, faults, rng)
+            link = MemoryLink(name, kind, v.sysid, streams, faults, rng, signing_key=key)
         elif cfg.dialect == "px4":
             if kind == "offboard":
                 lp = cfg.px4_offboard_local_base + i if cfg.px4_offboard_local_base else 0
@@ -183,6 +184,7 @@ class SimServer:
                 rng,
                 bind=(cfg.bind_host, lp),
                 remote=(cfg.remote_host, rp),
+                signing_key=key,
             )
             assert self._sel is not None
             self._sel.register(
@@ -199,8 +201,9 @@ class SimServer:
                 + (0 if kind == "offboard" else cfg.ap_gcs_offset)
             )
             tcp = TcpServerLink(
-                name, kind, v.sysid, streams, faults, rng, bind=(cfg.bind_host, port)
-            )
+                name, kind, v.sysid, streams, faults, rng, bind=(cfg.bind_host, port),
+                signing_key=key,
+            )  # fmt: skip
             assert self._sel is not None
             self._sel.register(tcp.sock, selectors.EVENT_READ, lambda s=tcp: self._accept(s))
             tcp.on_client_closed = self._unregister_fd
