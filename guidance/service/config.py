@@ -29,6 +29,7 @@ from ..params import LawParams
 from ..sensing import SENSING_MODELS
 from ..wire import WireError, check_chunk
 from .envelope import Limits
+from .neighbours import Gates
 
 
 @dataclass(frozen=True)
@@ -141,6 +142,12 @@ class NeighbourRule:
     forget_s: float = 60.0
     max_speed_mps: float = 20.0  # bound on any body's speed, for the uncertainty growth
     latency_s: float = 0.05  # assumed transport latency, for the eps_s check
+    # gates on receipt (docs/service.md, "Neighbour gates")
+    clock_skew_s: float = 1.0  # a state stamped further from now (future or past) is rejected
+    speed_margin_mps: float = 2.0  # over the class bound (vehicles: velocity_max + wind)
+    jump_slack_m: float = 5.0  # beyond the disc of reach since the held state of the same id
+    max_rate_hz: float = 200.0  # states per id per second (by their stamps)
+    max_bodies: int = 256  # ids held; the longest silent is evicted (flag neighbour_table_full)
 
 
 @dataclass(frozen=True)
@@ -201,6 +208,21 @@ class ServiceConfig:
     def position_hz(self) -> float:
         return self.rates.position_hz or self.law.control_rate_hz
 
+    def neighbour_gates(self) -> Gates:
+        """The gates on received neighbour states (``neighbours.Gates``), from the config."""
+        n, law, g = self.neighbours, self.law, self.fleet.geofence
+        R = law.R_c
+        return Gates(
+            clock_skew_s=n.clock_skew_s,
+            vehicle_speed_mps=law.velocity_max + math.hypot(*law.w_av_vec) + law.delta_w
+            + n.speed_margin_mps,
+            obstacle_speed_mps=n.max_speed_mps + n.speed_margin_mps,
+            fence_m=(g.north_min_m - R, g.north_max_m + R, g.east_min_m - R, g.east_max_m + R),
+            jump_slack_m=n.jump_slack_m,
+            max_rate_hz=n.max_rate_hz,
+            max_bodies=n.max_bodies,
+        )  # fmt: skip
+
     def envelope_limits(self, vehicle_id: str) -> Limits:
         """The setpoint envelope of one vehicle (its altitude band), defaults filled in."""
         e, w = self.envelope, self.law.w_av_vec
@@ -255,6 +277,11 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     "neighbours.forget_s": (0.0, 86400.0, True),
     "neighbours.max_speed_mps": (0.0, 1000.0, True),
     "neighbours.latency_s": (0.0, 10.0, True),
+    "neighbours.clock_skew_s": (0.0, 3600.0, True),
+    "neighbours.speed_margin_mps": (0.0, 100.0, False),
+    "neighbours.jump_slack_m": (0.0, 1e5, False),
+    "neighbours.max_rate_hz": (0.0, 10000.0, True),
+    "neighbours.max_bodies": (1, 100000, False),
     "sensing.pos_bound_m": (0.0, INF, False),
     "sensing.vel_bound_mps": (0.0, INF, False),
     "sensing.seed": (0, 2**32 - 1, False),

@@ -60,6 +60,7 @@ class TickLoop:
             None
             if sens.model == "none"
             else SensingError(sens.model, sens.pos_bound_m, sens.vel_bound_mps, 1, 0, sens.seed),
+            cfg.neighbour_gates(),
         )
         self.controller: Controller | None = None
         self.first_sample: PositionSample | None = None  # before the controller exists

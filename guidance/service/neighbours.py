@@ -13,6 +13,16 @@ lock. The control tick calls ``snapshot(self_pos, now)`` which applies the stale
                      vehicle brakes and reports (``lost_near``); else it is ignored for now
     age >  forget_s  forgotten (dropped, logged): an operator-level timeout for a dead body
 
+Gates on receipt (``Gates``; each rejection counted ``gate_<name>``, docs/service.md): the stamp
+within ``clock_skew_s`` of now (a state stamped in the future would win "latest" for ever), the
+speed within the body's class bound (vehicles: velocity limit + wind; obstacles: the obstacle
+bound), the position within the fence + R_c, the move since the held state of the same id
+physically possible (its disc of reach grows with the time between the stamps), at most
+``max_rate_hz`` states per id (by stamp), at most ``max_bodies`` ids (the longest silent is
+evicted, counted, flagged). A rejected state never removes a body: the held state stays and ages
+through the staleness rule, so a body that sends only bad data becomes stale, then lost, and
+the vehicle brakes if it could be near (the worst case the bounds allow).
+
 Then: its own id is dropped, bodies beyond R_c are gated out, injected bounded error
 (``guidance.sensing.SensingError``, <= eps_s) is added, and the arrays for ``guidance.law``
 come back.
@@ -31,7 +41,7 @@ from numpy.typing import NDArray
 
 from ..law import Neighbours
 from ..sensing import SensingError
-from ..wire import NeighbourState, WireError
+from ..wire import KIND_VEHICLE, NeighbourState, WireError
 
 log = logging.getLogger(__name__)
 F64 = NDArray[np.float64]
@@ -43,6 +53,21 @@ class StaleRule:
     hold_s: float = 2.0
     forget_s: float = 60.0
     max_speed_mps: float = 20.0
+
+
+@dataclass(frozen=True)
+class Gates:
+    """What a neighbour state must satisfy to enter the table (docs/service.md, "Gates").
+
+    (The defaults gate nothing; the service builds its gates from the config, ``TickLoop``.)"""
+
+    clock_skew_s: float = math.inf  # |stamp - now| bound, future and past [s]
+    vehicle_speed_mps: float = math.inf  # a vehicle's speed bound (velocity limit + wind + margin)
+    obstacle_speed_mps: float = math.inf  # an obstacle's speed bound (+ margin)
+    fence_m: tuple[float, float, float, float] = (-math.inf, math.inf, -math.inf, math.inf)
+    jump_slack_m: float = math.inf  # allowed beyond the disc of reach since the held state [m]
+    max_rate_hz: float = math.inf  # states per id per second of its own stamps
+    max_bodies: int = 1 << 30  # ids held; the longest silent is evicted beyond
 
 
 @dataclass(frozen=True)
@@ -66,8 +91,11 @@ class NeighbourTable:
         R_c: float,
         rule: StaleRule,
         sensing: SensingError | None = None,
+        gates: Gates | None = None,
     ) -> None:
         self.own_id = own_id
+        self.gates = gates if gates is not None else Gates()
+        self.flags: set[str] = set()  # table_full while evictions happen
         self.R_c = R_c
         self.rule = rule
         self.sensing = sensing
@@ -94,6 +122,10 @@ class NeighbourTable:
         if st.id == self.own_id:
             self.counters["own"] += 1
             return
+        why = self._gate_alone(st, now_s)
+        if why is not None:
+            self._reject(why, st)
+            return
         with self._lock:
             row = self._rows.get(st.id)
             if row is not None:
@@ -101,7 +133,13 @@ class NeighbourTable:
                 if st.stamp_s < stamp or (st.stamp_s == stamp and st.seq <= seq):
                     self.counters["old"] += 1
                     return
+                why = self._gate_against(st, self._data[row])
+                if why is not None:
+                    self._reject(why, st)
+                    return
             else:
+                if len(self._ids) >= self.gates.max_bodies:
+                    self._evict_longest_silent(now_s)
                 row = len(self._ids)
                 if row == self._data.shape[0]:
                     self._data = np.concatenate([self._data, np.zeros_like(self._data)])
@@ -117,6 +155,62 @@ class NeighbourTable:
                 st.seq,
             )
         self.counters["accepted"] += 1
+
+    def _gate_alone(self, st: NeighbourState, now_s: float) -> str | None:
+        """The gates that need no history: stamp, speed, position."""
+        g = self.gates
+        if st.stamp_s > now_s + g.clock_skew_s:
+            return "future"
+        if st.stamp_s < now_s - g.clock_skew_s:
+            return "past"
+        bound = g.vehicle_speed_mps if st.kind == KIND_VEHICLE else g.obstacle_speed_mps
+        if math.hypot(st.vn_mps, st.ve_mps) > bound:
+            return "speed"
+        n0, n1, e0, e1 = g.fence_m
+        if not (n0 <= st.north_m <= n1 and e0 <= st.east_m <= e1):
+            return "outside"
+        return None
+
+    def _gate_against(self, st: NeighbourState, held: F64) -> str | None:
+        """The gates against the held state of the same id: rate (by stamp) and reach."""
+        g = self.gates
+        dt = st.stamp_s - float(held[4])
+        if dt < 1.0 / g.max_rate_hz:
+            return "rate"
+        bound = g.vehicle_speed_mps if st.kind == KIND_VEHICLE else g.obstacle_speed_mps
+        pn = float(held[0]) + float(held[2]) * dt
+        pe = float(held[1]) + float(held[3]) * dt
+        if math.hypot(st.north_m - pn, st.east_m - pe) > bound * dt + g.jump_slack_m:
+            return "jump"
+        return None
+
+    def _reject(self, why: str, st: NeighbourState) -> None:
+        """Counted; logged at the first and then every 100th of each kind. The held state of
+        the id (if any) stays and ages through the staleness rule."""
+        key = f"gate_{why}"
+        self.counters[key] += 1
+        n = self.counters[key]
+        if n <= 3 or n % 100 == 0:
+            log.warning("neighbour state of %s rejected by the %s gate (%d so far): %s",
+                        st.id, why, n, st)  # fmt: skip
+
+    def _evict_longest_silent(self, now_s: float) -> None:
+        """The table is full: the id heard last the longest ago goes (caller holds the lock)."""
+        n = len(self._ids)
+        i = int(np.argmin(self._data[:n, 5]))
+        vid = self._ids[i]
+        last = n - 1
+        self._data[i] = self._data[last]
+        moved = self._ids[last]
+        self._ids[i] = moved
+        self._rows[moved] = i
+        self._ids.pop()
+        del self._rows[vid]
+        self.counters["evicted"] += 1
+        if "table_full" not in self.flags:
+            log.warning("neighbour table full (%d ids): evicting the longest silent (%s)",
+                        self.gates.max_bodies, vid)  # fmt: skip
+        self.flags.add("table_full")
 
     # -- control side ---------------------------------------------------------------------------
     def snapshot(self, self_pos_m: tuple[float, float], now_s: float) -> Snapshot:

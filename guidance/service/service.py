@@ -256,6 +256,7 @@ class Service:
         if self.fault is not None:
             out.add("internal_error")
         out |= set(getattr(self.link, "flags", ()))  # link alarms: second_autopilot
+        out |= {f"neighbour_{f}" for f in self.loop.table.flags}  # neighbour_table_full
         return out
 
     # ------------------------------------------------------------------------------------------
