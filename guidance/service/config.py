@@ -52,12 +52,31 @@ class Geofence:
     north_max_m: float = 1000.0
     east_min_m: float = -1000.0
     east_max_m: float = 1000.0
+    # on the actual position: more than margin_m outside, the vehicle is flown back inside
+    # (``return``: the law's goal becomes the nearest point margin_m inside, collision avoidance
+    # on) or handed to the autopilot's hold (``hold``); flag ``outside_geofence``
+    margin_m: float = 5.0
+    breach_action: Literal["return", "hold"] = "return"
 
     def contains(self, north_m: float, east_m: float) -> bool:
         return (
             self.north_min_m <= north_m <= self.north_max_m
             and self.east_min_m <= east_m <= self.east_max_m
         )
+
+    def outside_m(self, north_m: float, east_m: float) -> float:
+        """Distance [m] from the point to the fence; 0 inside."""
+        dn = max(self.north_min_m - north_m, 0.0, north_m - self.north_max_m)
+        de = max(self.east_min_m - east_m, 0.0, east_m - self.east_max_m)
+        return math.hypot(dn, de)
+
+    def return_point(self, north_m: float, east_m: float) -> tuple[float, float]:
+        """The nearest point of the fence shrunk by margin_m (its centre line if too small)."""
+        m_n = min(self.margin_m, 0.5 * (self.north_max_m - self.north_min_m))
+        m_e = min(self.margin_m, 0.5 * (self.east_max_m - self.east_min_m))
+        n = min(max(north_m, self.north_min_m + m_n), self.north_max_m - m_n)
+        e = min(max(east_m, self.east_min_m + m_e), self.east_max_m - m_e)
+        return n, e
 
 
 @dataclass(frozen=True)
@@ -247,6 +266,7 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     "fleet.geofence.north_max_m": (-1e5, 1e5, False),
     "fleet.geofence.east_min_m": (-1e5, 1e5, False),
     "fleet.geofence.east_max_m": (-1e5, 1e5, False),
+    "fleet.geofence.margin_m": (0.0, 1e4, False),
     "vehicles[].altitude_m": (0.0, 10000.0, True),
     "vehicles[].goal_m[]": (-1e5, 1e5, False),
     "vehicles[].origin_offset_m[]": (-1e5, 1e5, False),

@@ -9,6 +9,7 @@ the record row. Whether the tick commands (``active``) is the session's to say.
 from __future__ import annotations
 
 import logging
+import math
 from collections import Counter, deque
 from collections.abc import Callable
 
@@ -72,6 +73,10 @@ class TickLoop:
         self.counters: Counter[str] = Counter()
         self._seq = 0
         self._reported_lost: set[str] = set()
+        # geofence on the actual position (docs/service.md, "Geofence")
+        self.goal_m: tuple[float, float] | None = None  # the accepted goal (api.Goals')
+        self.fence_breach = False
+        self.hold_request: str | None = None  # for the main thread: hand over to hold, why
 
     def on_state(self, key: str, payload: bytes) -> None:
         """A neighbour's state from the bus: stored, latest wins (neighbours.py)."""
@@ -104,6 +109,7 @@ class TickLoop:
             return
         if self.bus is not None:
             self.bus.poll()  # neighbour states waiting since the last tick (bus.py)
+        self._geofence(ctl, s)
         res = ctl.tick(s, self._neighbours_at, active, self.brake_requested)
         if res is None:
             return
@@ -148,6 +154,42 @@ class TickLoop:
                 self.record.close()
             except (OSError, ValueError) as exc:
                 self.record_failed(exc)
+
+    def set_goal(self, goal_m: tuple[float, float]) -> None:
+        """The accepted goal; while the vehicle is outside the fence it waits for the return."""
+        self.goal_m = goal_m
+        if self.controller is not None and not self.fence_breach:
+            self.controller.goal_m = goal_m
+
+    def _geofence(self, ctl: Controller, s: PositionSample) -> None:
+        """The fence on the measured position: more than margin_m outside -> fly back (the
+        law's goal becomes the nearest point margin_m inside, so collision avoidance stays on)
+        or ask the main thread for hold; inside the fence again -> the accepted goal."""
+        g = self.cfg.fleet.geofence
+        n, e, _ = ctl.to_fleet(s)
+        if not (math.isfinite(n) and math.isfinite(e)):
+            return
+        out = g.outside_m(n, e)
+        if not self.fence_breach and out > g.margin_m:
+            self.fence_breach = True
+            self.flags.add("outside_geofence")
+            self.counters["geofence_breach"] += 1
+            if self.goal_m is None:
+                self.goal_m = ctl.goal_m
+            log.warning("%s: %.1f m outside the geofence at (%.1f, %.1f): %s", self.id, out, n,
+                        e, "flying back inside" if g.breach_action == "return" else "hold")  # fmt: skip
+            if g.breach_action == "hold":
+                self.hold_request = f"{out:.1f} m outside the geofence"
+        elif self.fence_breach and out == 0.0:
+            self.fence_breach = False
+            self.flags.discard("outside_geofence")
+            log.info("%s: inside the geofence again", self.id)
+            if self.goal_m is not None:
+                ctl.goal_m = self.goal_m
+        if self.fence_breach:
+            self.counters["geofence_ticks"] += 1
+            if g.breach_action == "return":
+                ctl.goal_m = g.return_point(n, e)
 
     def _publish_state(self, r: TickResult) -> None:
         if self.bus is None:

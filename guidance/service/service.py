@@ -176,8 +176,7 @@ class Service:
         return ok, reason
 
     def _goal_changed(self) -> None:
-        if self.loop.controller is not None:
-            self.loop.controller.goal_m = self.goals.goal_m
+        self.loop.set_goal(self.goals.goal_m)
         self._announce_goal()
 
     def _announce_goal(self) -> None:
@@ -287,6 +286,7 @@ class Service:
             t.sample_s,
             mask,
         )
+        self.loop.goal_m = self.goals.goal_m
         if self.bus is not None:
             f = self.cfg.fleet.name
             self.bus.subscribe(state_wildcard(f), self.loop.on_state, polled=True)
@@ -342,6 +342,12 @@ class Service:
                     self._handle(cmd)
                 if self.auto_engage and "waiting_for_arm" in s.flags and s.armed and not s.active:
                     s.engage()
+                why = self.loop.hold_request
+                if why is not None:
+                    self.loop.hold_request = None
+                    log.error("%s: %s: handing the vehicle to hold (geofence.breach_action)",
+                              self.id, why)  # fmt: skip
+                    s.hold()
                 if self.bus is not None and self.clock() - s.health.last_sample_s > IDLE_POLL_S:
                     self.bus.poll()  # no ticks polling: keep the neighbour table current
                 s.check_health()
