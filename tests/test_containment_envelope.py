@@ -111,10 +111,11 @@ def test_streamer_sends_only_clamped_setpoints_and_counts() -> None:
 # ----------------------------------------------------------------------------------------------
 
 
-def _fleet_yaml(tmp_path: Path, goal: tuple[float, float]) -> Path:
+def _fleet_yaml(tmp_path: Path, goal: tuple[float, float], gate: bool = True) -> Path:
     cfg = yaml.safe_load((ROOT / "config" / "fleet-example.yaml").read_text())
     cfg["vehicles"] = [{"id": "v0", "altitude_m": 6.0, "goal_m": list(goal)}]
     cfg["records"] = {"dir": ""}
+    cfg["position_gate"] = {"enabled": gate}
     cfg["fleet"]["geofence"] = {
         "north_min_m": -5000, "north_max_m": 5000, "east_min_m": -5000, "east_max_m": 5000,
     }  # fmt: skip
@@ -172,7 +173,10 @@ def test_spoofed_position_never_yields_a_setpoint_beyond_velocity_max(tmp_path: 
             accept(msg, t_s)
 
         v.accept_setpoint = spy  # type: ignore[method-assign]
-        proc = service(_fleet_yaml(tmp_path, goal), sim.endpoints()[0]["offboard"], "--arm-takeoff")
+        # the innovation gate off: the glitched samples reach the observer (the gate is tested in
+        # test_containment_position.py); the envelope alone must hold the setpoints
+        cfg = _fleet_yaml(tmp_path, goal, gate=False)
+        proc = service(cfg, sim.endpoints()[0]["offboard"], "--arm-takeoff")
         try:
             wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
             wait_until(lambda: v.t_s > 31.0, 40, "past the glitches")

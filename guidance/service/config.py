@@ -28,6 +28,7 @@ from ..geo import GeoPoint
 from ..params import LawParams
 from ..sensing import SENSING_MODELS
 from ..wire import WireError, check_chunk
+from .controller import PositionGate
 from .envelope import Limits
 from .neighbours import Gates
 
@@ -152,6 +153,19 @@ class Envelope:
 
 
 @dataclass(frozen=True)
+class PositionGateOptions:
+    """Innovation gate on the own LOCAL_POSITION_NED (controller.PositionGate): a sample beyond
+    the disc the vehicle can have reached since the last accepted one (ground speed bound
+    law.velocity_max + |law.w_av| + law.delta_w + speed_margin_mps, times dt, plus slack_m) is
+    rejected; rejections for unreliable_s: the own position is unreliable -> hold."""
+
+    enabled: bool = True
+    speed_margin_mps: float = 2.0
+    slack_m: float = 5.0
+    unreliable_s: float = 0.3  # < timeouts.sample_s (a longer gap restarts the observer)
+
+
+@dataclass(frozen=True)
 class NeighbourRule:
     """Staleness rule (docs/service.md): fresh <= stale_s; inflated <= hold_s; beyond: brake if
     it could be within R_c; forgotten after forget_s."""
@@ -214,6 +228,7 @@ class ServiceConfig:
     link: LinkOptions = field(default_factory=LinkOptions)
     envelope: Envelope = field(default_factory=Envelope)
     mavlink: MavlinkOptions = field(default_factory=MavlinkOptions)
+    position_gate: PositionGateOptions = field(default_factory=PositionGateOptions)
     law: LawParams = field(default_factory=LawParams)
 
     def vehicle(self, vehicle_id: str) -> VehicleConfig:
@@ -240,6 +255,17 @@ class ServiceConfig:
             jump_slack_m=n.jump_slack_m,
             max_rate_hz=n.max_rate_hz,
             max_bodies=n.max_bodies,
+        )  # fmt: skip
+
+    def position_gate_bounds(self) -> PositionGate:
+        p, law = self.position_gate, self.law
+        if not p.enabled:
+            return PositionGate()
+        return PositionGate(
+            speed_mps=law.velocity_max + math.hypot(*law.w_av_vec) + law.delta_w
+            + p.speed_margin_mps,
+            slack_m=p.slack_m,
+            unreliable_s=p.unreliable_s,
         )  # fmt: skip
 
     def envelope_limits(self, vehicle_id: str) -> Limits:
@@ -297,6 +323,9 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     "neighbours.forget_s": (0.0, 86400.0, True),
     "neighbours.max_speed_mps": (0.0, 1000.0, True),
     "neighbours.latency_s": (0.0, 10.0, True),
+    "position_gate.speed_margin_mps": (0.0, 100.0, False),
+    "position_gate.slack_m": (0.0, 1e4, False),
+    "position_gate.unreliable_s": (0.0, 60.0, True),
     "neighbours.clock_skew_s": (0.0, 3600.0, True),
     "neighbours.speed_margin_mps": (0.0, 100.0, False),
     "neighbours.jump_slack_m": (0.0, 1e5, False),
@@ -442,6 +471,14 @@ def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
         for i, ep in enumerate(getattr(cfg.zenoh, section)):
             k = f"zenoh.{section}[{i}]"
             check_endpoint(k, ep, marks.get(k, marks.get(f"zenoh.{section}")))
+    if cfg.position_gate.unreliable_s >= cfg.timeouts.sample_s:
+        raise ConfigError(
+            "position_gate.unreliable_s",
+            cfg.position_gate.unreliable_s,
+            f"must be < timeouts.sample_s = {cfg.timeouts.sample_s:g} (a longer gap restarts "
+            "the observer before the own position is declared unreliable)",
+            marks.get("position_gate.unreliable_s", marks.get("timeouts.sample_s")),
+        )
     n = cfg.neighbours
     if not n.stale_s <= n.hold_s <= n.forget_s:
         raise ConfigError(

@@ -59,6 +59,17 @@ class TickResult:
     dt_s: float
 
 
+@dataclass(frozen=True)
+class PositionGate:
+    """Innovation gate on the own position (defaults: off). ``speed_mps``: the ground speed
+    bound (velocity limit + wind + margin); ``slack_m``: estimator noise; ``unreliable_s``: a
+    run of rejections this long means the own position is unreliable."""
+
+    speed_mps: float = math.inf
+    slack_m: float = math.inf
+    unreliable_s: float = math.inf
+
+
 def _t2(a: F64) -> tuple[float, float]:
     return float(a[0]), float(a[1])
 
@@ -76,6 +87,7 @@ class Controller:
         alt_max_mps: float = 2.0,
         gap_s: float = 0.5,
         type_mask: int = TYPE_MASK_VEL_ACCEL,
+        gate: PositionGate | None = None,
     ) -> None:
         self.law = law
         self.goal_m = goal_m
@@ -89,6 +101,10 @@ class Controller:
         self.memory = ControlMemory.initial(1)
         self.last_ms: int | None = None
         self.counters: Counter[str] = Counter()
+        self.gate = gate if gate is not None else PositionGate()
+        self._last_ne: tuple[float, float] | None = None  # last accepted sample (local frame)
+        self._reject_since_ms: int | None = None  # first of the current run of rejections
+        self.unreliable = False  # rejections persisted longer than gate.unreliable_s
 
     def to_fleet(self, s: PositionSample) -> tuple[float, float, float]:
         on, oe, od = self.offset_ned_m
@@ -121,7 +137,27 @@ class Controller:
         if dt > self.gap_s:
             self.counters["gap_restart"] += 1
             return 0.0
+        if not self._reachable(s, dt):
+            return None
         return dt
+
+    def _reachable(self, s: PositionSample, dt: float) -> bool:
+        """Innovation gate: the sample must lie within the disc the vehicle can have reached
+        since the last accepted one (speed bound x dt + slack). A run of rejections longer
+        than ``gate.unreliable_s`` marks the own position unreliable (the loop asks for hold)."""
+        g, prev = self.gate, self._last_ne
+        if prev is None or math.hypot(s.north_m - prev[0], s.east_m - prev[1]) <= (
+            g.speed_mps * dt + g.slack_m
+        ):
+            self._reject_since_ms = None
+            self.unreliable = False
+            return True
+        self.counters["gate_jump"] += 1
+        if self._reject_since_ms is None:
+            self._reject_since_ms = s.time_boot_ms
+        elif (s.time_boot_ms - self._reject_since_ms) / 1000.0 >= g.unreliable_s:
+            self.unreliable = True
+        return False
 
     def tick(
         self,
@@ -136,6 +172,7 @@ class Controller:
         if dt is None:
             return None
         self.last_ms = s.time_boot_ms
+        self._last_ne = (s.north_m, s.east_m)
         n, e, d = self.to_fleet(s)
         y = np.array([[n, e]])
         flags = 0

@@ -111,6 +111,16 @@ class TickLoop:
             self.bus.poll()  # neighbour states waiting since the last tick (bus.py)
         self._geofence(ctl, s)
         res = ctl.tick(s, self._neighbours_at, active, self.brake_requested)
+        if ctl.unreliable and "position_unreliable" not in self.flags:
+            self.flags.add("position_unreliable")
+            self.counters["position_unreliable"] += 1
+            n = ctl.counters["gate_jump"]
+            log.error("%s: own position unreliable: LOCAL_POSITION_NED jumps beyond reach for "
+                      ">= %g s (%d samples rejected)", self.id, ctl.gate.unreliable_s, n)  # fmt: skip
+            if active:
+                self.hold_request = "own position unreliable (samples.gate_jump)"
+        elif not ctl.unreliable and res is not None:
+            self.flags.discard("position_unreliable")
         if res is None:
             return
         if self.streamer.streaming and self.streamer.submit(res.setpoint) and s.rx_t > 0.0:

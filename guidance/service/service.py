@@ -285,6 +285,7 @@ class Service:
             self.cfg.altitude.max_speed_mps,
             t.sample_s,
             mask,
+            self.cfg.position_gate_bounds(),
         )
         self.loop.goal_m = self.goals.goal_m
         if self.bus is not None:
@@ -345,8 +346,7 @@ class Service:
                 why = self.loop.hold_request
                 if why is not None:
                     self.loop.hold_request = None
-                    log.error("%s: %s: handing the vehicle to hold (geofence.breach_action)",
-                              self.id, why)  # fmt: skip
+                    log.error("%s: %s: handing the vehicle to hold", self.id, why)
                     s.hold()
                 if self.bus is not None and self.clock() - s.health.last_sample_s > IDLE_POLL_S:
                     self.bus.poll()  # no ticks polling: keep the neighbour table current
