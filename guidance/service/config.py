@@ -153,6 +153,17 @@ class Envelope:
 
 
 @dataclass(frozen=True)
+class Failsafe:
+    """The autopilot's own action when our setpoints stop (docs/service.md, "Failsafe check").
+    PX4: COM_OBL_RC_ACT read at setup; Return (3), Terminate (6) or Disarm (7) fly blind across
+    the fleet: ``set_hold`` writes 5 (Hold), ``refuse`` ends the setup (exit 7), ``accept``
+    only warns. ArduPilot's GUID_TIMEOUT stops the vehicle (nothing to check)."""
+
+    offboard_loss: Literal["set_hold", "refuse", "accept"] = "set_hold"
+    param_s: float = 3.0  # wait this long for a PARAM_VALUE
+
+
+@dataclass(frozen=True)
 class PositionGateOptions:
     """Innovation gate on the own LOCAL_POSITION_NED (controller.PositionGate): a sample beyond
     the disc the vehicle can have reached since the last accepted one (ground speed bound
@@ -229,6 +240,7 @@ class ServiceConfig:
     envelope: Envelope = field(default_factory=Envelope)
     mavlink: MavlinkOptions = field(default_factory=MavlinkOptions)
     position_gate: PositionGateOptions = field(default_factory=PositionGateOptions)
+    failsafe: Failsafe = field(default_factory=Failsafe)
     law: LawParams = field(default_factory=LawParams)
 
     def vehicle(self, vehicle_id: str) -> VehicleConfig:
@@ -323,6 +335,7 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     "neighbours.forget_s": (0.0, 86400.0, True),
     "neighbours.max_speed_mps": (0.0, 1000.0, True),
     "neighbours.latency_s": (0.0, 10.0, True),
+    "failsafe.param_s": (0.0, 60.0, True),
     "position_gate.speed_margin_mps": (0.0, 100.0, False),
     "position_gate.slack_m": (0.0, 1e4, False),
     "position_gate.unreliable_s": (0.0, 60.0, True),

@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import select
+import struct
 import threading
 import time
 from collections import Counter
@@ -109,7 +110,15 @@ class CommandAck:
     result: int
 
 
-Event = PositionSample | Heartbeat | Origin | Version | CommandAck
+@dataclass(frozen=True)
+class ParamValue:
+    """PARAM_VALUE: an autopilot parameter (PX4's INT32 decoded from its bytewise float)."""
+
+    name: str
+    value: float
+
+
+Event = PositionSample | Heartbeat | Origin | Version | CommandAck | ParamValue
 
 
 @dataclass(frozen=True)
@@ -166,6 +175,10 @@ class Link(Protocol):
     def request_message(self, msg_id: int) -> None: ...
 
     def set_message_interval(self, msg_id: int, rate_hz: float) -> None: ...
+
+    def request_param(self, name: str) -> None: ...
+
+    def set_param(self, name: str, value: float, integer: bool) -> None: ...
 
     def close(self) -> None: ...
 
@@ -238,6 +251,7 @@ class MavlinkLink:
             "AUTOPILOT_VERSION": self._on_version,
             "COMMAND_ACK": self._on_ack,
             "STATUSTEXT": self._on_statustext,
+            "PARAM_VALUE": self._on_param_value,
         }
         for ignored in (
             "ATTITUDE",
@@ -252,7 +266,6 @@ class MavlinkLink:
             "BATTERY_STATUS",
             "TIMESYNC",
             "SYSTEM_TIME",
-            "PARAM_VALUE",
             "BAD_DATA",
         ):
             self._dispatch[ignored] = self._noop
@@ -515,6 +528,13 @@ class MavlinkLink:
     def _on_ack(self, msg: Any) -> Event | None:
         return CommandAck(int(msg.command), int(msg.result))
 
+    def _on_param_value(self, msg: Any) -> Event | None:
+        value = float(msg.param_value)
+        info = self.info
+        if msg.param_type == mavlink.MAV_PARAM_TYPE_INT32 and info and info.autopilot == "px4":
+            value = float(struct.unpack("<i", struct.pack("<f", value))[0])  # bytewise
+        return ParamValue(str(msg.param_id).rstrip("\x00"), value)
+
     def _on_statustext(self, msg: Any) -> Event | None:
         log.info("autopilot says: %s", msg.text)
         return None
@@ -606,3 +626,17 @@ class MavlinkLink:
 
     def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
         self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / rate_hz)
+
+    def request_param(self, name: str) -> None:
+        ts, tc = self._target()
+        self._send(lambda mav: mav.param_request_read_send(ts, tc, name.encode(), -1))
+
+    def set_param(self, name: str, value: float, integer: bool) -> None:
+        """PARAM_SET; an integer goes as INT32 (bytewise in the float for PX4)."""
+        ts, tc = self._target()
+        assert self.info is not None
+        ptype = mavlink.MAV_PARAM_TYPE_INT32 if integer else mavlink.MAV_PARAM_TYPE_REAL32
+        wire = value
+        if integer and self.info.autopilot == "px4":
+            wire = float(struct.unpack("<f", struct.pack("<i", int(value)))[0])
+        self._send(lambda mav: mav.param_set_send(ts, tc, name.encode(), wire, ptype))

@@ -31,7 +31,17 @@ from . import api
 from .bus import Bus, cmd_key, goal_wildcard
 from .config import ServiceConfig
 from .controller import Controller
-from .link import BRAKE, CommandAck, Event, Heartbeat, Link, Origin, PositionSample, Version
+from .link import (
+    BRAKE,
+    CommandAck,
+    Event,
+    Heartbeat,
+    Link,
+    Origin,
+    ParamValue,
+    PositionSample,
+    Version,
+)
 from .loop import TickLoop
 from .modes import mode_name
 from .records import RunRecord
@@ -159,6 +169,8 @@ class Service:
                 self.session.on_origin(ev)
             elif isinstance(ev, Version):
                 self.session.version = ev.triple
+            elif isinstance(ev, ParamValue):
+                self.session.on_param(ev)
             elif isinstance(ev, CommandAck):
                 self.counters[f"ack:{ev.command}:{ev.result}"] += 1
         except (ValueError, ArithmeticError, GuidanceError) as exc:

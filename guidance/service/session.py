@@ -23,13 +23,17 @@ from pymavlink.dialects.v20 import common as mavlink
 from ..errors import GuidanceError
 from ..geo import origin_offset_ned
 from .config import ServiceConfig
-from .link import TYPE_MASK_VEL_ACCEL, TYPE_MASK_VEL_ONLY, Heartbeat, Link, Origin
+from .link import TYPE_MASK_VEL_ACCEL, TYPE_MASK_VEL_ONLY, Heartbeat, Link, Origin, ParamValue
 from .modes import Autopilot, engage_mode, hold_mode, is_engaged, mode_name, same_mode
 from .streamer import Streamer
 
 log = logging.getLogger(__name__)
 
 RETRY_S = 1.0  # setup: re-request the streams / origin this often until they come
+PARAM_RETRY_S = 0.5  # PARAM_REQUEST_READ re-sent this often until PARAM_VALUE comes
+# PX4 COM_OBL_RC_ACT (offboard loss, no RC) values that fly blind across a fleet
+PX4_OBL_UNSAFE = {3: "Return", 6: "Terminate", 7: "Disarm"}
+PX4_OBL_HOLD = 5
 MODE_TRIES = 3  # DO_SET_MODE sent this many times within timeouts.mode_ack_s
 
 
@@ -90,6 +94,7 @@ class AutopilotSession:
         self.version: tuple[int, int, int] | None = None
         self.origin: Origin | None = None
         self.offset_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.params: dict[str, float] = {}
 
     @property
     def active(self) -> bool:
@@ -125,6 +130,9 @@ class AutopilotSession:
             if self.origin is None:
                 log.info("%s local origin from %s: %s", self.id, o.source, o.point)
             self.origin = o
+
+    def on_param(self, p: ParamValue) -> None:
+        self.params[p.name] = p.value
 
     def on_sample_seen(self) -> None:
         self.health.last_sample_s = self.clock()
@@ -193,10 +201,54 @@ class AutopilotSession:
         if self.autopilot == "ardupilot":
             self.wait(lambda: self.version is not None, t.version_s)
         self.offset_ned_m = offset
+        self.check_failsafe()
         mask = self.type_mask()
         log.info("%s: %s %s, origin offset (%.2f, %.2f, %.2f) m, type_mask %d", self.id,
                  self.autopilot, self.version, *offset, mask)  # fmt: skip
         return mask
+
+    def read_param(self, name: str) -> float | None:
+        """PARAM_REQUEST_READ until PARAM_VALUE comes (``failsafe.param_s``); None if not."""
+        self.params.pop(name, None)
+        deadline = self.clock() + self.cfg.failsafe.param_s
+        while self.clock() < deadline and not self.stop_event.is_set():
+            self.link.request_param(name)
+            if self.wait(lambda: name in self.params, min(PARAM_RETRY_S, deadline - self.clock())):
+                break
+        return self.params.get(name)
+
+    def check_failsafe(self) -> None:
+        """PX4: what does the vehicle do when our setpoints stop? Return / Terminate / Disarm
+        fly blind across the fleet: set Hold, or refuse, per ``failsafe.offboard_loss``."""
+        policy = self.cfg.failsafe.offboard_loss
+        if self.autopilot != "px4":
+            return
+        name = "COM_OBL_RC_ACT"
+        value = self.read_param(name)
+        if value is None:
+            self.flags.add("failsafe_unknown")
+            log.warning("%s: %s not read within %g s: the offboard-loss action is unknown",
+                        self.id, name, self.cfg.failsafe.param_s)  # fmt: skip
+            return
+        act = int(value)
+        if act not in PX4_OBL_UNSAFE:
+            log.info("%s: offboard loss -> %s = %d", self.id, name, act)
+            return
+        what = (f"{name} = {act} ({PX4_OBL_UNSAFE[act]}): on offboard loss the vehicle would "
+                "fly blind across the fleet")  # fmt: skip
+        if policy == "accept":
+            self.flags.add("failsafe_unsafe")
+            log.warning("%s: %s (failsafe.offboard_loss: accept)", self.id, what)
+            return
+        if policy == "refuse":
+            raise SetupError(f"{what}; set it to {PX4_OBL_HOLD} (Hold) or "
+                             "failsafe.offboard_loss: set_hold")  # fmt: skip
+        self.params.pop(name, None)
+        self.link.set_param(name, PX4_OBL_HOLD, True)
+        if not self.wait(lambda: self.params.get(name) == PX4_OBL_HOLD, self.cfg.failsafe.param_s):
+            raise SetupError(f"{what}, and setting it to {PX4_OBL_HOLD} (Hold) was not confirmed")
+        self.counters["failsafe_set_hold"] += 1
+        log.warning("%s: %s: set to %d (Hold)", self.id, what, PX4_OBL_HOLD)
 
     def type_mask(self) -> int:
         choice = self.cfg.link.type_mask

@@ -15,6 +15,7 @@ A test double (``guidance.testing``): the service never imports it.
 from __future__ import annotations
 
 import math
+import struct
 import threading
 import time
 from typing import Any
@@ -53,6 +54,7 @@ class MiniAutopilot:
             url, source_system=sysid, source_component=1, autoreconnect=False
         )
         self.mav = self.conn.mav
+        self.params: dict[str, int] = {"COM_OBL_RC_ACT": 5}  # Hold
         self.autopilot = autopilot
         self.origin = origin
         self.pos = list(pos_ned_m)
@@ -130,7 +132,14 @@ class MiniAutopilot:
 
     def _handle(self, msg: Any) -> None:
         t = msg.get_type()
-        if t == "SET_POSITION_TARGET_LOCAL_NED":
+        if t in ("PARAM_REQUEST_READ", "PARAM_SET"):  # PX4's offboard-loss action, bytewise INT32
+            name = str(msg.param_id).rstrip("\x00")
+            if t == "PARAM_SET":
+                self.params[name] = struct.unpack("<i", struct.pack("<f", msg.param_value))[0]
+            if name in self.params:
+                wire = struct.unpack("<f", struct.pack("<i", self.params[name]))[0]
+                self.mav.param_value_send(name.encode(), wire, mavlink.MAV_PARAM_TYPE_INT32, 1, 0)
+        elif t == "SET_POSITION_TARGET_LOCAL_NED":
             now = time.monotonic()
             self.sp, self.sp_t = msg, now
             self.setpoints.append((now, msg))

@@ -9,7 +9,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from ..service.link import AutopilotInfo, Event, LinkError, LocalSetpoint
+from ..service.link import AutopilotInfo, Event, LinkError, LocalSetpoint, ParamValue
 from ..service.modes import Autopilot
 
 
@@ -32,6 +32,7 @@ class FakeLink:
         self.tx_t = 0.0
         self._lock = threading.Lock()
         self.on_send: Callable[[str, Any], None] | None = None
+        self.params: dict[str, float] = {"COM_OBL_RC_ACT": 5.0}  # PX4 offboard loss: Hold
 
     def open(self, timeout_s: float, cancel: threading.Event | None = None) -> AutopilotInfo:
         if self.no_heartbeat:
@@ -82,6 +83,16 @@ class FakeLink:
 
     def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
         self._record("interval", (msg_id, rate_hz))
+
+    def request_param(self, name: str) -> None:
+        self._record("request_param", name)
+        if name in self.params:  # answered as an autopilot does
+            self.inbound.put(ParamValue(name, self.params[name]))
+
+    def set_param(self, name: str, value: float, integer: bool) -> None:
+        self._record("set_param", (name, value, integer))
+        self.params[name] = float(int(value)) if integer else value
+        self.inbound.put(ParamValue(name, self.params[name]))
 
     def close(self) -> None:
         self.closed = True

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import struct
 from typing import Any
 
 from pymavlink import mavutil
@@ -117,9 +118,67 @@ def encode_custom_mode(mode: str) -> int:
     return (main << 16) | (sub << 24)
 
 
+# COM_OBL_RC_ACT (offboard loss, no RC): PX4's enum; the sim flies 3 RTL, 4 LAND, else hold.
+OBL_ACTIONS = {"rtl": 3, "land": 4, "hold": 5}
+
+
+def _param_float(value: int) -> float:
+    """PX4 encodes INT32 parameters bytewise in PARAM_VALUE's float (PARAM_ENCODE_BYTEWISE)."""
+    return float(struct.unpack("<f", struct.pack("<i", value))[0])
+
+
+def _param_int(value: float) -> int:
+    return int(struct.unpack("<i", struct.pack("<f", value))[0])
+
+
 class Px4Vehicle(VehicleBase):
     autopilot = mavlink.MAV_AUTOPILOT_PX4
     boot_mode = "LOITER"
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        # The parameters the offboard failsafe reads, served over the parameter protocol.
+        self.params: dict[str, tuple[float, int]] = {
+            "COM_OBL_RC_ACT": (
+                float(OBL_ACTIONS[self.cfg.px4_offboard_loss_action]),
+                mavlink.MAV_PARAM_TYPE_INT32,
+            ),
+            "COM_OF_LOSS_T": (self.cfg.px4_offboard_loss_s, mavlink.MAV_PARAM_TYPE_REAL32),
+        }
+        self._handlers["PARAM_REQUEST_READ"] = self._on_param_request_read
+        self._handlers["PARAM_SET"] = self._on_param_set
+
+    def _param_value(self, name: str, link: Any, t_s: float) -> None:
+        value, ptype = self.params[name]
+        wire = _param_float(int(value)) if ptype == mavlink.MAV_PARAM_TYPE_INT32 else value
+        index = list(self.params).index(name)
+        link.send_msg(
+            mavlink.MAVLink_param_value_message(
+                name.encode(), wire, ptype, len(self.params), index
+            ),
+            t_s,
+        )
+
+    def _on_param_request_read(self, msg: Any, link: Any, t_s: float) -> None:
+        name = str(msg.param_id).rstrip("\x00")
+        if msg.param_index >= 0 and msg.param_index < len(self.params):
+            name = list(self.params)[msg.param_index]
+        if name in self.params:
+            self._param_value(name, link, t_s)
+        else:
+            self.stats["param_unknown"] += 1
+
+    def _on_param_set(self, msg: Any, link: Any, t_s: float) -> None:
+        name = str(msg.param_id).rstrip("\x00")
+        if name not in self.params:
+            self.stats["param_unknown"] += 1
+            return
+        _, ptype = self.params[name]
+        value = float(_param_int(msg.param_value)) if ptype == mavlink.MAV_PARAM_TYPE_INT32 else (
+            float(msg.param_value))  # fmt: skip
+        self.params[name] = (value, ptype)
+        self.stats["param_set"] += 1
+        self._param_value(name, link, t_s)
 
     def custom_mode(self) -> int:
         return encode_custom_mode(self.mode)
@@ -230,10 +289,10 @@ class Px4Vehicle(VehicleBase):
         if self.mode == "TAKEOFF" and self.armed and self.behaviour == GROUND:
             self.behaviour = TAKEOFF
         if self.mode == "OFFBOARD" and self.armed and self.behaviour in (GROUND, HOLD, TRACK):
-            if t_s - self.sp_time_s > self.cfg.px4_offboard_loss_s:
+            if t_s - self.sp_time_s > self.params["COM_OF_LOSS_T"][0]:
                 self.stats["offboard_lost"] += 1
-                action = self.cfg.px4_offboard_loss_action
-                mode = {"rtl": "RTL", "hold": "LOITER", "land": "LAND"}[action]
+                action = int(self.params["COM_OBL_RC_ACT"][0])
+                mode = {3: "RTL", 4: "LAND"}.get(action, "LOITER")
                 self.mode = "OFFBOARD"  # set_mode from OFFBOARD to the failsafe mode
                 self.set_mode(mode, t_s)
 
