@@ -283,10 +283,11 @@ def test_px4_autopilot_plant_goal_change_kill_restart(fleet_factory: Callable[..
         wait_for(
             lambda: (f.status("v2").get("distance_to_goal_m") or 999) < 60.0, 20.0, "v2 moving"
         )
-        # mid-run: v2's guidance dies; PX4's offboard-loss failsafe (no RC: RTL) takes the vehicle
+        # mid-run: v2's guidance dies; PX4's offboard-loss failsafe takes the vehicle: Hold, which
+        # the service set at setup (COM_OBL_RC_ACT: PX4's no-RC default RTL flies blind)
         f.procs["v2"].kill()
         f.procs["v2"].wait(5.0)
-        wait_heartbeat_mode(f.gcs["v2"], f.sysid["v2"], PX4_RTL, 15.0)
+        wait_heartbeat_mode(f.gcs["v2"], f.sysid["v2"], PX4_LOITER, 15.0)
         f.spawn("v2", arm=False)  # restarted: the vehicle is armed and flying; it takes over
         wait_for(lambda: bool(f.status("v2").get("active")), 40.0, "v2 re-engaged")
         wait_for(lambda: f.all_near_goals(0.5), 90.0, "every vehicle at its goal")
@@ -300,7 +301,7 @@ def test_px4_autopilot_plant_goal_change_kill_restart(fleet_factory: Callable[..
     pos = tr["pos_a_m"][-1]
     for i, a in enumerate(f.agents):
         assert np.hypot(*(pos[i] - np.array(a["goal"]))) < 1.0, (i, pos[i], a["goal"])
-    assert (tr["custom_mode"][:, 2] == PX4_RTL).any()
+    assert not (tr["custom_mode"][:, 2] == PX4_RTL).any()  # never flown home through the fleet
     assert (tr["custom_mode"][-1] == PX4_LOITER).all()  # handed to AUTO.LOITER on SIGTERM
     _no_jump(f.records["v2"][1])
 
