@@ -6,7 +6,8 @@ schema_version: 1
 fleet:
   name: demo                       # Zenoh key chunk: fts/demo/state/<id>, goal/<id>, status/<id>
   origin: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}
-  geofence: {north_min_m: -600, north_max_m: 600, east_min_m: -600, east_max_m: 600}
+  geofence: {north_min_m: -600, north_max_m: 600, east_min_m: -600, east_max_m: 600,
+             margin_m: 5.0, breach_action: return}   # on the position too: return | hold
   strict_goal_spacing: false       # Assumption 3 (goals >= 2 R_c apart): warn; true: refuse
 
 vehicles:                          # origin_offset_m: null -> from GPS_GLOBAL_ORIGIN / HOME_POSITION
@@ -43,6 +44,11 @@ neighbours:                        # staleness rule, docs/service.md
   forget_s: 60.0
   max_speed_mps: 20.0
   latency_s: 0.05                  # eps_s must cover injected error + latency x max speed
+  clock_skew_s: 1.0                # gates on receipt (docs/service.md, "Neighbour gates")
+  speed_margin_mps: 2.0
+  jump_slack_m: 5.0
+  max_rate_hz: 200.0
+  max_bodies: 256
 
 sensing: {model: uniform, pos_bound_m: 2.0, vel_bound_mps: 2.0, seed: 0}
 
@@ -51,6 +57,20 @@ records: {dir: runs/service}
 link:
   type_mask: auto                  # auto: 1031 (vel + accel); ArduCopter < 4.1: 3527 (vel only)
   ardupilot_hold_mode: brake       # brake | loiter, on shutdown
+
+envelope:                          # last stage before the MAVLink write (docs/service.md)
+  speed_mps: 0.0                   # horizontal speed bound; 0: law.velocity_max + |law.w_av|
+  accel_mps2: 0.0                  # 0: law.accel_max
+  band_m: 5.0                      # outside altitude +- band_m: no vertical motion further out
+
+position_gate: {enabled: true, speed_margin_mps: 2.0, slack_m: 5.0, unreliable_s: 0.3}
+
+failsafe:
+  offboard_loss: set_hold          # PX4 COM_OBL_RC_ACT Return/Terminate/Disarm: set_hold | refuse | accept
+  param_s: 3.0
+
+mavlink:
+  signing_key_file: ""             # MAVLink 2 signing secret (64 hex digits); "": unsigned
 
 law:                               # guidance.params.LawParams; on a real autopilot w_av ~ 0 (SPEC 12)
   w_av: [0.0, 0.0]
