@@ -16,7 +16,7 @@ from sim_bridge.mavsim.dialect_px4 import Px4Vehicle
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec
 
 from .mavsim_helpers import running_sim, wait_until
-from .test_containment_envelope import _fleet_yaml, service, stop_service
+from .test_containment_envelope import _fleet_yaml, final_counters, service, stop_service
 from .test_containment_link import run_service
 
 
@@ -58,3 +58,26 @@ def test_refuse_policy_ends_the_setup_with_exit_7(tmp_path: Path) -> None:
         assert v.params["COM_OBL_RC_ACT"][0] == 3  # untouched
     assert r.returncode == ExitCode.SETUP_FAILED, r.stderr
     assert "COM_OBL_RC_ACT = 3 (Return)" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.slow
+def test_a_stalled_service_re_engages_after_the_failsafe_of_its_own_stall(tmp_path: Path) -> None:
+    with running_sim("px4", 1, world=scenario(), plant="autopilot", ekf_delay_s=0.5) as sim:
+        v = sim.vehicles[0]
+        proc = service(_fleet_yaml(tmp_path, (60.0, 0.0)), sim.endpoints()[0]["offboard"],
+                       "--arm-takeoff")  # fmt: skip
+        try:
+            wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
+            proc.send_signal(signal.SIGSTOP)  # the whole process stalls (GC pause, swap ...)
+            try:
+                wait_until(lambda: v.mode == "LOITER", 10, "the autopilot's offboard-loss hold")
+            finally:
+                proc.send_signal(signal.SIGCONT)
+            wait_until(lambda: v.mode == "OFFBOARD", 20, "re-engaged by itself")
+            assert proc.poll() is None
+        finally:
+            out = stop_service(proc)
+    assert proc.returncode == ExitCode.OK, out
+    c = final_counters(out)
+    assert c.get("stall_failsafes", 0) == 1 and c.get("overrides", 0) == 0, c
+    assert "after our setpoint stream stalled" in out

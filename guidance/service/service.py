@@ -355,6 +355,7 @@ class Service:
                     self._handle(cmd)
                 if self.auto_engage and "waiting_for_arm" in s.flags and s.armed and not s.active:
                     s.engage()
+                s.recover_from_stall()
                 why = self.loop.hold_request
                 if why is not None:
                     self.loop.hold_request = None

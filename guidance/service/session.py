@@ -34,6 +34,7 @@ PARAM_RETRY_S = 0.5  # PARAM_REQUEST_READ re-sent this often until PARAM_VALUE c
 # PX4 COM_OBL_RC_ACT (offboard loss, no RC) values that fly blind across a fleet
 PX4_OBL_UNSAFE = {3: "Return", 6: "Terminate", 7: "Disarm"}
 PX4_OBL_HOLD = 5
+STALL_WITHIN_S = 5.0  # a stall that ended this recently explains a failsafe mode change
 MODE_TRIES = 3  # DO_SET_MODE sent this many times within timeouts.mode_ack_s
 
 
@@ -113,10 +114,22 @@ class AutopilotSession:
             log.info("%s mode %s%s", self.id, mode_name(self.autopilot, hb.custom_mode),
                      " (armed)" if hb.armed else "")  # fmt: skip
         if self.state is State.ENGAGED and not is_engaged(self.autopilot, hb.custom_mode):
-            # The pilot or a ground station took the vehicle: stop commanding, report, and
-            # re-engage only on an explicit command.
+            loss_s = self.params.get("COM_OF_LOSS_T", 1.0) if self.autopilot == "px4" else (
+                self.params.get("GUID_TIMEOUT", 3.0))  # fmt: skip
+            stalled = self.streamer.stalled_recently(0.8 * loss_s, STALL_WITHIN_S)
             self.state = State.OVERRIDDEN
             self.streamer.pause()
+            if stalled:
+                # Our own stream paused longer than the autopilot's offboard-loss timeout: this
+                # mode change is its failsafe of our stall, not a pilot's: re-engage by itself.
+                self.flags.add("stall_failsafe")
+                self.counters["stall_failsafes"] += 1
+                log.warning("%s: vehicle switched to %s after our setpoint stream stalled: the "
+                            "autopilot's failsafe; re-engaging", self.id,
+                            mode_name(self.autopilot, hb.custom_mode))  # fmt: skip
+                return
+            # The pilot or a ground station took the vehicle: stop commanding, report, and
+            # re-engage only on an explicit command.
             self.counters["overrides"] += 1
             log.warning(
                 "%s: vehicle switched to %s by someone else: stopped commanding; "
@@ -364,6 +377,19 @@ class AutopilotSession:
         if now - self.health.last_heartbeat_s > t.link_lost_s and "link_lost" not in self.flags:
             self.flags.add("link_lost")
             log.warning("%s: no autopilot heartbeat for > %g s", self.id, t.link_lost_s)
+
+    def recover_from_stall(self) -> bool:
+        """The main thread: after the failsafe of our own stall, engage again (once the
+        position samples flow). Returns True when it tried."""
+        if self.state is not State.OVERRIDDEN or "stall_failsafe" not in self.flags:
+            return False
+        if self.clock() - self.health.last_sample_s > self.cfg.timeouts.sample_s:
+            return False  # not recovered yet
+        self.flags.discard("stall_failsafe")
+        self.state = State.WAITING_ENGAGE
+        ok = self.engage()
+        log.info("%s: re-engaged after the stall failsafe: %s", self.id, ok)
+        return True
 
     def status_flags(self) -> set[str]:
         """The flags plus the states that tools know as flags (``pilot_override``, ``held``)."""

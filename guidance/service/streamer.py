@@ -26,6 +26,8 @@ from .link import BRAKE, Link, LinkError, LocalSetpoint
 
 log = logging.getLogger(__name__)
 
+STALL_GAP_S = 0.5  # a pause of the stream longer than this is remembered (``last_stall``)
+
 
 class Streamer:
     def __init__(
@@ -57,6 +59,7 @@ class Streamer:
         self.down_m = down_m  # latest measured down [m, fleet frame], for the altitude band
         self.envelope_counters: Counter[str] = Counter()
         self.last_clamps: tuple[str, ...] = ()
+        self.last_stall: tuple[float, float] = (0.0, 0.0)  # (start, end) of the last long pause
         self.on_fault = on_fault  # an unexpected exception in the thread (a bug) goes here
         self.streaming_since: float | None = None
 
@@ -84,6 +87,23 @@ class Streamer:
             self._streaming = False
             self.streaming_since = None
 
+    def _note_gap(self, now: float) -> None:
+        """Keep the latest long pause of the stream (ours: a stall), for the session to tell
+        the failsafe of our own stall from a pilot's mode change (caller holds the lock)."""
+        gap = now - self._last_send_t
+        if self._last_send_t > 0.0 and gap > STALL_GAP_S:
+            self.last_stall = (now - gap, now)
+
+    def stalled_recently(self, min_gap_s: float, within_s: float) -> bool:
+        """A pause of the stream longer than ``min_gap_s`` that ended less than ``within_s``
+        ago (or has not ended: streaming but nothing sent for ``min_gap_s``)."""
+        now = self.clock()
+        with self._lock:
+            if self._streaming and now - self._last_send_t > min_gap_s:
+                return True
+            t0, t1 = self.last_stall
+        return t1 - t0 > min_gap_s and now - t1 < within_s
+
     def streamed_for_s(self) -> float:
         since = self.streaming_since
         return 0.0 if since is None else self.clock() - since
@@ -95,6 +115,7 @@ class Streamer:
             self._latest, self._latest_t = sp, now
             if not self._streaming:
                 return False
+            self._note_gap(now)
             self._last_send_t = now
         return self._send(sp)
 
@@ -147,6 +168,7 @@ class Streamer:
                         if now - self._latest_t > self.stale_s:
                             sp = BRAKE
                             self.counters["stale_brake"] += 1
+                        self._note_gap(now)
                         self._last_send_t = now
                 if sp is not None:
                     self.counters["resent"] += 1
