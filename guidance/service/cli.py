@@ -5,9 +5,10 @@
 
 Exit codes (``guidance.exitcodes.ExitCode``, the README's table; scripts rely on them):
     0  clean shutdown (SIGINT / SIGTERM: brake, hold mode, stop streaming)
-    2  configuration error (bad file, unknown key, value out of range, unknown vehicle)
+    2  configuration error (bad file, unknown key, value out of range, unknown vehicle, a
+       malformed Zenoh endpoint in the config or --zenoh / --listen)
     3  autopilot unreachable (cannot open the URL, or no heartbeat within timeouts.heartbeat_s)
-    5  Zenoh session could not be opened
+    5  Zenoh session could not be opened (a well-formed endpoint that does not work)
     7  setup failed (no origin, no position samples)
     70 internal error (a bug: please report with the log)
 """
@@ -28,7 +29,7 @@ from types import FrameType
 from ..errors import ConfigError
 from ..exitcodes import ExitCode
 from .bus import BusError, ZenohBus
-from .config import load_service_config
+from .config import check_endpoint, load_service_config, load_signing_key
 from .link import LinkError, MavlinkLink
 from .service import Service, SetupError
 
@@ -89,6 +90,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         cfg, warnings = load_service_config(args.config, args.set)
         cfg.vehicle(args.vehicle)
+        for flag, text in (("--zenoh", args.zenoh), ("--listen", args.listen)):
+            for ep in _split(text) or ():
+                check_endpoint(flag, ep)
+        key_file = cfg.mavlink.signing_key_file
+        signing_key = load_signing_key(key_file) if key_file else None
     except ConfigError as exc:
         log.error("config error: %s", exc)
         return ExitCode.BAD_INPUT
@@ -118,7 +124,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         except BusError as exc:
             log.error("%s", exc)
             return ExitCode.BUS
-    link = MavlinkLink(args.mavlink, cfg.vehicle(args.vehicle).target_system)
+    vcfg = cfg.vehicle(args.vehicle)
+    link = MavlinkLink(
+        args.mavlink,
+        vcfg.target_system,
+        target_component=vcfg.target_component,
+        signing_key=signing_key,
+    )
     svc = Service(
         cfg,
         args.vehicle,
@@ -139,8 +151,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SetupError as exc:
         log.error("setup failed: %s", exc)
         return ExitCode.SETUP_FAILED
-    except Exception:  # a bug: say so with the traceback, and an exit code that says it
+    except Exception as exc:  # a bug: say so with the traceback, and an exit code that says it
         log.exception("internal error (please report with this log)")
+        log.error("stopped on an internal error (%s: %s); vehicle %s; exit %d",
+                  type(exc).__name__, exc,
+                  "handed to hold" if svc.hold_confirmed else "not confirmed in hold",
+                  ExitCode.INTERNAL)  # fmt: skip
         return ExitCode.INTERNAL
     finally:
         if bus is not None:

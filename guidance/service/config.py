@@ -16,6 +16,7 @@ Ranges are checked here (``validate_service``) and name the dotted key and its f
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,9 @@ from ..params import LawParams
 from ..sensing import SENSING_MODELS
 from ..wire import WireError, check_chunk
 from ..zenoh_session import ZenohConfig
+from .controller import PositionGate
+from .envelope import Limits
+from .neighbours import Gates
 
 
 @dataclass(frozen=True)
@@ -50,12 +54,31 @@ class Geofence:
     north_max_m: float = 1000.0
     east_min_m: float = -1000.0
     east_max_m: float = 1000.0
+    # on the actual position: more than margin_m outside, the vehicle is flown back inside
+    # (``return``: the law's goal becomes the nearest point margin_m inside, collision avoidance
+    # on) or handed to the autopilot's hold (``hold``); flag ``outside_geofence``
+    margin_m: float = 5.0
+    breach_action: Literal["return", "hold"] = "return"
 
     def contains(self, north_m: float, east_m: float) -> bool:
         return (
             self.north_min_m <= north_m <= self.north_max_m
             and self.east_min_m <= east_m <= self.east_max_m
         )
+
+    def outside_m(self, north_m: float, east_m: float) -> float:
+        """Distance [m] from the point to the fence; 0 inside."""
+        dn = max(self.north_min_m - north_m, 0.0, north_m - self.north_max_m)
+        de = max(self.east_min_m - east_m, 0.0, east_m - self.east_max_m)
+        return math.hypot(dn, de)
+
+    def return_point(self, north_m: float, east_m: float) -> tuple[float, float]:
+        """The nearest point of the fence shrunk by margin_m (its centre line if too small)."""
+        m_n = min(self.margin_m, 0.5 * (self.north_max_m - self.north_min_m))
+        m_e = min(self.margin_m, 0.5 * (self.east_max_m - self.east_min_m))
+        n = min(max(north_m, self.north_min_m + m_n), self.north_max_m - m_n)
+        e = min(max(east_m, self.east_min_m + m_e), self.east_max_m - m_e)
+        return n, e
 
 
 @dataclass(frozen=True)
@@ -76,7 +99,8 @@ class VehicleConfig:
     altitude_m: float  # altitude band: height above the fleet origin held by the service
     goal_m: tuple[float, float]  # initial goal (north, east), fleet frame
     origin_offset_m: tuple[float, float, float] | None = None
-    target_system: int = 0  # autopilot MAVLink sysid; 0: take the first autopilot heard
+    target_system: int = 0  # autopilot MAVLink sysid; 0: lock the first autopilot heard
+    target_component: int = 0  # autopilot MAVLink compid; 0: the locked heartbeat's
 
 
 @dataclass(frozen=True)
@@ -112,6 +136,40 @@ class Altitude:
 
 
 @dataclass(frozen=True)
+class Envelope:
+    """The setpoint envelope (``envelope.clamp``), the last stage before the MAVLink write.
+    The vertical speed bound is ``altitude.max_speed_mps``."""
+
+    speed_mps: float = 0.0  # horizontal speed bound [m/s]; 0: law.velocity_max + |law.w_av|
+    accel_mps2: float = 0.0  # horizontal acceleration feed-forward bound [m/s^2]; 0: law.accel_max
+    band_m: float = 5.0  # altitude band half-width [m]: outside it, only back toward it
+
+
+@dataclass(frozen=True)
+class Failsafe:
+    """The autopilot's own action when our setpoints stop (docs/service.md, "Failsafe check").
+    PX4: COM_OBL_RC_ACT read at setup; Return (3), Terminate (6) or Disarm (7) fly blind across
+    the fleet: ``set_hold`` writes 5 (Hold), ``refuse`` ends the setup (exit 7), ``accept``
+    only warns. ArduPilot's GUID_TIMEOUT stops the vehicle (nothing to check)."""
+
+    offboard_loss: Literal["set_hold", "refuse", "accept"] = "set_hold"
+    param_s: float = 3.0  # wait this long for a PARAM_VALUE
+
+
+@dataclass(frozen=True)
+class PositionGateOptions:
+    """Innovation gate on the own LOCAL_POSITION_NED (controller.PositionGate): a sample beyond
+    the disc the vehicle can have reached since the last accepted one (ground speed bound
+    law.velocity_max + |law.w_av| + law.delta_w + speed_margin_mps, times dt, plus slack_m) is
+    rejected; rejections for unreliable_s: the own position is unreliable -> hold."""
+
+    enabled: bool = True
+    speed_margin_mps: float = 2.0
+    slack_m: float = 5.0
+    unreliable_s: float = 0.3  # < timeouts.sample_s (a longer gap restarts the observer)
+
+
+@dataclass(frozen=True)
 class NeighbourRule:
     """Staleness rule (docs/service.md): fresh <= stale_s; inflated <= hold_s; beyond: brake if
     it could be within R_c; forgotten after forget_s."""
@@ -121,6 +179,12 @@ class NeighbourRule:
     forget_s: float = 60.0
     max_speed_mps: float = 20.0  # bound on any body's speed, for the uncertainty growth
     latency_s: float = 0.05  # assumed transport latency, for the eps_s check
+    # gates on receipt (docs/service.md, "Neighbour gates")
+    clock_skew_s: float = 1.0  # a state stamped further from now (future or past) is rejected
+    speed_margin_mps: float = 2.0  # over the class bound (vehicles: velocity_max + wind)
+    jump_slack_m: float = 5.0  # beyond the disc of reach since the held state of the same id
+    max_rate_hz: float = 200.0  # states per id per second (by their stamps)
+    max_bodies: int = 256  # ids held; the longest silent is evicted (flag neighbour_table_full)
 
 
 @dataclass(frozen=True)
@@ -146,6 +210,15 @@ class LinkOptions:
 
 
 @dataclass(frozen=True)
+class MavlinkOptions:
+    """MAVLink 2 message signing: ``signing_key_file`` holds the 32-byte secret as 64 hex
+    digits (the key set in PX4 / ArduPilot); "" (default): unsigned. With a key, every frame we
+    send is signed and every incoming frame unsigned or wrongly signed is dropped, counted."""
+
+    signing_key_file: str = ""
+
+
+@dataclass(frozen=True)
 class ServiceConfig:
     fleet: FleetConfig
     vehicles: tuple[VehicleConfig, ...]
@@ -158,6 +231,10 @@ class ServiceConfig:
     sensing: Sensing = field(default_factory=Sensing)
     records: Records = field(default_factory=Records)
     link: LinkOptions = field(default_factory=LinkOptions)
+    envelope: Envelope = field(default_factory=Envelope)
+    mavlink: MavlinkOptions = field(default_factory=MavlinkOptions)
+    position_gate: PositionGateOptions = field(default_factory=PositionGateOptions)
+    failsafe: Failsafe = field(default_factory=Failsafe)
     law: LawParams = field(default_factory=LawParams)
 
     def vehicle(self, vehicle_id: str) -> VehicleConfig:
@@ -171,10 +248,197 @@ class ServiceConfig:
     def position_hz(self) -> float:
         return self.rates.position_hz or self.law.control_rate_hz
 
+    def neighbour_gates(self) -> Gates:
+        """The gates on received neighbour states (``neighbours.Gates``), from the config."""
+        n, law, g = self.neighbours, self.law, self.fleet.geofence
+        R = law.R_c
+        return Gates(
+            clock_skew_s=n.clock_skew_s,
+            vehicle_speed_mps=law.velocity_max + math.hypot(*law.w_av_vec) + law.delta_w
+            + n.speed_margin_mps,
+            obstacle_speed_mps=n.max_speed_mps + n.speed_margin_mps,
+            fence_m=(g.north_min_m - R, g.north_max_m + R, g.east_min_m - R, g.east_max_m + R),
+            jump_slack_m=n.jump_slack_m,
+            max_rate_hz=n.max_rate_hz,
+            max_bodies=n.max_bodies,
+        )  # fmt: skip
 
-def _positive(key: str, v: float, marks: Marks) -> None:
-    if not (math.isfinite(v) and v > 0.0):
-        raise ConfigError(key, v, "must be > 0", marks.get(key))
+    def position_gate_bounds(self) -> PositionGate:
+        p, law = self.position_gate, self.law
+        if not p.enabled:
+            return PositionGate()
+        return PositionGate(
+            speed_mps=law.velocity_max + math.hypot(*law.w_av_vec) + law.delta_w
+            + p.speed_margin_mps,
+            slack_m=p.slack_m,
+            unreliable_s=p.unreliable_s,
+        )  # fmt: skip
+
+    def envelope_limits(self, vehicle_id: str) -> Limits:
+        """The setpoint envelope of one vehicle (its altitude band), defaults filled in."""
+        e, w = self.envelope, self.law.w_av_vec
+        return Limits(
+            speed_mps=e.speed_mps or self.law.velocity_max + math.hypot(*w),
+            accel_mps2=e.accel_mps2 or self.law.accel_max,
+            vz_mps=self.altitude.max_speed_mps,
+            down_target_m=-self.vehicle(vehicle_id).altitude_m,
+            band_m=e.band_m,
+        )
+
+
+# Every numeric key of the service config and its range: (low, high, low is excluded). The
+# ``[i]`` keys apply to each vehicle and to each component of a vector. docs/service.md lists them.
+INF = math.inf
+RANGES: dict[str, tuple[float, float, bool]] = {
+    "schema_version": (1, 1, False),
+    "fleet.origin.lat_deg": (-90.0, 90.0, False),
+    "fleet.origin.lon_deg": (-180.0, 180.0, False),
+    "fleet.origin.alt_m": (-500.0, 9000.0, False),
+    "fleet.geofence.north_min_m": (-1e5, 1e5, False),
+    "fleet.geofence.north_max_m": (-1e5, 1e5, False),
+    "fleet.geofence.east_min_m": (-1e5, 1e5, False),
+    "fleet.geofence.east_max_m": (-1e5, 1e5, False),
+    "fleet.geofence.margin_m": (0.0, 1e4, False),
+    "vehicles[].altitude_m": (0.0, 10000.0, True),
+    "vehicles[].goal_m[]": (-1e5, 1e5, False),
+    "vehicles[].origin_offset_m[]": (-1e5, 1e5, False),
+    "vehicles[].target_system": (0, 255, False),
+    "vehicles[].target_component": (0, 255, False),
+    "rates.setpoint_hz": (0.0, 1000.0, True),
+    "rates.heartbeat_hz": (0.0, 100.0, True),
+    "rates.position_hz": (0.0, 1000.0, False),  # 0: law.control_rate_hz
+    "timeouts.heartbeat_s": (0.0, 3600.0, True),
+    "timeouts.origin_s": (0.0, 3600.0, True),
+    "timeouts.version_s": (0.0, 3600.0, True),
+    "timeouts.first_sample_s": (0.0, 3600.0, True),
+    "timeouts.sample_s": (0.0, 60.0, True),
+    "timeouts.command_stale_s": (0.0, 60.0, True),
+    "timeouts.engage_stream_s": (0.0, 60.0, True),
+    "timeouts.mode_ack_s": (0.0, 600.0, True),
+    "timeouts.arm_s": (0.0, 3600.0, True),
+    "timeouts.takeoff_s": (0.0, 3600.0, True),
+    "timeouts.link_lost_s": (0.0, 3600.0, True),
+    "records.flush_hz": (0.0, 100.0, True),
+    "altitude.gain_per_s": (0.0, 100.0, True),
+    "altitude.max_speed_mps": (0.0, 50.0, True),
+    "envelope.speed_mps": (0.0, 1000.0, False),  # 0: the default
+    "envelope.accel_mps2": (0.0, 1000.0, False),
+    "envelope.band_m": (0.0, 10000.0, False),
+    "neighbours.stale_s": (0.0, 3600.0, True),
+    "neighbours.hold_s": (0.0, 3600.0, True),
+    "neighbours.forget_s": (0.0, 86400.0, True),
+    "neighbours.max_speed_mps": (0.0, 1000.0, True),
+    "neighbours.latency_s": (0.0, 10.0, True),
+    "failsafe.param_s": (0.0, 60.0, True),
+    "position_gate.speed_margin_mps": (0.0, 100.0, False),
+    "position_gate.slack_m": (0.0, 1e4, False),
+    "position_gate.unreliable_s": (0.0, 60.0, True),
+    "neighbours.clock_skew_s": (0.0, 3600.0, True),
+    "neighbours.speed_margin_mps": (0.0, 100.0, False),
+    "neighbours.jump_slack_m": (0.0, 1e5, False),
+    "neighbours.max_rate_hz": (0.0, 10000.0, True),
+    "neighbours.max_bodies": (1, 100000, False),
+    "sensing.pos_bound_m": (0.0, INF, False),
+    "sensing.vel_bound_mps": (0.0, INF, False),
+    "sensing.seed": (0, 2**32 - 1, False),
+    # upper bounds on the law's keys (guidance.params.validate has the paper's rules)
+    "law.control_rate_hz": (0.0, 1000.0, True),
+    "law.velocity_max": (0.0, 1000.0, True),
+    "law.accel_max": (0.0, 1000.0, True),
+    "law.speed_max": (0.0, 1000.0, True),
+    "law.R_c": (0.0, 1e5, True),
+}
+
+
+def _numbers(prefix: str, pattern: str, value: object) -> list[tuple[str, str, float]]:
+    """(dotted key, RANGES pattern, number) of every number under ``value``."""
+    out: list[tuple[str, str, float]] = []
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return out
+    if isinstance(value, (int, float)):
+        return [(prefix, pattern, value)]
+    if isinstance(value, (tuple, list)):
+        for i, item in enumerate(value):
+            out += _numbers(f"{prefix}[{i}]", f"{pattern}[]", item)
+        return out
+    if hasattr(value, "__dataclass_fields__"):
+        for name in value.__dataclass_fields__:
+            yaml_name = name.rstrip("_")
+            sub = f"{prefix}.{yaml_name}" if prefix else yaml_name
+            pat = f"{pattern}.{yaml_name}" if pattern else yaml_name
+            out += _numbers(sub, pat, getattr(value, name))
+    return out
+
+
+def numeric_values(cfg: ServiceConfig) -> list[tuple[str, float]]:
+    """Every numeric key of the service config (law excluded) and its value, RANGES-checked;
+    a numeric key without a range is a programming error (a test checks there is none)."""
+    out = []
+    for key, pattern, value in _numbers("", "", cfg):
+        if pattern.startswith("law.") and pattern not in RANGES:
+            continue  # the paper's rules: guidance.params.validate
+        out.append((key, value))
+    return out
+
+
+def range_pattern(key: str) -> str:
+    """``vehicles[2].goal_m[0]`` -> ``vehicles[].goal_m[]``."""
+    return re.sub(r"\[\d+\]", "[]", key)
+
+
+def check_range(key: str, value: float, marks: Marks) -> None:
+    pattern = range_pattern(key)
+    if pattern not in RANGES:
+        raise ConfigError(key, value, "has no range (a bug: add it to RANGES)", marks.get(key))
+    lo, hi, lo_open = RANGES[pattern]
+    ok = math.isfinite(value) and (lo < value if lo_open else lo <= value) and value <= hi
+    if not ok:
+        left = "(" if lo_open else "["
+        raise ConfigError(key, value, f"must be in {left}{lo:g}, {hi:g}]", marks.get(key))
+
+
+def load_signing_key(path: str, key: str = "mavlink.signing_key_file") -> bytes:
+    """The 32-byte MAVLink 2 signing secret from a file of 64 hex digits (whitespace ignored).
+    ConfigError naming the key and the file otherwise (the secret itself is never printed)."""
+    try:
+        text = Path(path).read_text(encoding="ascii").strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(key, path, f"cannot be read ({exc})") from None
+    try:
+        secret = bytes.fromhex("".join(text.split()))
+    except ValueError:
+        secret = b""
+    if len(secret) != 32:
+        raise ConfigError(key, path, "must hold the 32-byte secret as 64 hex digits")
+    return secret
+
+
+ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial")
+_HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+):(\d{1,5})$")
+
+
+def check_endpoint(key: str, endpoint: object, source: str | None = None) -> str:
+    """A Zenoh locator ``proto/address[?metadata][#config]``: a known protocol and, for the IP
+    ones, ``host:port`` with the port in 1..65535. ConfigError naming the key otherwise."""
+    if not isinstance(endpoint, str):
+        raise ConfigError(key, endpoint, "must be a string like tcp/127.0.0.1:7447", source)
+    proto, sep, rest = endpoint.partition("/")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    if not sep or proto not in ZENOH_PROTOCOLS or not address:
+        raise ConfigError(
+            key,
+            endpoint,
+            f"must be a Zenoh endpoint PROTOCOL/ADDRESS (like tcp/127.0.0.1:7447) with PROTOCOL "
+            f"one of {', '.join(ZENOH_PROTOCOLS)}",
+            source,
+        )
+    if proto in ("tcp", "udp", "tls", "quic", "ws"):
+        m = _HOST_PORT.match(address)
+        if m is None or not 1 <= int(m.group(2)) <= 65535:
+            raise ConfigError(
+                key, endpoint, f"{proto} needs HOST:PORT with PORT in 1..65535", source
+            )
+    return endpoint
 
 
 def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
@@ -184,11 +448,14 @@ def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
         check_chunk("fleet.name", cfg.fleet.name)
     except WireError as exc:
         raise ConfigError("fleet.name", cfg.fleet.name, str(exc), marks.get("fleet.name")) from None
-    if not -90.0 <= cfg.fleet.origin.lat_deg <= 90.0:
-        raise ConfigError("fleet.origin.lat_deg", cfg.fleet.origin.lat_deg, "must be in [-90, 90]")
     g = cfg.fleet.geofence
     if not (g.north_min_m < g.north_max_m and g.east_min_m < g.east_max_m):
-        raise ConfigError("fleet.geofence", g, "min must be < max", marks.get("fleet.geofence"))
+        raise ConfigError(
+            "fleet.geofence",
+            g,
+            "needs north_min_m < north_max_m and east_min_m < east_max_m",
+            marks.get("fleet.geofence"),
+        )
     if not cfg.vehicles:
         raise ConfigError("vehicles", [], "needs at least one vehicle", marks.get("vehicles"))
     seen: set[str] = set()
@@ -205,27 +472,32 @@ def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
             raise ConfigError(
                 f"{key}.goal_m", v.goal_m, "is outside fleet.geofence", marks.get(f"{key}.goal_m")
             )
-        if not 0 <= v.target_system <= 255:
-            raise ConfigError(f"{key}.target_system", v.target_system, "must be 0..255")
-    for section, obj in (
-        ("rates", cfg.rates),
-        ("timeouts", cfg.timeouts),
-        ("altitude", cfg.altitude),
-        ("neighbours", cfg.neighbours),
-    ):
-        for name, value in vars(obj).items():
-            if section == "rates" and name == "position_hz" and value == 0.0:
-                continue
-            _positive(f"{section}.{name}", value, marks)
-    _positive("records.flush_hz", cfg.records.flush_hz, marks)
+    for key, value in numeric_values(cfg):
+        check_range(key, value, marks)
+    for section in ("connect", "listen"):
+        for i, ep in enumerate(getattr(cfg.zenoh, section)):
+            k = f"zenoh.{section}[{i}]"
+            check_endpoint(k, ep, marks.get(k, marks.get(f"zenoh.{section}")))
+    if cfg.position_gate.unreliable_s >= cfg.timeouts.sample_s:
+        raise ConfigError(
+            "position_gate.unreliable_s",
+            cfg.position_gate.unreliable_s,
+            f"must be < timeouts.sample_s = {cfg.timeouts.sample_s:g} (a longer gap restarts "
+            "the observer before the own position is declared unreliable)",
+            marks.get("position_gate.unreliable_s", marks.get("timeouts.sample_s")),
+        )
     n = cfg.neighbours
     if not n.stale_s <= n.hold_s <= n.forget_s:
-        raise ConfigError("neighbours.hold_s", n.hold_s, "needs stale_s <= hold_s <= forget_s")
+        raise ConfigError(
+            "neighbours.hold_s",
+            (n.stale_s, n.hold_s, n.forget_s),
+            "needs neighbours.stale_s <= neighbours.hold_s <= neighbours.forget_s",
+            marks.get("neighbours.hold_s", marks.get("neighbours")),
+        )
     s = cfg.sensing
     if s.model not in SENSING_MODELS:
-        raise ConfigError("sensing.model", s.model, f"must be one of {SENSING_MODELS}")
-    if not (s.pos_bound_m >= 0.0 and s.vel_bound_mps >= 0.0):
-        raise ConfigError("sensing.pos_bound_m", s.pos_bound_m, "bounds must be >= 0")
+        raise ConfigError("sensing.model", s.model, f"must be one of {SENSING_MODELS}",
+                          marks.get("sensing.model"))  # fmt: skip
     if s.pos_bound_m > cfg.law.eps_s or s.vel_bound_mps > cfg.law.eps_s:
         raise ConfigError(
             "sensing.pos_bound_m",

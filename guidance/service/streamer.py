@@ -7,6 +7,10 @@ sent for a period (deadline scheduling, next_t += period), so the autopilot sees
 ``stale_s`` is replaced by the brake setpoint (zero velocity on all three axes, velocity only), counted. The
 same thread sends our HEARTBEAT at ``heartbeat_hz``. ``pause`` stops the setpoints (the heartbeat
 goes on): that is how the service stops commanding.
+
+Every setpoint, the law's, a re-send or the brake, goes through ``envelope.clamp`` in ``_send``,
+just before the write: a clamp that acts is counted (``envelope_counters``, ``envelope.<name>`` in
+the status) and the latest send's clamps are ``last_clamps`` (status flag ``setpoint_clamped``).
 """
 
 from __future__ import annotations
@@ -17,9 +21,12 @@ import time
 from collections import Counter
 from collections.abc import Callable
 
+from .envelope import Limits, clamp
 from .link import BRAKE, Link, LinkError, LocalSetpoint
 
 log = logging.getLogger(__name__)
+
+STALL_GAP_S = 0.5  # a pause of the stream longer than this is remembered (``last_stall``)
 
 
 class Streamer:
@@ -30,6 +37,10 @@ class Streamer:
         stale_s: float,
         heartbeat_hz: float = 1.0,
         clock: Callable[[], float] = time.monotonic,
+        *,
+        limits: Limits,
+        down_m: Callable[[], float | None] = lambda: None,
+        on_fault: Callable[[BaseException], None] | None = None,
     ) -> None:
         self.link = link
         self.period_s = 1.0 / rate_hz
@@ -44,6 +55,12 @@ class Streamer:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.counters: Counter[str] = Counter()
+        self.limits = limits
+        self.down_m = down_m  # latest measured down [m, fleet frame], for the altitude band
+        self.envelope_counters: Counter[str] = Counter()
+        self.last_clamps: tuple[str, ...] = ()
+        self.last_stall: tuple[float, float] = (0.0, 0.0)  # (start, end) of the last long pause
+        self.on_fault = on_fault  # an unexpected exception in the thread (a bug) goes here
         self.streaming_since: float | None = None
 
     @property
@@ -70,6 +87,23 @@ class Streamer:
             self._streaming = False
             self.streaming_since = None
 
+    def _note_gap(self, now: float) -> None:
+        """Keep the latest long pause of the stream (ours: a stall), for the session to tell
+        the failsafe of our own stall from a pilot's mode change (caller holds the lock)."""
+        gap = now - self._last_send_t
+        if self._last_send_t > 0.0 and gap > STALL_GAP_S:
+            self.last_stall = (now - gap, now)
+
+    def stalled_recently(self, min_gap_s: float, within_s: float) -> bool:
+        """A pause of the stream longer than ``min_gap_s`` that ended less than ``within_s``
+        ago (or has not ended: streaming but nothing sent for ``min_gap_s``)."""
+        now = self.clock()
+        with self._lock:
+            if self._streaming and now - self._last_send_t > min_gap_s:
+                return True
+            t0, t1 = self.last_stall
+        return t1 - t0 > min_gap_s and now - t1 < within_s
+
     def streamed_for_s(self) -> float:
         since = self.streaming_since
         return 0.0 if since is None else self.clock() - since
@@ -81,10 +115,17 @@ class Streamer:
             self._latest, self._latest_t = sp, now
             if not self._streaming:
                 return False
+            self._note_gap(now)
             self._last_send_t = now
         return self._send(sp)
 
     def _send(self, sp: LocalSetpoint) -> bool:
+        sp, acted = clamp(sp, self.down_m(), self.limits)
+        self.last_clamps = acted
+        for name in acted:
+            self.envelope_counters[name] += 1
+        if acted and self.envelope_counters[acted[0]] == 1:  # first time each: say so once
+            log.warning("setpoint clamped by the envelope (%s): sent %s", ", ".join(acted), sp)
         try:
             self.link.send_setpoint(sp)
         except (LinkError, ValueError) as exc:
@@ -95,6 +136,14 @@ class Streamer:
         return True
 
     def _run(self) -> None:
+        try:
+            self._loop()
+        except Exception as exc:  # a bug: never a silent dead thread
+            if self.on_fault is None:
+                raise
+            self.on_fault(exc)
+
+    def _loop(self) -> None:
         next_sp = self.clock()
         next_hb = next_sp
         while not self._stop.is_set():
@@ -119,6 +168,7 @@ class Streamer:
                         if now - self._latest_t > self.stale_s:
                             sp = BRAKE
                             self.counters["stale_brake"] += 1
+                        self._note_gap(now)
                         self._last_send_t = now
                 if sp is not None:
                     self.counters["resent"] += 1
