@@ -8,16 +8,10 @@ SET_POSITION_TARGET_LOCAL_NED the simulator received stays within law.velocity_m
 from __future__ import annotations
 
 import math
-import os
-import re
-import signal
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
-import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -27,10 +21,10 @@ from guidance.service.streamer import Streamer
 from guidance.testing.fakelink import FakeLink
 from sim_bridge.mavsim.config import VehicleFaults
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec
+from tests.helpers import wait_for
+from tests.mavsim_helpers import running_sim
+from tests.system.single import final_counters, fleet_yaml, service, stop_service
 
-from .mavsim_helpers import running_sim, wait_until
-
-ROOT = Path(__file__).resolve().parents[1]
 LIM = Limits(speed_mps=20.0, accel_mps2=12.0, vz_mps=2.0, down_target_m=-20.0, band_m=5.0)
 ANY = st.floats(allow_nan=True, allow_infinity=True)
 TOL = 1e-9
@@ -111,45 +105,6 @@ def test_streamer_sends_only_clamped_setpoints_and_counts() -> None:
 # ----------------------------------------------------------------------------------------------
 
 
-def _fleet_yaml(tmp_path: Path, goal: tuple[float, float], gate: bool = True) -> Path:
-    cfg = yaml.safe_load((ROOT / "config" / "fleet-example.yaml").read_text())
-    cfg["vehicles"] = [{"id": "v0", "altitude_m": 6.0, "goal_m": list(goal)}]
-    cfg["records"] = {"dir": ""}
-    cfg["position_gate"] = {"enabled": gate}
-    cfg["fleet"]["geofence"] = {
-        "north_min_m": -5000, "north_max_m": 5000, "east_min_m": -5000, "east_max_m": 5000,
-    }  # fmt: skip
-    path = tmp_path / "fleet.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    return path
-
-
-def stop_service(proc: subprocess.Popen[str]) -> str:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        return proc.communicate(timeout=15)[0]
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        return proc.communicate()[0]
-
-
-def service(cfg: Path, url: str, *extra: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "guidance.service.cli", "--config", str(cfg), "--vehicle", "v0",
-         "--mavlink", url, "--no-zenoh", *extra],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )  # fmt: skip
-
-
-def final_counters(out: str) -> dict[str, int]:
-    m = re.search(r"stopped; counters (\{.*\})", out)
-    assert m is not None, out
-    parsed: dict[str, int] = eval(m.group(1), {"__builtins__": {}})  # a dict of str -> int
-    return parsed
-
-
 @pytest.mark.slow
 def test_spoofed_position_never_yields_a_setpoint_beyond_velocity_max(tmp_path: Path) -> None:
     goal, start = (60.0, 0.0), (0.0, 0.0)
@@ -175,12 +130,12 @@ def test_spoofed_position_never_yields_a_setpoint_beyond_velocity_max(tmp_path: 
         v.accept_setpoint = spy  # type: ignore[method-assign]
         # the innovation gate off: the glitched samples reach the observer (the gate is tested in
         # test_containment_position.py); the envelope alone must hold the setpoints
-        cfg = _fleet_yaml(tmp_path, goal, gate=False)
+        cfg = fleet_yaml(tmp_path, goal, gate=False)
         proc = service(cfg, sim.endpoints()[0]["offboard"], "--arm-takeoff")
         try:
-            wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
-            wait_until(lambda: v.t_s > 31.0, 40, "past the glitches")
-            wait_until(lambda: len(seen) > 0 and proc.poll() is None, 5, "still flying")
+            wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
+            wait_for(lambda: v.t_s > 31.0, 40, "past the glitches")
+            wait_for(lambda: len(seen) > 0 and proc.poll() is None, 5, "still flying")
             assert v.mode == "OFFBOARD"  # still flying our setpoints, not crashed
         finally:
             out = stop_service(proc)

@@ -21,9 +21,9 @@ from guidance.ports import free_port
 from guidance.service.neighbours import Gates, NeighbourTable, StaleRule
 from guidance.wire import KIND_OBSTACLE, KIND_VEHICLE, NeighbourState, state_key, status_key
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec
-
-from .mavsim_helpers import running_sim, wait_until
-from .test_containment_envelope import ROOT, _fleet_yaml, final_counters, stop_service
+from tests.helpers import wait_for
+from tests.mavsim_helpers import running_sim
+from tests.system.single import ROOT, final_counters, fleet_yaml, stop_service
 
 GATES = Gates(
     clock_skew_s=1.0, vehicle_speed_mps=22.0, obstacle_speed_mps=12.0,
@@ -114,7 +114,7 @@ def test_hostile_neighbour_states_neither_freeze_nor_blind_the_vehicle(tmp_path:
     )  # fmt: skip
     port = free_port(socket.SOCK_STREAM)
     z = _zenoh(port)
-    cfg = _fleet_yaml(tmp_path, goal)
+    cfg = fleet_yaml(tmp_path, goal)
     try:
         with running_sim("px4", 1, world=sc, plant="autopilot", ekf_delay_s=0.5) as sim:
             v = sim.vehicles[0]
@@ -125,7 +125,7 @@ def test_hostile_neighbour_states_neither_freeze_nor_blind_the_vehicle(tmp_path:
                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             )  # fmt: skip
             try:
-                wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
+                wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
                 real = z.declare_publisher(state_key("demo", "n1"))
                 ghost = z.declare_publisher(state_key("demo", "x1"))
                 seq = [0]
@@ -152,9 +152,7 @@ def test_hostile_neighbour_states_neither_freeze_nor_blind_the_vehicle(tmp_path:
                     moved = v.pos_ne[0] + v.home_ne_m[0] - n_start
                     return age is not None and float(age) < 0.5 and moved > 20.0
 
-                wait_until(
-                    real_fresh_and_moving, 30, "the real neighbour fresh, the vehicle moving"
-                )
+                wait_for(real_fresh_and_moving, 30, "the real neighbour fresh, the vehicle moving")
                 stt = _status(z, key)
                 assert "neighbour_lost" not in stt["flags"]  # type: ignore[operator]
                 assert v.mode == "OFFBOARD" and proc.poll() is None

@@ -15,11 +15,11 @@ import yaml
 from guidance.exitcodes import ExitCode
 from guidance.service.config import Geofence
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec
+from tests.helpers import wait_for
+from tests.mavsim_helpers import running_sim
+from tests.system.single import final_counters, service, stop_service
 
-from .mavsim_helpers import running_sim, wait_until
-from .test_containment_envelope import final_counters, service, stop_service
-
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FENCE = {"north_min_m": 20.0, "north_max_m": 300.0, "east_min_m": -300.0, "east_max_m": 300.0}
 GOAL = (250.0, 250.0)
 
@@ -60,11 +60,11 @@ def test_outside_the_fence_the_vehicle_is_flown_straight_back_inside(tmp_path: P
         v = sim.vehicles[0]
         proc = service(fleet(tmp_path, "return"), sim.endpoints()[0]["offboard"], "--arm-takeoff")
         try:
-            wait_until(lambda: fleet_ne(v)[0] >= FENCE["north_min_m"], 60, "back inside")
+            wait_for(lambda: fleet_ne(v)[0] >= FENCE["north_min_m"], 60, "back inside")
             n, e = fleet_ne(v)
             # the shortest way in (due north), not the way to the goal (45 deg: e ~ 20 m here)
             assert abs(e) < 3.0, (n, e)
-            wait_until(lambda: fleet_ne(v)[1] > 30.0, 30, "on to the goal once inside")
+            wait_for(lambda: fleet_ne(v)[1] > 30.0, 30, "on to the goal once inside")
             assert v.mode == "OFFBOARD" and proc.poll() is None
             assert fleet_ne(v)[0] >= FENCE["north_min_m"] - 1.0  # it stays inside
         finally:
@@ -81,8 +81,8 @@ def test_outside_the_fence_with_action_hold_hands_the_vehicle_to_hold(tmp_path: 
         v = sim.vehicles[0]
         proc = service(fleet(tmp_path, "hold"), sim.endpoints()[0]["offboard"], "--arm-takeoff")
         try:
-            wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged")
-            wait_until(lambda: v.mode == "LOITER", 30, "handed to hold")
+            wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged")
+            wait_for(lambda: v.mode == "LOITER", 30, "handed to hold")
             assert proc.poll() is None  # still running, in state held, not crashed
             assert math.hypot(*v.vel_ne) < 5.0
         finally:

@@ -16,9 +16,9 @@ from guidance.service.controller import Controller, PositionGate
 from guidance.service.link import PositionSample
 from sim_bridge.mavsim.config import VehicleFaults
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec
-
-from .mavsim_helpers import running_sim, wait_until
-from .test_containment_envelope import _fleet_yaml, final_counters, service, stop_service
+from tests.helpers import wait_for
+from tests.mavsim_helpers import running_sim
+from tests.system.single import final_counters, fleet_yaml, service, stop_service
 
 
 def _no_neighbours(r_hat: tuple[float, float]) -> tuple[Neighbours, bool]:
@@ -50,13 +50,13 @@ def test_short_glitch_is_rejected_long_one_hands_the_vehicle_to_hold(tmp_path: P
         "px4", 1, world=sc, plant="autopilot", ekf_delay_s=0.5, faults={"0": faults}
     ) as sim:
         v = sim.vehicles[0]
-        proc = service(_fleet_yaml(tmp_path, goal), sim.endpoints()[0]["offboard"], "--arm-takeoff")
+        proc = service(fleet_yaml(tmp_path, goal), sim.endpoints()[0]["offboard"], "--arm-takeoff")
         try:
-            wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
+            wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
             assert v.t_s < 20.0, "engaged too late for the test's glitch windows"
-            wait_until(lambda: v.t_s > 21.0, 30, "past the short glitch")
+            wait_for(lambda: v.t_s > 21.0, 30, "past the short glitch")
             assert v.mode == "OFFBOARD" and proc.poll() is None  # flies on
-            wait_until(lambda: v.mode == "LOITER", 20, "handed to hold in the long glitch")
+            wait_for(lambda: v.mode == "LOITER", 20, "handed to hold in the long glitch")
             assert v.t_s < 28.0  # within a second or so of the spoofed 60 m offset
             assert proc.poll() is None
         finally:

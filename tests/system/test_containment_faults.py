@@ -17,9 +17,9 @@ from guidance.service.config import load_service_config
 from guidance.service.service import Service
 from guidance.testing.fakelink import FakeLink
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec
-
-from .mavsim_helpers import running_sim, wait_until
-from .test_containment_envelope import ROOT, _fleet_yaml, final_counters, service, stop_service
+from tests.helpers import wait_for
+from tests.mavsim_helpers import running_sim
+from tests.system.single import ROOT, final_counters, fleet_yaml, service, stop_service
 
 GOAL, START = (40.0, 0.0), (0.0, 0.0)
 # A bug injected from outside (the production code has no hook): the 100th engaged tick raises.
@@ -59,16 +59,16 @@ def test_record_that_cannot_be_opened_is_a_flagged_degradation(tmp_path: Path) -
 def test_full_disk_record_is_a_degradation_and_the_vehicle_flies_on(tmp_path: Path) -> None:
     with running_sim("px4", 1, world=scenario(), plant="autopilot", ekf_delay_s=0.5) as sim:
         v = sim.vehicles[0]
-        proc = service(_fleet_yaml(tmp_path, GOAL), sim.endpoints()[0]["offboard"],
+        proc = service(fleet_yaml(tmp_path, GOAL), sim.endpoints()[0]["offboard"],
                        "--arm-takeoff", "--record", "/dev/full")  # fmt: skip
         try:
-            wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
+            wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
 
             def at_goal() -> bool:
                 n, e = v.pos_ne[0] + v.home_ne_m[0], v.pos_ne[1] + v.home_ne_m[1]
                 return math.hypot(n - GOAL[0], e - GOAL[1]) < 2.0
 
-            wait_until(at_goal, 40, "at the goal despite the full disk")
+            wait_for(at_goal, 40, "at the goal despite the full disk")
             assert proc.poll() is None and v.mode == "OFFBOARD"
         finally:
             out = stop_service(proc)
@@ -81,7 +81,7 @@ def test_full_disk_record_is_a_degradation_and_the_vehicle_flies_on(tmp_path: Pa
 def test_bug_in_the_tick_brakes_holds_and_exits_70_with_one_line(tmp_path: Path) -> None:
     with running_sim("px4", 1, world=scenario(), plant="autopilot", ekf_delay_s=0.5) as sim:
         v = sim.vehicles[0]
-        cfg = _fleet_yaml(tmp_path, GOAL)
+        cfg = fleet_yaml(tmp_path, GOAL)
         url = sim.endpoints()[0]["offboard"]
         proc = subprocess.Popen(
             [sys.executable, "-c", BUGGY, "--config", str(cfg), "--vehicle", "v0", "--mavlink",
@@ -89,8 +89,8 @@ def test_bug_in_the_tick_brakes_holds_and_exits_70_with_one_line(tmp_path: Path)
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
         try:
-            wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
-            wait_until(lambda: proc.poll() is not None, 30, "the service ends on its bug")
+            wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
+            wait_for(lambda: proc.poll() is not None, 30, "the service ends on its bug")
             mode, armed, landed, z_m = v.mode, v.armed, v.landed, v.z_m
         finally:
             out = stop_service(proc)

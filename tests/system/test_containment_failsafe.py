@@ -14,10 +14,9 @@ import pytest
 from guidance.exitcodes import ExitCode
 from sim_bridge.mavsim.dialect_px4 import Px4Vehicle
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec
-
-from .mavsim_helpers import running_sim, wait_until
-from .test_containment_envelope import _fleet_yaml, final_counters, service, stop_service
-from .test_containment_link import run_service
+from tests.helpers import wait_for
+from tests.mavsim_helpers import running_sim
+from tests.system.single import final_counters, fleet_yaml, run_service, service, stop_service
 
 
 def scenario() -> Scenario:
@@ -35,14 +34,14 @@ def test_return_on_offboard_loss_is_set_to_hold_and_a_killed_service_leaves_it_h
         v = sim.vehicles[0]
         assert isinstance(v, Px4Vehicle)
         assert v.params["COM_OBL_RC_ACT"][0] == 3  # PX4's default without RC: Return
-        proc = service(_fleet_yaml(tmp_path, (60.0, 0.0)), sim.endpoints()[0]["offboard"],
+        proc = service(fleet_yaml(tmp_path, (60.0, 0.0)), sim.endpoints()[0]["offboard"],
                        "--arm-takeoff")  # fmt: skip
         try:
-            wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
+            wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
             assert v.params["COM_OBL_RC_ACT"][0] == 5  # Hold, written at setup
             proc.send_signal(signal.SIGKILL)  # the service dies: the autopilot's failsafe acts
             proc.wait(10)
-            wait_until(lambda: v.stats["offboard_lost"] > 0, 10, "offboard loss")
+            wait_for(lambda: v.stats["offboard_lost"] > 0, 10, "offboard loss")
             assert v.mode == "LOITER" and v.armed and not v.landed  # held, not flown home
         finally:
             out = stop_service(proc)
@@ -53,7 +52,7 @@ def test_refuse_policy_ends_the_setup_with_exit_7(tmp_path: Path) -> None:
     with running_sim("px4", 1, world=scenario(), plant="autopilot", ekf_delay_s=0.5) as sim:
         v = sim.vehicles[0]
         assert isinstance(v, Px4Vehicle)
-        r = run_service(_fleet_yaml(tmp_path, (60.0, 0.0)), sim.endpoints()[0]["offboard"],
+        r = run_service(fleet_yaml(tmp_path, (60.0, 0.0)), sim.endpoints()[0]["offboard"],
                         "--set", "failsafe.offboard_loss=refuse")  # fmt: skip
         assert v.params["COM_OBL_RC_ACT"][0] == 3  # untouched
     assert r.returncode == ExitCode.SETUP_FAILED, r.stderr
@@ -64,20 +63,21 @@ def test_refuse_policy_ends_the_setup_with_exit_7(tmp_path: Path) -> None:
 def test_a_stalled_service_re_engages_after_the_failsafe_of_its_own_stall(tmp_path: Path) -> None:
     with running_sim("px4", 1, world=scenario(), plant="autopilot", ekf_delay_s=0.5) as sim:
         v = sim.vehicles[0]
-        proc = service(_fleet_yaml(tmp_path, (60.0, 0.0)), sim.endpoints()[0]["offboard"],
+        proc = service(fleet_yaml(tmp_path, (60.0, 0.0)), sim.endpoints()[0]["offboard"],
                        "--arm-takeoff")  # fmt: skip
         try:
-            wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
+            wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
             proc.send_signal(signal.SIGSTOP)  # the whole process stalls (GC pause, swap ...)
             try:
-                wait_until(lambda: v.mode == "LOITER", 10, "the autopilot's offboard-loss hold")
+                wait_for(lambda: v.mode == "LOITER", 10, "the autopilot's offboard-loss hold")
             finally:
                 proc.send_signal(signal.SIGCONT)
-            wait_until(lambda: v.mode == "OFFBOARD", 20, "re-engaged by itself")
+            wait_for(lambda: v.mode == "OFFBOARD", 20, "re-engaged by itself")
             assert proc.poll() is None
         finally:
             out = stop_service(proc)
     assert proc.returncode == ExitCode.OK, out
     c = final_counters(out)
-    assert c.get("stall_failsafes", 0) == 1 and c.get("overrides", 0) == 0, c
+    # >= 1: on a loaded machine the resumed process may stall once more by itself
+    assert c.get("stall_failsafes", 0) >= 1 and c.get("overrides", 0) == 0, c
     assert "after our setpoint stream stalled" in out

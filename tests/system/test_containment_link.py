@@ -14,8 +14,6 @@ from __future__ import annotations
 import math
 import select
 import socket
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -25,9 +23,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from guidance.exitcodes import ExitCode
 from guidance.service.modes import PX4_MAIN_POSCTL, px4_mode
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec
-
-from .mavsim_helpers import running_sim, wait_until
-from .test_containment_envelope import ROOT, _fleet_yaml, final_counters, service, stop_service
+from tests.helpers import wait_for
+from tests.mavsim_helpers import running_sim
+from tests.system.single import final_counters, fleet_yaml, run_service, service, stop_service
 
 GOAL, START = (150.0, 0.0), (0.0, 0.0)  # far: still flying while the spoofer talks
 PX4_POSCTL = px4_mode(PX4_MAIN_POSCTL)
@@ -52,14 +50,6 @@ def spoof_heartbeat(sysid: int, compid: int, custom_mode: int) -> bytes:
     return bytes(msg.pack(mav))
 
 
-def run_service(cfg: Path, url: str, *extra: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "guidance.service.cli", "--config", str(cfg), "--vehicle", "v0",
-         "--mavlink", url, "--no-zenoh", *extra],
-        cwd=ROOT, capture_output=True, text=True, timeout=60, check=False,
-    )  # fmt: skip
-
-
 def udp_port(url: str) -> int:
     return int(url.rsplit(":", 1)[1])
 
@@ -80,10 +70,10 @@ def test_spoofed_heartbeats_and_source_port_flood_do_not_take_the_vehicle(
             accept(msg, t_s)
 
         v.accept_setpoint = spy  # type: ignore[method-assign]
-        proc = service(_fleet_yaml(tmp_path, GOAL), url, "--arm-takeoff")
+        proc = service(fleet_yaml(tmp_path, GOAL), url, "--arm-takeoff")
         socks: list[socket.socket] = []
         try:
-            wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
+            wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
             for _ in range(300):  # 300 source ports, each says hello with a foreign heartbeat
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 s.bind(("127.0.0.1", 0))
@@ -99,13 +89,13 @@ def test_spoofed_heartbeats_and_source_port_flood_do_not_take_the_vehicle(
                 return bool(select.select(socks, [], [], 0)[0])
 
             # the service flies on (60 more setpoints reach the vehicle) and answers no spoofer
-            wait_until(lambda: len(received) > n0 + 60 or answered(), 20, "setpoints flow")
+            wait_for(lambda: len(received) > n0 + 60 or answered(), 20, "setpoints flow")
             assert not answered(), "the service wrote to a spoofer's address"
             for s in socks[:20]:  # and once more, now that it has had time to react
                 s.sendto(other, target)
                 s.sendto(ours, target)
             n1 = len(received)
-            wait_until(lambda: len(received) > n1 + 60, 20, "setpoints still flow")
+            wait_for(lambda: len(received) > n1 + 60, 20, "setpoints still flow")
             assert not answered()
             assert v.mode == "OFFBOARD" and proc.poll() is None  # no override, no crash
             n, e = v.pos_ne[0] + v.home_ne_m[0], v.pos_ne[1] + v.home_ne_m[1]
@@ -128,15 +118,15 @@ def test_second_autopilot_heard_before_the_lock_is_an_alarm_not_a_switch(tmp_pat
     with running_sim("px4", 1, world=scenario(), plant="autopilot", ekf_delay_s=0.5) as sim:
         v = sim.vehicles[0]
         url = sim.endpoints()[0]["offboard"]
-        proc = service(_fleet_yaml(tmp_path, GOAL), url, "--arm-takeoff")
+        proc = service(fleet_yaml(tmp_path, GOAL), url, "--arm-takeoff")
         try:
-            wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
+            wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
             link = next(lk for lk in v.links if lk.kind == "offboard")
             n0 = link.stats["out_pkts"]
             # the simulator's own socket sends another identity's HEARTBEAT in POSCTL
             for _ in range(5):
                 link.send_bytes(spoof_heartbeat(77, 1, PX4_POSCTL), sim.t_s)
-            wait_until(lambda: link.stats["out_pkts"] > n0 + 100, 20, "time passes on the link")
+            wait_for(lambda: link.stats["out_pkts"] > n0 + 100, 20, "time passes on the link")
             assert v.mode == "OFFBOARD" and proc.poll() is None
         finally:
             out = stop_service(proc)
@@ -154,7 +144,7 @@ def _key_file(tmp_path: Path, hexkey: str) -> Path:
 
 @pytest.mark.slow
 def test_signed_link_flies_and_a_wrong_key_is_refused(tmp_path: Path) -> None:
-    cfg = _fleet_yaml(tmp_path, (30.0, 0.0))
+    cfg = fleet_yaml(tmp_path, (30.0, 0.0))
     with running_sim(
         "px4", 1, world=scenario(), plant="autopilot", ekf_delay_s=0.5, signing_key=KEY
     ) as sim:
@@ -165,7 +155,7 @@ def test_signed_link_flies_and_a_wrong_key_is_refused(tmp_path: Path) -> None:
         # it never arms
         proc = service(cfg, url, "--arm-takeoff")
         try:
-            wait_until(lambda: link.stats["signing_rejected"] > 20, 20, "unsigned frames refused")
+            wait_for(lambda: link.stats["signing_rejected"] > 20, 20, "unsigned frames refused")
             assert not v.armed and v.mode != "OFFBOARD"
         finally:
             stop_service(proc)
@@ -181,16 +171,16 @@ def test_signed_link_flies_and_a_wrong_key_is_refused(tmp_path: Path) -> None:
         rejected = link.stats["signing_rejected"]
         proc = service(cfg, url, "--arm-takeoff", "--set", f"mavlink.signing_key_file={good}")
         try:
-            wait_until(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD over a signed link")
+            wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD over a signed link")
             n = link.stats["in_msgs"]
-            wait_until(lambda: link.stats["in_msgs"] > n + 50, 10, "signed setpoints flow")
+            wait_for(lambda: link.stats["in_msgs"] > n + 50, 10, "signed setpoints flow")
             assert link.stats["signing_rejected"] == rejected  # nothing of ours refused
             # unsigned frames with the autopilot's own identity, from its own address, showing
             # POSCTL: refused by signing, counted, no override
             for _ in range(5):
                 link.send_bytes(spoof_heartbeat(v.sysid, 1, PX4_POSCTL), sim.t_s)
             n = link.stats["in_msgs"]
-            wait_until(lambda: link.stats["in_msgs"] > n + 100, 10, "time passes on the link")
+            wait_for(lambda: link.stats["in_msgs"] > n + 100, 10, "time passes on the link")
             assert v.mode == "OFFBOARD" and proc.poll() is None
         finally:
             out = stop_service(proc)
