@@ -67,6 +67,10 @@ def test_a_stalled_service_re_engages_after_the_failsafe_of_its_own_stall(tmp_pa
                        "--arm-takeoff")  # fmt: skip
         try:
             wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")
+            # the service takes itself as engaged once it has the mode change's ack: 2 s of the
+            # simulator's clock later it surely has (else a stall mid-engage is a retry)
+            t_engaged = v.t_s
+            wait_for(lambda: v.t_s > t_engaged + 2.0, 10, "2 s in OFFBOARD")
             proc.send_signal(signal.SIGSTOP)  # the whole process stalls (GC pause, swap ...)
             try:
                 wait_for(lambda: v.mode == "LOITER", 10, "the autopilot's offboard-loss hold")
@@ -79,5 +83,5 @@ def test_a_stalled_service_re_engages_after_the_failsafe_of_its_own_stall(tmp_pa
     assert proc.returncode == ExitCode.OK, out
     c = final_counters(out)
     # >= 1: on a loaded machine the resumed process may stall once more by itself
-    assert c.get("stall_failsafes", 0) >= 1 and c.get("overrides", 0) == 0, c
+    assert c.get("stall_failsafes", 0) >= 1 and c.get("overrides", 0) == 0, out
     assert "after our setpoint stream stalled" in out
