@@ -22,6 +22,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from .params import Derived, LawParams, derive
+from .safety import MODE_BRAKE, MODE_INFEASIBLE, MODE_NONE, MODE_PROJECT, safety_filter, track_accel
 
 F64 = NDArray[np.float64]
 
@@ -35,6 +36,11 @@ FLAG_DEN_FLOORED = 32  # |r_ji . n_i| floored (D4)
 FLAG_DEADLOCK_RULE = 64  # |F| ~ 0: direction from rule (7) (D5)
 FLAG_AT_GOAL = 128  # |r - r_g| <= goal_eps (D6)
 FLAG_COINCIDENT = 256  # a neighbour within coincident_eps (D7)
+FLAG_SAFETY_BRAKE = (
+    512  # safety filter: current velocity breaks a barrier, max-effort tracking (D18)
+)
+FLAG_SAFETY_PROJECT = 1024  # safety filter: u_hat_id replaced by the closest safe one (D18)
+FLAG_SAFETY_INFEASIBLE = 2048  # safety filter: no safe velocity, best effort (outside D19)
 FLAG_BRAKE = FLAG_NONFINITE_SELF | FLAG_NONFINITE_NEIGHBOUR
 
 FLAG_NAMES = {
@@ -47,6 +53,9 @@ FLAG_NAMES = {
     FLAG_DEADLOCK_RULE: "deadlock_rule",
     FLAG_AT_GOAL: "at_goal",
     FLAG_COINCIDENT: "coincident",
+    FLAG_SAFETY_BRAKE: "safety_brake",
+    FLAG_SAFETY_PROJECT: "safety_project",
+    FLAG_SAFETY_INFEASIBLE: "safety_infeasible",
 }
 
 
@@ -90,6 +99,10 @@ class LawConstants(NamedTuple):
     goal_eps: float
     coincident_eps: float
     cooperative: float  # 1.0: eq. 23-26 (cooperative agents); 0.0: eq. 39-41 (default)
+    safety_on: float  # 1.0: the safety filter of guidance.safety acts (D18)
+    safety_D_f: float  # its floor on the estimated distance, d_m + eps_s + delta_e
+    brake_accel: float
+    safety_track_s: float
 
 
 def constants(p: LawParams, d: Derived | None = None) -> LawConstants:
@@ -128,6 +141,10 @@ def constants(p: LawParams, d: Derived | None = None) -> LawConstants:
         goal_eps=p.goal_eps,
         coincident_eps=p.coincident_eps,
         cooperative=1.0 if p.speed_law == "eq24" else 0.0,
+        safety_on=1.0 if p.safety_filter else 0.0,
+        safety_D_f=d.D_f,
+        brake_accel=p.brake_accel,
+        safety_track_s=p.safety_track_s,
     )
 
 
@@ -168,6 +185,10 @@ def unpack_constants(a: F64) -> LawConstants:
         a[30],
         a[31],
         a[32],
+        a[33],
+        a[34],
+        a[35],
+        a[36],
     )
 
 
@@ -457,6 +478,30 @@ def _agent(
     if vsat:
         flags |= FLAG_VELOCITY_SATURATED
 
+    # ---- SAFETY FILTER (issue 10, D18; guidance/safety.py): the only change to the paper's
+    # law. It works on the rate of the estimate v = u + c0, c0 = k_3 e|e|^(alpha_1-1) + w_av,
+    # and returns the paper's u_hat_id unchanged (mode NONE) whenever that and the current
+    # velocity keep every barrier (S1).
+    safety_mode = MODE_NONE
+    if c.safety_on != 0.0 and dt > 0.0:
+        c0x, c0y = g1 * ex + c.w_av_x, g1 * ey + c.w_av_y
+        scratch = np.empty((3, max(K, 1)))
+        fvx, fvy, safety_mode = safety_filter(
+            rx, ry, uidx + c0x, uidy + c0y, ux + c0x, uy + c0y, c0x, c0y,
+            nbr_pos, nbr_vel, nbr_mask, i,
+            c.safety_D_f, c.brake_accel, c.accel_max, c.eps_s, c.velocity_max, c.R_c, dt,
+            scratch[0], scratch[1], scratch[2],
+        )  # fmt: skip
+        if safety_mode == MODE_BRAKE:
+            flags |= FLAG_SAFETY_BRAKE
+        elif safety_mode == MODE_PROJECT:
+            flags |= FLAG_SAFETY_PROJECT
+        elif safety_mode == MODE_INFEASIBLE:
+            flags |= FLAG_SAFETY_INFEASIBLE
+        if safety_mode == MODE_PROJECT or safety_mode == MODE_INFEASIBLE:
+            uidx, uidy, _ = _clip_norm(fvx - c0x, fvy - c0y, c.velocity_max)
+    # ---- end SAFETY FILTER (the acceleration override follows eq. 27 below)
+
     # D2: d/dt(u_hat_id) by a backward difference between ticks, low-passed (udot_tau) and
     # bounded (udot_max). Zero on the first tick (no history) and when dt <= 0.
     if has_prev[i] and dt > 0.0:
@@ -475,6 +520,9 @@ def _agent(
     g2 = c.k_4 * ft_gain(en, c.alpha_2)
     ax = dux - gl * qx - g2 * ex
     ay = duy - gl * qy - g2 * ey
+    if safety_mode != MODE_NONE:
+        # SAFETY FILTER, acceleration (D18): braking priority, max-effort tracking of u_hat_id
+        ax, ay = track_accel(ux, uy, uidx, uidy, g2 * ex, g2 * ey, c.safety_track_s, c.accel_max)
     ax, ay, asat = _clip_norm(ax, ay, c.accel_max)
     if asat:
         flags |= FLAG_ACCEL_SATURATED

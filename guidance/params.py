@@ -69,6 +69,20 @@ class LawParams:
     u_ide0_max: float = _f(
         11.0, "m/s", "stated bound on the initial velocity error |u_ide(0)| (eq. 36)"
     )
+    # --- the product's safety layer (issue 10; docs/safety.md, decisions D18-D20) ---
+    safety_filter: bool = field(
+        default=True,
+        metadata={
+            "unit": "-",
+            "doc": "last-resort barrier filter on u_hat_id (D18); false: the paper's law alone",
+        },
+    )
+    brake_accel: float = _f(
+        6.0, "m/s^2", "deceleration the barrier budgets for, 0 < brake_accel < accel_max (D18)"
+    )
+    safety_track_s: float = _f(
+        0.04, "s", "velocity-error removal time when the filter acts, >= 1/control_rate_hz (D18)"
+    )
 
     @property
     def w_av_vec(self) -> tuple[float, float]:
@@ -87,6 +101,7 @@ class Derived(NamedTuple):
     u_e_const: float  # eq. (31) without the eps_s |u_js| / d_s term
     r_e: float  # eq. (36) from the stated bound u_ide0_max
     d_s_lower: float  # Thm 5: d_m + r_e + delta_e + eps_s
+    D_f: float  # safety filter's floor on the estimated distance: d_m + eps_s + delta_e (D18)
 
 
 def solve_R1(alpha_r: float) -> float:
@@ -145,6 +160,7 @@ def derive(p: LawParams) -> Derived:
         u_e_const=u_e_const,
         r_e=r_e,
         d_s_lower=p.d_m + r_e + p.delta_e + p.eps_s,
+        D_f=p.d_m + p.eps_s + p.delta_e,
     )
 
 
@@ -198,6 +214,8 @@ def validate(p: LawParams, prefix: str = "law") -> list[str]:
         "field_eps",
         "goal_eps",
         "coincident_eps",
+        "brake_accel",
+        "safety_track_s",
     ):
         positive(name)
     for name in ("eps_s", "delta_e", "Delta_e", "delta_w", "u_ide0_max"):
@@ -215,6 +233,16 @@ def validate(p: LawParams, prefix: str = "law") -> list[str]:
         )
     if not p.R_c > 2.0 * p.d_s:
         raise ConfigError(k("R_c"), p.R_c, f"must be > 2 d_s = {2 * p.d_s} (Assumption 3)")
+    if not p.brake_accel < p.accel_max:
+        raise ConfigError(
+            k("brake_accel"), p.brake_accel, f"must be < accel_max = {p.accel_max} (D18)"
+        )
+    if not p.safety_track_s >= 1.0 / p.control_rate_hz - 1e-12:
+        raise ConfigError(
+            k("safety_track_s"),
+            p.safety_track_s,
+            f"must be >= one control period 1/control_rate_hz = {1.0 / p.control_rate_hz:g} s (D18)",
+        )
     if p.speed_law not in ("eq39", "eq24"):
         raise ConfigError(k("speed_law"), p.speed_law, "must be 'eq39' or 'eq24'")
 
