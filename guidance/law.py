@@ -22,7 +22,15 @@ from numba import njit
 from numpy.typing import NDArray
 
 from .params import Derived, LawParams, derive
-from .safety import MODE_BRAKE, MODE_INFEASIBLE, MODE_NONE, MODE_PROJECT, safety_filter, track_accel
+from .safety import (
+    MODE_BRAKE,
+    MODE_INFEASIBLE,
+    MODE_NONE,
+    MODE_PROJECT,
+    closing_deadband,
+    safety_filter,
+    track_accel,
+)
 
 F64 = NDArray[np.float64]
 
@@ -103,6 +111,7 @@ class LawConstants(NamedTuple):
     safety_D_f: float  # its floor on the estimated distance, d_m + eps_s + delta_e
     brake_accel: float
     safety_track_s: float
+    closing_deadband: float  # eq. (41) in the band d_s < d_hat <= R_c: closing speed deadband (D19)
 
 
 def constants(p: LawParams, d: Derived | None = None) -> LawConstants:
@@ -143,8 +152,9 @@ def constants(p: LawParams, d: Derived | None = None) -> LawConstants:
         cooperative=1.0 if p.speed_law == "eq24" else 0.0,
         safety_on=1.0 if p.safety_filter else 0.0,
         safety_D_f=d.D_f,
-        brake_accel=p.brake_accel,
+        brake_accel=p.brake_fraction * p.accel_max,
         safety_track_s=p.safety_track_s,
+        closing_deadband=p.closing_deadband_mps,
     )
 
 
@@ -189,6 +199,7 @@ def unpack_constants(a: F64) -> LawConstants:
         a[34],
         a[35],
         a[36],
+        a[37],
     )
 
 
@@ -419,6 +430,9 @@ def _agent(
             flags |= FLAG_DEN_FLOORED
             den = c.den_floor if den >= 0.0 else -c.den_floor
         if c.cooperative == 0.0:
+            # D19 (guidance/safety.py): outside d_s a sensed closing speed within the sensing
+            # bound may be pure velocity bias of a resting neighbour; it does not stop the agent.
+            J = closing_deadband(J, d, c.d_s, c.closing_deadband)
             # eq. (41)
             if J > 0.0:
                 v = (1.0 + c.eps_i) * J / den

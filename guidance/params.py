@@ -77,8 +77,13 @@ class LawParams:
             "doc": "last-resort barrier filter on u_hat_id (D18); false: the paper's law alone",
         },
     )
-    brake_accel: float = _f(
-        6.0, "m/s^2", "deceleration the barrier budgets for, 0 < brake_accel < accel_max (D18)"
+    brake_fraction: float = _f(
+        0.5, "-", "share of accel_max the barrier budgets for braking, 0 < f < 1 (D18)"
+    )
+    closing_deadband_mps: float = _f(
+        5.0,
+        "m/s",
+        "eq. 41 outside d_s: sensed closing speeds up to this count as bias, not approach (D19)",
     )
     safety_track_s: float = _f(
         0.04, "s", "velocity-error removal time when the filter acts, >= 1/control_rate_hz (D18)"
@@ -214,17 +219,17 @@ def validate(p: LawParams, prefix: str = "law") -> list[str]:
         "field_eps",
         "goal_eps",
         "coincident_eps",
-        "brake_accel",
         "safety_track_s",
     ):
         positive(name)
-    for name in ("eps_s", "delta_e", "Delta_e", "delta_w", "u_ide0_max"):
+    for name in ("eps_s", "delta_e", "Delta_e", "delta_w", "u_ide0_max", "closing_deadband_mps"):
         non_negative(name)
     open_unit("alpha_r")
     open_unit("alpha_1", 0.5)
     open_unit("alpha_2")
     open_unit("eps_i")
     open_unit("beta_2")
+    open_unit("brake_fraction")
     if not p.d_s > p.d_m:
         raise ConfigError(k("d_s"), p.d_s, f"must be > d_m = {p.d_m} (Thm 5)")
     if not p.d_m < p.d_r < p.R_c:
@@ -233,10 +238,6 @@ def validate(p: LawParams, prefix: str = "law") -> list[str]:
         )
     if not p.R_c > 2.0 * p.d_s:
         raise ConfigError(k("R_c"), p.R_c, f"must be > 2 d_s = {2 * p.d_s} (Assumption 3)")
-    if not p.brake_accel < p.accel_max:
-        raise ConfigError(
-            k("brake_accel"), p.brake_accel, f"must be < accel_max = {p.accel_max} (D18)"
-        )
     if not p.safety_track_s >= 1.0 / p.control_rate_hz - 1e-12:
         raise ConfigError(
             k("safety_track_s"),

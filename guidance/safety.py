@@ -17,7 +17,7 @@ p = (r_hat_i - r_js)/d_hat): with v the rate of the estimate (ground velocity),
     p . v >= p . u_js + eps_v - sqrt(2 a_b h),   h = max(d_hat - D_f - m_dt, 0)      (S1)
 
 where D_f = d_m + eps_s + delta_e (so d_hat >= D_f gives a true distance >= d_m, Thm 5's first
-step), a_b = ``brake_accel`` < accel_max the deceleration the barrier budgets for, eps_v the
+step), a_b = ``brake_fraction`` x accel_max the deceleration the barrier budgets for, eps_v the
 bound on the sensed velocity error and m_dt = dt (|v_c - u_js| + eps_v) + a_max dt^2 / 2 the
 distance one held control period can lose. (S1) lets the pair close no faster than a speed it
 can still brake from at a_b before d_hat reaches D_f: the stopping-distance barrier of a
@@ -40,6 +40,8 @@ import math
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
+
+from .params import LawParams, derive
 
 F64 = NDArray[np.float64]
 
@@ -267,6 +269,18 @@ def safety_filter(
 
 
 @njit(cache=True)
+def closing_deadband(J: float, d_hat: float, d_s: float, band_mps: float) -> float:
+    """D19: J = r_ji . u_js of eq. (41) with closing speeds J/d_hat up to band_mps removed, for
+    d_hat > d_s only (inside d_s eq. 41 is the paper's). A resting neighbour sensed with a
+    velocity bias |b| <= eps_s then no longer makes eq. (40) stop the agent short of it (the
+    speed standstill Lemma 1 does not exclude: it rules out F = 0, not s = 0); a real approach
+    faster than the band still counts, by its excess; the barrier (S1) keeps the worst case."""
+    if d_hat <= d_s or J <= 0.0:
+        return J
+    return max(J - band_mps * d_hat, 0.0)
+
+
+@njit(cache=True)
 def track_accel(
     ux: float,
     uy: float,
@@ -286,3 +300,98 @@ def track_accel(
         ax *= accel_max / n
         ay *= accel_max / n
     return ax, ay
+
+
+# ---------------------------------------------------------------------------------------------
+# Conditions the product can keep (docs/safety.md S1-S6): formulas shared by
+# ``sim_bridge.scenario.check_assumptions`` and the service's config check.
+# ---------------------------------------------------------------------------------------------
+
+
+def stopping_distance_m(closing_mps: float, p: LawParams) -> float:
+    """Distance the barrier needs beyond D_f to stop a closing speed: c^2/(2 a_b) plus what one
+    held control period loses, dt (c + eps_s) + a_max dt^2 / 2 (S2)."""
+    c = max(closing_mps, 0.0)
+    dt = 1.0 / p.control_rate_hz
+    return (
+        c * c / (2.0 * (p.brake_fraction * p.accel_max))
+        + dt * (c + p.eps_s)
+        + 0.5 * p.accel_max * dt * dt
+    )
+
+
+def start_closing_mps(p: LawParams, other_speed_mps: float | None = None) -> float:
+    """Closing speed the barrier must allow at t = 0 (S3). Agents start at rest in the air: the
+    estimate moves with w_av; a class-A neighbour moves with w_av +- delta_w (relative: delta_w),
+    a class-B body with ``other_speed_mps`` (relative: <= |v_B| + |w_av|). The sensed velocity
+    adds eps_s, the barrier's worst case (S1) another eps_s."""
+    w_av = math.hypot(*p.w_av_vec)
+    rel = p.delta_w if other_speed_mps is None else other_speed_mps + w_av
+    return rel + 2.0 * p.eps_s
+
+
+def start_distance_min_m(p: LawParams, other_speed_mps: float | None = None) -> float:
+    """Smallest true start distance for which the barrier (S1) holds at t = 0 (S3):
+    eps_s + D_f + stopping_distance(start closing)."""
+    D_f = p.d_m + p.eps_s + p.delta_e
+    return p.eps_s + D_f + stopping_distance_m(start_closing_mps(p, other_speed_mps), p)
+
+
+def flee_speed_mps(p: LawParams) -> float:
+    """Ground speed the velocity limit leaves in any direction: velocity_max - |w_av| (S4)."""
+    return p.velocity_max - math.hypot(*p.w_av_vec)
+
+
+def law_conditions(
+    p: LawParams,
+    obstacle_speed_mps: float = 0.0,
+    obstacle_accel_mps2: float = 0.0,
+) -> list[tuple[str, str]]:
+    """The scenario-independent product conditions that ``p`` breaks, as (name, detail).
+
+    S1: Thm 5 (d_s >= d_m + r_e + delta_e + eps_s); S4: class-B speed vs the flee speed;
+    S5: class-B acceleration vs the barrier's reserve accel_max (1 - brake_fraction);
+    S6: the filter is on (without it none of S1-S5 is enough in the product)."""
+    out: list[tuple[str, str]] = []
+    d = derive(p)
+    if p.d_s < d.d_s_lower - 1e-9:
+        out.append(
+            (
+                "S1 (Thm 5 safe distance)",
+                f"d_s = {p.d_s:g} m < d_m + r_e + delta_e + eps_s = {d.d_s_lower:.3f} m "
+                f"(short by {d.d_s_lower - p.d_s:.3f} m)",
+            )
+        )
+    flee = flee_speed_mps(p)
+    if obstacle_speed_mps + p.eps_s > flee + 1e-9:
+        out.append(
+            (
+                "S4 (class-B speed)",
+                f"class-B speed {obstacle_speed_mps:.2f} m/s + eps_s = {p.eps_s:g} m/s exceeds "
+                f"the flee speed velocity_max - |w_av| = {flee:.2f} m/s "
+                f"(by {obstacle_speed_mps + p.eps_s - flee:.2f} m/s)",
+            )
+        )
+    reserve = p.accel_max * (1.0 - p.brake_fraction)
+    if obstacle_accel_mps2 > reserve + 1e-9:
+        what = (
+            "unbounded (a corner)"
+            if math.isinf(obstacle_accel_mps2)
+            else f"{obstacle_accel_mps2:.3f} m/s^2"
+        )
+        out.append(
+            (
+                "S5 (class-B acceleration)",
+                f"class-B acceleration {what} exceeds the barrier's reserve "
+                f"accel_max (1 - brake_fraction) = {reserve:g} m/s^2",
+            )
+        )
+    if not p.safety_filter:
+        out.append(
+            (
+                "S6 (safety filter)",
+                "law.safety_filter is false: the paper's law alone does not keep d_m with "
+                "sampling, limits and biased sensing (docs/safety.md)",
+            )
+        )
+    return out

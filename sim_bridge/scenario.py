@@ -20,6 +20,7 @@ import numpy as np
 from guidance.config import load_file, validated_law
 from guidance.errors import ConfigError
 from guidance.params import LawParams
+from guidance.safety import law_conditions, start_distance_min_m
 
 from .obstacles import ObstacleSet, ObstacleSpec
 from .wind import WindField
@@ -164,8 +165,61 @@ def _min_pair(points: np.ndarray, first: int | None = None) -> tuple[float, int,
     return best
 
 
+def obstacle_accel_mps2(spec: ObstacleSpec) -> float:
+    """Largest acceleration of a class-B motion (inf where its velocity jumps: a waypoint corner,
+    the end of a non-looping path, a delayed start)."""
+    speed = spec.max_speed_mps()
+    if speed == 0.0:
+        return 0.0
+    if spec.start_time_s > 0.0 or spec.motion == "waypoints":
+        return math.inf
+    if spec.motion == "circle":
+        return speed * speed / spec.radius_m
+    return 0.0
+
+
+def check_product_conditions(sc: Scenario) -> list[Violation]:
+    """The product's conditions (docs/safety.md S3-S6) the scenario breaks, each with by how much:
+    start distances for the barrier at t = 0 (S3), class-B speed (S4) and acceleration (S5),
+    the safety filter on (S6). S1 (Thm 5) is a law warning (``params.validate``)."""
+    p = sc.law
+    out: list[Violation] = []
+    obst = sc.obstacle_set()
+    speed = max((s.max_speed_mps() for s in sc.obstacles), default=0.0)
+    accel = max((obstacle_accel_mps2(s) for s in sc.obstacles), default=0.0)
+    for name, detail in law_conditions(p, speed, accel):
+        if not name.startswith("S1"):
+            out.append(Violation(f"Product {name}", detail))
+    starts = sc.starts()
+    ids = [a.id for a in sc.agents]
+    need_aa = start_distance_min_m(p)
+    worst: tuple[float, str] | None = None
+    for i, j in itertools.combinations(range(len(starts)), 2):
+        d = float(np.hypot(*(starts[i] - starts[j])))
+        if d < need_aa and (worst is None or d - need_aa < worst[0]):
+            worst = (d - need_aa, f"{ids[i]} and {ids[j]} start {d:.2f} m apart")
+    pos_b0, vel_b0 = obst.state(0.0)
+    for k, bid in enumerate(obst.ids):
+        need = start_distance_min_m(p, float(np.hypot(*vel_b0[k])))
+        for i in range(len(starts)):
+            d = float(np.hypot(*(starts[i] - pos_b0[k])))
+            if d < need and (worst is None or d - need < worst[0]):
+                worst = (d - need, f"{ids[i]} and {bid} start {d:.2f} m apart (needs {need:.2f} m)")
+    if worst is not None:
+        out.append(
+            Violation(
+                "Product S3 (start distance)",
+                f"{worst[1]} < eps_s + D_f + stopping distance = {need_aa:.2f} m for two agents "
+                f"(short by {-worst[0]:.2f} m): the barrier does not hold at t = 0, the guarantee "
+                "does not apply (the filter still brakes at accel_max)",
+            )
+        )
+    return out
+
+
 def check_assumptions(sc: Scenario, sample_hz: float = 1.0) -> list[Violation]:
-    """Which of Assumptions 3 and 5 (SPEC section 10) the scenario violates, with figures."""
+    """Which of Assumptions 3 and 5 (SPEC section 10) and of the product's conditions
+    (``check_product_conditions``, docs/safety.md) the scenario violates, with figures."""
     p = sc.law
     out: list[Violation] = []
     ids = [a.id for a in sc.agents]
@@ -227,4 +281,5 @@ def check_assumptions(sc: Scenario, sample_hz: float = 1.0) -> list[Violation]:
                     f"a class-B body stays within R_c + delta_e = {p.R_c + p.delta_e} m of a goal ({100 * frac_tail:.0f}% of the last fifth of the run; closest {worst_goal:.1f} m)",
                 )
             )
+    out.extend(check_product_conditions(sc))
     return out
