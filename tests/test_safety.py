@@ -241,3 +241,25 @@ def test_paper_scenarios_keep_the_product_conditions(name: str) -> None:
         Path(__file__).resolve().parents[1] / "config" / "scenarios" / f"{name}.yaml"
     )
     assert not [v for v in check_assumptions(sc) if v.assumption.startswith("Product")]
+
+
+def test_two_binding_neighbours_break_the_papers_one_dimensional_speed() -> None:
+    """Thms 5/7 bound d_hat' at d_s for one neighbour. With two inside d_s, one behind the
+    heading (a lower bound on s) and one ahead (an upper bound), the soft-min (even a hard min,
+    mu = 1e4, no saturation) takes the smaller and d_hat to the one behind decreases."""
+    p = replace(P, mu=1e4, speed_max=1e6, velocity_max=1e6, safety_filter=False)
+    law = make_law(p)
+    r = np.zeros((1, 2))
+    g = np.array([[0.0, 500.0]])
+    pos = np.array([[[-20.0, -15.0], [22.0, -15.0]]])  # both inside d_s = 29
+    v = np.array([[[3.0, 2.0], [-1.0, 0.0]]])  # the first closes on i
+    nb = Neighbours(pos, v, np.ones((1, 2), bool))
+    z = np.zeros((1, 2))
+    out, _ = law(r, z, z, g, nb, 0.02, ControlMemory.initial(1))
+    rji = r[0] - pos[0]
+    ddot = (
+        out.speed_mps[0] * rji @ out.direction[0] - np.einsum("kd,kd->k", rji, v[0])
+    ) / np.hypot(*rji.T)
+    assert ddot.min() < -0.5  # the paper's law lets one of them close in
+    on, _ = LAW_ON(r, z, z, g, nb, 0.02, ControlMemory.initial(1))
+    assert on.flags[0] & SAFETY_BITS  # the barrier sees it and acts
