@@ -193,23 +193,23 @@ def check_product_conditions(sc: Scenario) -> list[Violation]:
     starts = sc.starts()
     ids = [a.id for a in sc.agents]
     need_aa = start_distance_min_m(p)
-    worst: tuple[float, str] | None = None
+    worst: tuple[float, str, float] | None = None
     for i, j in itertools.combinations(range(len(starts)), 2):
         d = float(np.hypot(*(starts[i] - starts[j])))
         if d < need_aa and (worst is None or d - need_aa < worst[0]):
-            worst = (d - need_aa, f"{ids[i]} and {ids[j]} start {d:.2f} m apart")
+            worst = (d - need_aa, f"{ids[i]} and {ids[j]} start {d:.2f} m apart", need_aa)
     pos_b0, vel_b0 = obst.state(0.0)
     for k, bid in enumerate(obst.ids):
         need = start_distance_min_m(p, float(np.hypot(*vel_b0[k])))
         for i in range(len(starts)):
             d = float(np.hypot(*(starts[i] - pos_b0[k])))
             if d < need and (worst is None or d - need < worst[0]):
-                worst = (d - need, f"{ids[i]} and {bid} start {d:.2f} m apart (needs {need:.2f} m)")
+                worst = (d - need, f"{ids[i]} and {bid} start {d:.2f} m apart", need)
     if worst is not None:
         out.append(
             Violation(
                 "Product S3 (start distance)",
-                f"{worst[1]} < eps_s + D_f + stopping distance = {need_aa:.2f} m for two agents "
+                f"{worst[1]} < eps_s + D_f + stopping distance = {worst[2]:.2f} m "
                 f"(short by {-worst[0]:.2f} m): the barrier does not hold at t = 0, the guarantee "
                 "does not apply (the filter still brakes at accel_max)",
             )

@@ -6,9 +6,10 @@ simulator as a library call (``sim_bridge.batch.run_scenario``, no figures):
 - ``lattice``: class-A agents on a triangular lattice just over d_s apart (the issue's dense
   starts), goals on the same lattice scaled to just over 2 R_c, rotated, shifted and permuted;
   constant-bias or other sensing, mild spatial wind.
-- ``random``: 2-24 agents with starts > d_s apart in a box, goals >= 2 R_c apart, 0-6 class-B
-  bodies (straight lines, circles, waypoint loops), every wind and sensing model, a few law
-  parameters varied.
+- ``random``: 2-24 agents with starts > d_s apart in a box (a quarter of them closer than the
+  product's start condition S3, docs/safety.md), goals >= 2 R_c apart, 0-6 class-B bodies
+  (straight lines, circles, waypoint loops; each starting clear of S3), every wind and sensing
+  model, a few law parameters varied.
 - ``inside``: a lattice start with one pair placed inside d_s (outside the conditions: the law
   must still separate them and the check must say the guarantee does not apply).
 
@@ -33,6 +34,7 @@ from typing import Any, Literal, TypeVar
 import numpy as np
 
 from guidance.params import LawParams
+from guidance.safety import start_distance_min_m
 
 from .batch import RunResult, run_scenario
 from .obstacles import ObstacleSpec
@@ -121,8 +123,9 @@ def _obstacles(
     not keep Assumption 5: the check says which)."""
     out: list[ObstacleSpec] = []
     for k in range(count):
-        kind = rng.choice(["constant", "circle", "waypoints"])
+        kind = _pick(rng, ("constant",) * 5 + ("circle",) * 4 + ("waypoints",))
         speed = float(rng.uniform(1.0, 6.0))
+        clear = start_distance_min_m(p, speed) + 1.0  # S3 for this body
         for _ in range(200):
             centre = rng.uniform(-span_m / 2, span_m / 2, 2)
             if kind == "constant":
@@ -134,6 +137,9 @@ def _obstacles(
                 )
             elif kind == "circle":
                 radius = float(rng.uniform(60.0, 250.0))
+                ring = abs(np.hypot(*(goals - centre).T) - radius)
+                if rng.random() < 0.8 and ring.min() < p.R_c + p.delta_e + 5.0:
+                    continue  # mostly circles that keep Assumption 5 (goals clear)
                 spec = ObstacleSpec(
                     id=f"b{k}",
                     motion="circle",
@@ -150,9 +156,9 @@ def _obstacles(
                     waypoints=tuple(tuple(w) for w in wps),
                     speed_mps=speed,
                 )
-            pos0 = np.vstack([s for s in [_state0(spec)]])
-            others = np.vstack([starts] + [_state0(o) for o in out]) if out else starts
-            if _min_dist(pos0, others) > p.d_s + 1.0:
+            pos0 = _state0(spec)
+            bodies = np.vstack([_state0(o) for o in out]) if out else np.zeros((0, 2))
+            if _min_dist(pos0, starts) > clear and _min_dist(pos0, bodies) > 2.0 * p.d_s:
                 out.append(spec)
                 break
     return tuple(out)
@@ -190,7 +196,12 @@ def make_scenario(family: str, seed: int) -> Scenario:
     else:
         n = int(rng.integers(2, 25))
         box = float(rng.uniform(1.5, 4.0)) * p.d_s * math.sqrt(n) * 1.5
-        starts = _spread_points(rng, n, p.d_s + 1.0, box)
+        # a quarter of the layouts denser than the product's start condition S3 (refused by
+        # the check, run anyway), the rest just above it
+        dense = rng.random() < 0.25
+        lo = p.d_s + 1.0 if dense else start_distance_min_m(p) + 0.5
+        sep = float(rng.uniform(lo, start_distance_min_m(p) if dense else lo + 15.0))
+        starts = _spread_points(rng, n, sep, box)
         goals = _spread_points(rng, n, 2.0 * p.R_c * 1.001, 2.0 * p.R_c * math.sqrt(n) * 1.3)
         goals = goals + rng.uniform(-400.0, 400.0, 2)
         sensing = SensingSpec(model=_pick(rng, SENSING))
