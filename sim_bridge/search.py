@@ -319,7 +319,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--paper-law",
         action="store_true",
-        help="run the paper's law alone (law.safety_filter = false): the baseline",
+        help="the paper's law alone (no safety filter D18, no closing deadband D19): the baseline",
     )
     ap.add_argument(
         "--accepted-only",
@@ -338,7 +338,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for seed in range(args.seed, args.seed + args.count):
         sc = make_scenario(args.family, seed)
         if args.paper_law:
-            sc = replace(sc, law=replace(sc.law, safety_filter=False))
+            sc = replace(sc, law=replace(sc.law, safety_filter=False, closing_deadband_mps=0.0))
         if args.accepted_only and check_assumptions(sc):
             print(f"{args.family} seed={seed} skipped (refused by the check)", flush=True)
             continue
