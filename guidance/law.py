@@ -432,7 +432,7 @@ def _agent(
         if c.cooperative == 0.0:
             # D19 (guidance/safety.py): outside d_s a sensed closing speed within the sensing
             # bound may be pure velocity bias of a resting neighbour; it does not stop the agent.
-            J = closing_deadband(J, d, c.d_s, c.closing_deadband)
+            J = closing_deadband(J, d, c.d_s, c.d_r, c.closing_deadband)
             # eq. (41)
             if J > 0.0:
                 v = (1.0 + c.eps_i) * J / den

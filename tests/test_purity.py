@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-CORE = ["law.py", "observer.py", "params.py", "mapping.py", "sensing.py", "errors.py"]
+CORE = ["law.py", "observer.py", "params.py", "mapping.py", "sensing.py", "errors.py", "safety.py"]
 ALLOWED = {
     "__future__",
     "math",
