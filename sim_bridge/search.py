@@ -268,8 +268,17 @@ class Outcome:
         )
 
 
-def outcome(family: str, seed: int, sc: Scenario, res: RunResult, wall_s: float) -> Outcome:
-    viol = [str(v) for v in check_assumptions(sc)]
+def outcome(
+    family: str,
+    seed: int,
+    sc: Scenario,
+    res: RunResult,
+    wall_s: float,
+    checked: Scenario | None = None,
+) -> Outcome:
+    """``checked``: the scenario the check judges (default ``sc``; the baseline judges the
+    product's scenario and runs it with the paper's law)."""
+    viol = [str(v) for v in check_assumptions(sc if checked is None else checked)]
     ms = min(res.min_sep_aa_m, res.min_sep_ab_m)
     ids = [a.id for a in sc.agents]
     return Outcome(
@@ -319,7 +328,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--paper-law",
         action="store_true",
-        help="the paper's law alone (no safety filter D18, no closing deadband D19): the baseline",
+        help="run the paper's law alone (no safety filter D18, no closing deadband D19): the "
+        "baseline; the check still judges the scenario as the product would run it",
     )
     ap.add_argument(
         "--accepted-only",
@@ -336,15 +346,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     not_arrived = 0
     ran = 0
     for seed in range(args.seed, args.seed + args.count):
-        sc = make_scenario(args.family, seed)
-        if args.paper_law:
-            sc = replace(sc, law=replace(sc.law, safety_filter=False, closing_deadband_mps=0.0))
-        if args.accepted_only and check_assumptions(sc):
+        checked = make_scenario(args.family, seed)
+        if args.accepted_only and check_assumptions(checked):
             print(f"{args.family} seed={seed} skipped (refused by the check)", flush=True)
             continue
+        sc = checked
+        if args.paper_law:
+            sc = replace(sc, law=replace(sc.law, safety_filter=False, closing_deadband_mps=0.0))
         t0 = time.perf_counter()
         res = run_scenario(sc)
-        o = outcome(args.family, seed, sc, res, time.perf_counter() - t0)
+        o = outcome(args.family, seed, sc, res, time.perf_counter() - t0, checked)
         ran += 1
         below += o.below_d_m
         accepted_below += o.below_d_m and o.accepted
