@@ -263,3 +263,28 @@ def test_two_binding_neighbours_break_the_papers_one_dimensional_speed() -> None
     assert ddot.min() < -0.5  # the paper's law lets one of them close in
     on, _ = LAW_ON(r, z, z, g, nb, 0.02, ControlMemory.initial(1))
     assert on.flags[0] & SAFETY_BITS  # the barrier sees it and acts
+
+
+@pytest.mark.slow
+def test_an_accepted_random_scenario_is_safe_and_arrives() -> None:
+    """One scenario of the randomized search (python -m sim_bridge.search --family random
+    --accepted-only: the bench command for >= 1,000) that the extended check accepts: 6 agents,
+    3 class-B bodies, spatio-temporal wind."""
+    sc = make_scenario("random", 2)
+    assert check_assumptions(sc) == []
+    res = run_scenario(sc)
+    assert min(res.min_sep_aa_m, res.min_sep_ab_m) >= sc.law.d_m
+    assert res.reached.all()
+
+
+def test_a_start_inside_d_s_is_flagged_and_separated() -> None:
+    """Outside the conditions (a pair 11 m apart, d_s = 29): the check says the guarantee does
+    not apply, and the law never lets the pair come closer than it started."""
+    sc = make_scenario("inside", 1)
+    names = [v.assumption for v in check_assumptions(sc)]
+    assert "Assumption 3 (starts)" in names and "Product S3 (start distance)" in names
+    d0 = float(np.hypot(*(sc.starts()[0] - sc.starts()[1])))
+    short = replace(sc, duration_s=60.0, agents=sc.agents[:6])
+    res = run_scenario(short)
+    assert min(res.min_sep_aa_m, res.min_sep_ab_m) >= d0 - 0.5
+    assert res.guard_ticks["safety_project"] + res.guard_ticks["safety_infeasible"] > 0
