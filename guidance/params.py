@@ -265,6 +265,11 @@ def validate(p: LawParams, prefix: str = "law") -> list[str]:
         warnings.append(
             f"{k('speed_max')} = {p.speed_max} < k_1 = {p.k_1}: the nominal speed is clipped"
         )
+    if not p.safety_filter:
+        warnings.append(
+            f"{k('safety_filter')} = false: the paper's law alone does not keep d_m with the "
+            "product's sampling, limits and biased sensing (condition S6, docs/safety.md)"
+        )
     d = derive(p)
     if p.d_s < d.d_s_lower - 1e-9:
         warnings.append(

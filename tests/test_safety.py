@@ -288,3 +288,11 @@ def test_a_start_inside_d_s_is_flagged_and_separated() -> None:
     res = run_scenario(short)
     assert min(res.min_sep_aa_m, res.min_sep_ab_m) >= d0 - 0.5
     assert res.guard_ticks["safety_project"] + res.guard_ticks["safety_infeasible"] > 0
+
+
+def test_the_config_check_warns_when_the_filter_is_off() -> None:
+    from guidance.params import validate
+
+    assert validate(P) == []
+    (w,) = validate(replace(P, safety_filter=False))
+    assert "law.safety_filter" in w and "S6" in w
