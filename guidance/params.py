@@ -83,7 +83,7 @@ class LawParams:
     closing_deadband_mps: float = _f(
         5.0,
         "m/s",
-        "eq. 41 outside d_s: sensed closing speeds up to this count as bias, not approach (D19)",
+        "eq. 41: sensed closing speeds up to this count as bias (ramped in from d_s to d_r, D19)",
     )
     safety_track_s: float = _f(
         0.04, "s", "velocity-error removal time when the filter acts, >= 1/control_rate_hz (D18)"
