@@ -296,3 +296,34 @@ def test_the_config_check_warns_when_the_filter_is_off() -> None:
     assert validate(P) == []
     (w,) = validate(replace(P, safety_filter=False))
     assert "law.safety_filter" in w and "S6" in w
+
+
+def _passing_a_resting_agent(seed: int, band_mps: float) -> tuple[int, float]:
+    from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec, WindSpec
+
+    sc = Scenario(
+        name="standstill",
+        duration_s=320.0,
+        seed=seed,
+        agents=(
+            AgentSpec("a", (0.0, 0.0), (0.0, 0.0)),  # resting at its goal
+            AgentSpec("b", (-250.0, 50.0), (250.0, 50.0), 32.0),  # passes it 50 m off
+        ),
+        law=replace(P, closing_deadband_mps=band_mps),
+        sensing=SensingSpec(model="bias"),
+        wind=WindSpec(kind="constant"),
+        record_rate_hz=1.0,
+    )
+    assert check_assumptions(sc) == []
+    r = run_scenario(sc)
+    return int(r.reached.sum()), float(r.final_goal_error_m.max())
+
+
+def test_bias_standstill_scenario_arrives_with_the_deadband() -> None:
+    """Scenario-level C2: agent b passes agent a resting at its goal; constant-bias sensing. With
+    eq. (41) as printed, b stops about 300 m short for good in 5 of seeds 0-9 (seed 2 here);
+    with D19 all 10 arrive (min separation 72-79 m)."""
+    reached, err = _passing_a_resting_agent(2, 0.0)
+    assert reached == 1 and err > 250.0
+    reached, err = _passing_a_resting_agent(2, P.closing_deadband_mps)
+    assert reached == 2 and err < P.Delta_e
