@@ -44,11 +44,9 @@ FLAG_DEN_FLOORED = 32  # |r_ji . n_i| floored (D4)
 FLAG_DEADLOCK_RULE = 64  # |F| ~ 0: direction from rule (7) (D5)
 FLAG_AT_GOAL = 128  # |r - r_g| <= goal_eps (D6)
 FLAG_COINCIDENT = 256  # a neighbour within coincident_eps (D7)
-FLAG_SAFETY_BRAKE = (
-    512  # safety filter: current velocity breaks a barrier, max-effort tracking (D18)
-)
+FLAG_SAFETY_BRAKE = 512  # safety filter: current velocity breaks a barrier, fast tracking (D18)
 FLAG_SAFETY_PROJECT = 1024  # safety filter: u_hat_id replaced by the closest safe one (D18)
-FLAG_SAFETY_INFEASIBLE = 2048  # safety filter: no safe velocity, best effort (outside D19)
+FLAG_SAFETY_INFEASIBLE = 2048  # safety filter: no safe velocity, best effort (D18)
 FLAG_BRAKE = FLAG_NONFINITE_SELF | FLAG_NONFINITE_NEIGHBOUR
 
 FLAG_NAMES = {
@@ -111,7 +109,7 @@ class LawConstants(NamedTuple):
     safety_D_f: float  # its floor on the estimated distance, d_m + eps_s + delta_e
     brake_accel: float
     safety_track_s: float
-    closing_deadband: float  # eq. (41) in the band d_s < d_hat <= R_c: closing speed deadband (D19)
+    closing_deadband: float  # eq. (41) beyond d_s: closing-speed deadband (D19)
 
 
 def constants(p: LawParams, d: Derived | None = None) -> LawConstants:
@@ -430,8 +428,8 @@ def _agent(
             flags |= FLAG_DEN_FLOORED
             den = c.den_floor if den >= 0.0 else -c.den_floor
         if c.cooperative == 0.0:
-            # D19 (guidance/safety.py): outside d_s a sensed closing speed within the sensing
-            # bound may be pure velocity bias of a resting neighbour; it does not stop the agent.
+            # D19 (guidance/safety.py): beyond d_s (ramped in up to d_r) a sensed closing speed
+            # within the sensing bound may be the velocity bias of a resting neighbour.
             J = closing_deadband(J, d, c.d_s, c.d_r, c.closing_deadband)
             # eq. (41)
             if J > 0.0:
@@ -492,8 +490,8 @@ def _agent(
     if vsat:
         flags |= FLAG_VELOCITY_SATURATED
 
-    # ---- SAFETY FILTER (issue 10, D18; guidance/safety.py): the only change to the paper's
-    # law. It works on the rate of the estimate v = u + c0, c0 = k_3 e|e|^(alpha_1-1) + w_av,
+    # ---- SAFETY FILTER (issue 10, D18; guidance/safety.py), after eq. (22). It works on the
+    # rate of the estimate v = u + c0, c0 = k_3 e|e|^(alpha_1-1) + w_av,
     # and returns the paper's u_hat_id unchanged (mode NONE) whenever that and the current
     # velocity keep every barrier (S1).
     safety_mode = MODE_NONE
