@@ -430,7 +430,7 @@ def _agent(
         if c.cooperative == 0.0:
             # D19 (guidance/safety.py): beyond d_s (ramped in up to d_r) a sensed closing speed
             # within the sensing bound may be the velocity bias of a resting neighbour.
-            J = closing_deadband(J, d, c.d_s, c.d_r, c.closing_deadband)
+            J = closing_deadband(J, d, raw_den, c.d_s, c.d_r, c.closing_deadband)
             # eq. (41)
             if J > 0.0:
                 v = (1.0 + c.eps_i) * J / den
