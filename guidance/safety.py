@@ -272,19 +272,25 @@ def safety_filter(
 def closing_deadband(
     J: float, d_hat: float, den: float, d_s: float, d_r: float, band_mps: float
 ) -> float:
-    """D19: J = r_ji . u_js of eq. (41) with closing speeds J/d_hat up to the band removed, for a
-    neighbour ahead (den = r_ji . n_i < 0) only: that is where eq. (41) makes the agent stop or
-    reverse (v_j = (1 + eps_i) J / den < 0). The band ramps linearly from 0 at d_s to band_mps
-    at d_r and stays there up to R_c, so eq. (41) is the paper's at and inside d_s (Thms 5/7
-    hold there unchanged) and J stays continuous. A resting neighbour sensed with a velocity
-    bias |b| <= eps_s then no longer makes eq. (40) stop the agent short of it (the speed
-    standstill Lemma 1 does not exclude: it rules out F = 0, not s = 0); a real approach faster
-    than the band still counts, by its excess; a neighbour behind (den >= 0, the agent moves
-    away from it) keeps the paper's J; the barrier (S1) keeps the worst case."""
-    if d_hat <= d_s or J <= 0.0 or den >= 0.0:
+    """D19: J = r_ji . u_js of eq. (41) with radial speeds |J|/d_hat up to the band removed
+    (J shrunk toward 0), except for a neighbour behind that closes in (J > 0, den >= 0: the
+    agent flees it, keep the paper's anticipation). The band ramps linearly from 0 at d_s to
+    band_mps at d_r and stays there up to R_c, so eq. (41) is the paper's at and inside d_s
+    (Thms 5/7 hold there unchanged) and J stays continuous in d_hat.
+
+    Why: a resting neighbour sensed with a velocity bias |b| <= eps_s looks closing (J > 0) or
+    receding (J < 0). Ahead (den < 0) and closing, eq. (41) gives v_j < 0 and eq. (40) stops the
+    agent short of it; receding with den -> 0+, v_j = eps_i J / den -> -inf reverses it: speed
+    standstills and chatter Lemma 1 does not exclude (it rules out F = 0, not s = 0). Only the
+    part of the radial speed that is certain under the sensing bound counts; a real approach
+    faster than the band still counts by its excess; the barrier (S1) keeps the worst case."""
+    if d_hat <= d_s or J == 0.0 or (J > 0.0 and den >= 0.0):
         return J
     ramp = 1.0 if d_r <= d_s else min((d_hat - d_s) / (d_r - d_s), 1.0)
-    return max(J - ramp * band_mps * d_hat, 0.0)
+    band = ramp * band_mps * d_hat
+    if J > 0.0:
+        return max(J - band, 0.0)
+    return min(J + band, 0.0)
 
 
 @njit(cache=True)
