@@ -327,3 +327,15 @@ def test_bias_standstill_scenario_arrives_with_the_deadband() -> None:
     assert reached == 1 and err > 250.0
     reached, err = _passing_a_resting_agent(2, P.closing_deadband_mps)
     assert reached == 2 and err < P.Delta_e
+
+
+def test_bias_chatter_beside_a_resting_neighbour_arrives() -> None:
+    """Random seed 553 (15 agents, 4 class-B bodies, bias sensing, accepted by the check): with
+    the deadband on closing neighbours ahead only, one agent chattered 234 m short beside a
+    resting neighbour (eq. 41's eps_i J / den -> -inf for a receding bias at den -> 0+); the
+    D19 band on receding neighbours too lets every agent arrive."""
+    sc = make_scenario("random", 553)
+    assert check_assumptions(sc) == []
+    res = run_scenario(sc)
+    assert res.reached.all(), res.final_goal_error_m
+    assert min(res.min_sep_aa_m, res.min_sep_ab_m) >= sc.law.d_m
