@@ -45,6 +45,15 @@ from .constants import (  # ft_gain also for guidance.law's users (it lives with
 )
 from .observer import observer_step
 from .params import LawParams, derive
+from .safety import (
+    MODE_BRAKE,
+    MODE_INFEASIBLE,
+    MODE_NONE,
+    MODE_PROJECT,
+    closing_deadband,
+    safety_filter,
+    track_accel,
+)
 
 F64 = NDArray[np.float64]
 B1 = NDArray[np.bool_]
@@ -59,6 +68,9 @@ FLAG_DEN_FLOORED = 32  # |r_ji . n_i| floored (D4)
 FLAG_DEADLOCK_RULE = 64  # |F| ~ 0: direction from rule (7) (D5)
 FLAG_AT_GOAL = 128  # |r - r_g| <= goal_eps (D6)
 FLAG_COINCIDENT = 256  # a neighbour within coincident_eps (D7)
+FLAG_SAFETY_BRAKE = 512  # safety filter: current velocity breaks a barrier, fast tracking (D18)
+FLAG_SAFETY_PROJECT = 1024  # safety filter: u_hat_id replaced by the closest safe one (D18)
+FLAG_SAFETY_INFEASIBLE = 2048  # safety filter: no safe velocity, best effort (D18)
 FLAG_BRAKE = FLAG_NONFINITE_SELF | FLAG_NONFINITE_NEIGHBOUR
 
 FLAG_NAMES = {
@@ -71,6 +83,9 @@ FLAG_NAMES = {
     FLAG_DEADLOCK_RULE: "deadlock_rule",
     FLAG_AT_GOAL: "at_goal",
     FLAG_COINCIDENT: "coincident",
+    FLAG_SAFETY_BRAKE: "safety_brake",
+    FLAG_SAFETY_PROJECT: "safety_project",
+    FLAG_SAFETY_INFEASIBLE: "safety_infeasible",
 }
 
 
@@ -390,8 +405,11 @@ def speed_eq39(
         d = math.sqrt(jx * jx + jy * jy)
         if d > c.R_c:
             continue
-        den, _, J, f = closing_terms(c, jx, jy, nx, ny, vel[k, 0], vel[k, 1])
+        den, raw_den, J, f = closing_terms(c, jx, jy, nx, ny, vel[k, 0], vel[k, 1])
         flags |= f
+        # D19 (guidance/safety.py): beyond d_s (ramped in up to d_r) a sensed closing speed
+        # within the sensing bound may be the velocity bias of a resting neighbour.
+        J = closing_deadband(J, d, raw_den, c.d_s, c.d_r, c.closing_deadband_mps)
         v = speed_eq41(c, J, den)
         if abs(v) > c.speed_max:  # D1, before the soft-min so no inf reaches it
             flags |= FLAG_SPEED_SATURATED
@@ -535,16 +553,64 @@ def acceleration(
     duy: float,
     ex: float,
     ey: float,
+    safety_mode: int,
 ) -> tuple[float, float, int]:
     """a_i of eq. (27): d/dt(u_hat_id) - lambda u_ide |u_ide|^(beta_2 - 1)
-    - k_4 e |e|^(alpha_2 - 1), u_ide = u_hat - u_hat_id; norm clipped to accel_max (D1)."""
+    - k_4 e |e|^(alpha_2 - 1), u_ide = u_hat - u_hat_id; norm clipped to accel_max (D1).
+    When the safety filter acted (D18): braking priority, maximal-effort tracking of u_hat_id
+    (``guidance.safety.track_accel``) instead."""
     qx, qy = ux - uidx, uy - uidy
     gl = c.lambda_ * ft_gain(math.sqrt(qx * qx + qy * qy), c.beta_2)
     g2 = c.k_4 * ft_gain(math.sqrt(ex * ex + ey * ey), c.alpha_2)
     ax = dux - gl * qx - g2 * ex
     ay = duy - gl * qy - g2 * ey
+    if safety_mode != MODE_NONE:
+        ax, ay = track_accel(ux, uy, uidx, uidy, g2 * ex, g2 * ey, c.safety_track_s, c.accel_max)
     ax, ay, sat = clip_norm(ax, ay, c.accel_max)
     return ax, ay, FLAG_ACCEL_SATURATED if sat else 0
+
+
+@njit(cache=True, inline="always")
+def safety_step(
+    c: KernelConstants,
+    rx: float,
+    ry: float,
+    uidx: float,
+    uidy: float,
+    ux: float,
+    uy: float,
+    ex: float,
+    ey: float,
+    nbr_pos: F64,
+    nbr_vel: F64,
+    nbr_mask: B1,
+    i: int,
+    dt: float,
+    scratch: F64,
+) -> tuple[float, float, int, int]:
+    """D18, the last-resort safety filter (``guidance.safety.safety_filter``), after eq. (22).
+
+    It works on the rate of the estimate v = u + c0, c0 = k_3 e|e|^(alpha_1-1) + w_av, and
+    returns the paper's u_hat_id unchanged (mode NONE) whenever that and the current velocity
+    keep every barrier. Returns (u_id_x, u_id_y, mode, flags)."""
+    g1 = c.k_3 * ft_gain(math.sqrt(ex * ex + ey * ey), c.alpha_1)
+    c0x, c0y = g1 * ex + c.w_av_x, g1 * ey + c.w_av_y
+    fvx, fvy, mode = safety_filter(
+        rx, ry, uidx + c0x, uidy + c0y, ux + c0x, uy + c0y, c0x, c0y,
+        nbr_pos, nbr_vel, nbr_mask, i,
+        c.D_f, c.brake_fraction * c.accel_max, c.accel_max, c.eps_s, c.velocity_max, c.R_c, dt,
+        scratch[0], scratch[1], scratch[2],
+    )  # fmt: skip
+    flags = 0
+    if mode == MODE_BRAKE:
+        flags = FLAG_SAFETY_BRAKE
+    elif mode == MODE_PROJECT:
+        flags = FLAG_SAFETY_PROJECT
+    elif mode == MODE_INFEASIBLE:
+        flags = FLAG_SAFETY_INFEASIBLE
+    if mode == MODE_PROJECT or mode == MODE_INFEASIBLE:
+        uidx, uidy, _ = clip_norm(fvx - c0x, fvy - c0y, c.velocity_max)
+    return uidx, uidy, mode, flags
 
 
 @njit(cache=True, inline="always")
@@ -563,15 +629,29 @@ def acceleration_step(
     rate_prev_y: float,
     has_prev: bool,
     dt: float,
+    rx: float,
+    ry: float,
+    nbr_pos: F64,
+    nbr_vel: F64,
+    nbr_mask: B1,
+    i: int,
+    scratch: F64,
 ) -> tuple[float, float, float, float, float, float, int]:
-    """Step 3: u_hat_id (eq. 22), its rate (D2) and a_i (eq. 27) from s_i n_i, the estimate u_hat
-    = (ux, uy), the output error e = (ex, ey) and the previous tick's u_hat_id and rate.
+    """Step 3: u_hat_id (eq. 22), the safety filter (D18), its rate (D2) and a_i (eq. 27) from
+    s_i n_i, the estimate u_hat = (ux, uy), the output error e = (ex, ey) and the previous
+    tick's u_hat_id and rate; the neighbours (row i) and r_hat = (rx, ry) for the filter.
     Returns (u_id_x, u_id_y, rate_x, rate_y, a_x, a_y, flags): the setpoint is final here."""
     uidx, uidy, flags = desired_velocity(c, s, nx, ny, ex, ey)
+    mode = MODE_NONE
+    if c.safety_filter and dt > 0.0:
+        uidx, uidy, mode, f_safe = safety_step(
+            c, rx, ry, uidx, uidy, ux, uy, ex, ey, nbr_pos, nbr_vel, nbr_mask, i, dt, scratch
+        )
+        flags |= f_safe
     dux, duy = desired_velocity_rate(
         c, uidx, uidy, prev_x, prev_y, rate_prev_x, rate_prev_y, has_prev, dt
     )
-    ax, ay, f_acc = acceleration(c, ux, uy, uidx, uidy, dux, duy, ex, ey)
+    ax, ay, f_acc = acceleration(c, ux, uy, uidx, uidy, dux, duy, ex, ey, mode)
     return uidx, uidy, dux, duy, ax, ay, flags | f_acc
 
 
@@ -618,6 +698,7 @@ def _law_kernel(
     ):
         raise ValueError("law: memory (ControlMemory) must hold (N, 2), (N, 2), (N,) arrays")
     c = load_constants(carr[0])
+    scratch = np.empty((3, max(nbr_pos.shape[1], 1)))  # the safety filter's work rows (D18)
     for i in range(r_hat.shape[0]):
         rx, ry = r_hat[i, 0], r_hat[i, 1]
         ux, uy = u_hat[i, 0], u_hat[i, 1]
@@ -648,6 +729,13 @@ def _law_kernel(
                 u_id_dot_prev[i, 1],
                 has_prev[i],
                 dt,
+                rx,
+                ry,
+                nbr_pos,
+                nbr_vel,
+                nbr_mask,
+                i,
+                scratch,
             )
             flags = f_dir | f_speed | f_acc
 

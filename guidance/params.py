@@ -69,6 +69,25 @@ class LawParams:
     u_ide0_max: float = _f(
         11.0, "m/s", "stated bound on the initial velocity error |u_ide(0)| (eq. 36)"
     )
+    # --- the product's safety layer (issue 10; docs/safety.md, decisions D18-D20) ---
+    safety_filter: bool = field(
+        default=True,
+        metadata={
+            "unit": "-",
+            "doc": "last-resort barrier filter on u_hat_id (D18); false: the paper's law alone",
+        },
+    )
+    brake_fraction: float = _f(
+        0.5, "-", "share of accel_max the barrier budgets for braking, 0 < f < 1 (D18)"
+    )
+    closing_deadband_mps: float = _f(
+        5.0,
+        "m/s",
+        "eq. 41: sensed closing speeds up to this count as bias (ramped in from d_s to d_r, D19)",
+    )
+    safety_track_s: float = _f(
+        0.04, "s", "velocity-error removal time when the filter acts, >= 1/control_rate_hz (D18)"
+    )
 
     @property
     def w_av_vec(self) -> tuple[float, float]:
@@ -87,6 +106,7 @@ class Derived(NamedTuple):
     u_e_const: float  # eq. (31) without the eps_s |u_js| / d_s term
     r_e: float  # eq. (36) from the stated bound u_ide0_max
     d_s_lower: float  # Thm 5: d_m + r_e + delta_e + eps_s
+    D_f: float  # safety filter's floor on the estimated distance: d_m + eps_s + delta_e (D18)
 
 
 def solve_R1(alpha_r: float) -> float:
@@ -145,6 +165,7 @@ def derive(p: LawParams) -> Derived:
         u_e_const=u_e_const,
         r_e=r_e,
         d_s_lower=p.d_m + r_e + p.delta_e + p.eps_s,
+        D_f=p.d_m + p.eps_s + p.delta_e,
     )
 
 
@@ -198,15 +219,17 @@ def validate(p: LawParams, prefix: str = "law") -> list[str]:
         "field_eps",
         "goal_eps",
         "coincident_eps",
+        "safety_track_s",
     ):
         positive(name)
-    for name in ("eps_s", "delta_e", "Delta_e", "delta_w", "u_ide0_max"):
+    for name in ("eps_s", "delta_e", "Delta_e", "delta_w", "u_ide0_max", "closing_deadband_mps"):
         non_negative(name)
     open_unit("alpha_r")
     open_unit("alpha_1", 0.5)
     open_unit("alpha_2")
     open_unit("eps_i")
     open_unit("beta_2")
+    open_unit("brake_fraction")
     if not p.d_s > p.d_m:
         raise ConfigError(k("d_s"), p.d_s, f"must be > d_m = {p.d_m} (Thm 5)")
     if not p.d_m < p.d_r < p.R_c:
@@ -215,6 +238,12 @@ def validate(p: LawParams, prefix: str = "law") -> list[str]:
         )
     if not p.R_c > 2.0 * p.d_s:
         raise ConfigError(k("R_c"), p.R_c, f"must be > 2 d_s = {2 * p.d_s} (Assumption 3)")
+    if not p.safety_track_s >= 1.0 / p.control_rate_hz - 1e-12:
+        raise ConfigError(
+            k("safety_track_s"),
+            p.safety_track_s,
+            f"must be >= one control period 1/control_rate_hz = {1.0 / p.control_rate_hz:g} s (D18)",
+        )
     if p.speed_law not in ("eq39", "eq24"):
         raise ConfigError(k("speed_law"), p.speed_law, "must be 'eq39' or 'eq24'")
 
@@ -235,6 +264,11 @@ def validate(p: LawParams, prefix: str = "law") -> list[str]:
     if p.speed_max < p.k_1:
         warnings.append(
             f"{k('speed_max')} = {p.speed_max} < k_1 = {p.k_1}: the nominal speed is clipped"
+        )
+    if not p.safety_filter:
+        warnings.append(
+            f"{k('safety_filter')} = false: the paper's law alone does not keep d_m with the "
+            "product's sampling, limits and biased sensing (condition S6, docs/safety.md)"
         )
     d = derive(p)
     if p.d_s < d.d_s_lower - 1e-9:

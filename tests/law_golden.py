@@ -45,6 +45,9 @@ PARAM_SETS: dict[str, dict[str, Any]] = {
         "w_av": (0.7, -0.4),
     },
 }
+# The golden outputs are the paper's law as recorded before the product's additions (issue 10):
+# the safety filter (D18) and the closing-speed deadband (D19) off.
+PAPER_LAW: dict[str, Any] = {"safety_filter": False, "closing_deadband_mps": 0.0}
 OUT_FIELDS = (
     "speed_mps",
     "direction",
@@ -215,7 +218,7 @@ def evaluate(p: LawParams, inp: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 def build() -> dict[str, np.ndarray]:
     data: dict[str, np.ndarray] = {}
     for seed, (name, kw) in enumerate(PARAM_SETS.items()):
-        p = LawParams(**kw)
+        p = LawParams(**kw, **PAPER_LAW)
         inp = inputs(p, 1000 + seed)
         for key, v in inp.items():
             data[f"{name}/in/{key}"] = v
@@ -229,7 +232,7 @@ def recorded(name: str) -> tuple[LawParams, dict[str, np.ndarray], dict[str, np.
     with np.load(PATH) as z:
         inp = {k.split("/")[-1]: z[k] for k in z.files if k.startswith(f"{name}/in/")}
         out = {k.split("/")[-1]: z[k] for k in z.files if k.startswith(f"{name}/out/")}
-    return LawParams(**PARAM_SETS[name]), inp, out
+    return LawParams(**PARAM_SETS[name], **PAPER_LAW), inp, out
 
 
 def assert_matches(got: dict[str, np.ndarray], want: dict[str, np.ndarray], prefix: str) -> None:

@@ -25,6 +25,7 @@ CORE = (
     "sensing",  # bounded sensing-error models
     "mapping",  # paper plant to autopilot setpoint (SPEC 12)
     "geo",  # flat-earth frames
+    "safety",  # the safety filter D18, closing deadband D19, the product's conditions
 )
 # Modules of guidance/ outside the core, and why they may import more.
 SHELL = {
