@@ -503,7 +503,9 @@ def test_memory_of_another_fleet_size_is_refused(law: Law) -> None:
 
 # ---- docs/equations.md and docs/decisions.md name real functions and tests ---------------------
 
-_CORE_MODULES = {"law", "params", "observer", "neighbours", "constants", "mapping", "sensing"}
+_CORE_MODULES = {
+    "law", "params", "observer", "neighbours", "constants", "mapping", "sensing", "safety",
+}  # fmt: skip
 
 
 def _resolve(dotted: str) -> object:
