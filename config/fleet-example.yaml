@@ -72,6 +72,6 @@ failsafe:
 mavlink:
   signing_key_file: ""             # MAVLink 2 signing secret (64 hex digits); "": unsigned
 
-law:                               # guidance.params.LawParams; on a real autopilot w_av ~ 0 (SPEC 12)
+law:                               # guidance.params.LawParams; on a real autopilot w_av ~ 0 (docs/spec.md section 12)
   w_av: [0.0, 0.0]
   delta_w: 0.5

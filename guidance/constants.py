@@ -164,7 +164,7 @@ load_constants = cast("Callable[[Any], KernelConstants]", intrinsic(_load_consta
 @njit(cache=True)
 def ft_gain(norm: float, power: float) -> float:
     """|x|^(p-1), the scalar factor of the finite-time term x |x|^(p-1) (Theorem 3; eqs. 18, 22,
-    27); 0 at x = 0 (SPEC section 5)."""
+    27); 0 at x = 0 (docs/spec.md section 5)."""
     if norm <= 0.0:
         return 0.0
     return math.pow(norm, power - 1.0)

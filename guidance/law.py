@@ -21,7 +21,7 @@ are one numpy record read by name (``c.d_s``; ``guidance.constants``).
 Shapes: agents ``(N, 2)``; neighbours ``(N, K, 2)`` with a validity mask ``(N, K)``. Frame: the
 fleet frame, (x, y) = (north, east) in metres. No I/O, clock, logging or threads here.
 
-Every singular point of SPEC section 7 is decided where it is coded; ``docs/decisions.md``
+Every singular point of docs/spec.md section 7 is decided where it is coded; ``docs/decisions.md``
 (D1-D12) collects them. Status bits in ``LawOutput.flags`` say which guard acted.
 """
 
@@ -129,7 +129,7 @@ def nominal_speed(dist_goal: float, c: KernelConstants) -> float:
 @njit(cache=True)
 def softmin_push(m: float, acc: float, v: float, mu: float) -> tuple[float, float]:
     """Streaming soft-min (eq. 39, D13): state (m, acc) with acc = sum exp(-mu (v_k - m)), m = min
-    so far. Every exponent is <= 0, so no mu overflows (SPEC section 7). Start from (inf, 0).
+    so far. Every exponent is <= 0, so no mu overflows (docs/spec.md section 7). Start from (inf, 0).
     """
     if v < m:
         if acc > 0.0:
@@ -334,7 +334,7 @@ def direction_step(
 def closing_terms(
     c: KernelConstants, jx: float, jy: float, nx: float, ny: float, vx: float, vy: float
 ) -> tuple[float, float, float, int]:
-    """The common terms of SPEC section 7 for one neighbour, r_ji = r_hat_i - r_js = (jx, jy),
+    """The common terms of docs/spec.md section 7 for one neighbour, r_ji = r_hat_i - r_js = (jx, jy),
     moving at u_js = (vx, vy): den = r_ji . n_i (< 0: i heads toward j) and J = r_ji . u_js
     (> 0: j closes on i). Returns (den floored, den as computed, J, flags).
 
@@ -438,7 +438,7 @@ def speed_eq24(
 ) -> tuple[float, int]:
     """s_i of eq. (24), the cooperative law (option ``speed_law: eq24``; s_i >= 0).
 
-    D12, the reading of (24)'s cases (SPEC section 7): if I_i (eq. 23: den < 0 and
+    D12, the reading of (24)'s cases (docs/spec.md section 7): if I_i (eq. 23: den < 0 and
     d_s <= d_hat <= R_c) is not empty, softplus of the soft-min of v1_ij (eq. 25) over I_i; else
     if a neighbour lies within d_s, softplus of the soft-min of v_j (eq. 26) over those; else
     u_ic. Each v_j is clipped to speed_max (D1) before the soft-min.
@@ -507,7 +507,7 @@ def speed_step(
 def desired_velocity(
     c: KernelConstants, s: float, nx: float, ny: float, ex: float, ey: float
 ) -> tuple[float, float, int]:
-    """u_hat_id of eq. (22) with the s_i the printed (22a) drops (D11, SPEC section 6):
+    """u_hat_id of eq. (22) with the s_i the printed (22a) drops (D11, docs/spec.md section 6):
     s_i n_i - k_3 e |e|^(alpha_1 - 1) - w_av, norm clipped to velocity_max (D1)."""
     g1 = c.k_3 * ft_gain(math.sqrt(ex * ex + ey * ey), c.alpha_1)
     uidx = s * nx - g1 * ex - c.w_av_x

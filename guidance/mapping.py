@@ -1,4 +1,4 @@
-"""From the paper's plant to a real autopilot (SPEC section 12), in one place.
+"""From the paper's plant to a real autopilot (docs/spec.md section 12), in one place.
 
 The paper's input is an acceleration a_i and its velocity u_i is the air-relative part of
 r' = u + w (eq. 1). An autopilot tracks a ground-velocity setpoint with acceleration feed-forward
@@ -23,6 +23,6 @@ F64 = NDArray[np.float64]
 def setpoint_from_state(
     u_hat_mps: F64, accel_mps2: F64, w_av_mps: tuple[float, float]
 ) -> tuple[F64, F64]:
-    """(v_sp, a_sp) in the fleet frame, shapes ``(N, 2)`` (or ``(2,)``), per SPEC section 12."""
+    """(v_sp, a_sp) in the fleet frame, shapes ``(N, 2)`` (or ``(2,)``), per docs/spec.md section 12."""
     w = np.asarray(w_av_mps, dtype=np.float64)
     return np.asarray(u_hat_mps, np.float64) + w, np.asarray(accel_mps2, np.float64).copy()

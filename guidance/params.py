@@ -26,7 +26,7 @@ def _f(default: float, unit: str, doc: str) -> float:
 class LawParams:
     """Every parameter of the observer and the law. Defaults are the paper's Sec. V values."""
 
-    # --- the paper's symbols (SPEC section 2) ---
+    # --- the paper's symbols (docs/spec.md section 2) ---
     d_m: float = _f(4.0, "m", "minimum separation that must never be violated")
     eps_s: float = _f(
         5.0, "m, m/s", "bound on sensing error of a neighbour's position and velocity"

@@ -1,4 +1,4 @@
-"""Figures of a run directory like the paper's (issue 3 item 6, SPEC section 11).
+"""Figures of a run directory like the paper's (issue 3 item 6, docs/spec.md section 11).
 
 Input: ``RUN_DIR/trajectories.npz``, the one trajectory record (``sim_bridge.trajectory``,
 written by fts-scenario, fts-sim, fts-swarm or ``sim_bridge.journals``) and, if present,

@@ -5,7 +5,7 @@ geometry we chose to match them, written out as explicit YAML so users read and 
 coordinates. ``python -m sim_bridge.paper_scenarios [DIR]`` rewrites the files; a test checks the
 committed files equal what this module generates.
 
-Common choices (docs/scenarios.md says why):
+Common choices (docs/decisions.md D16 and the README's paper-scenarios section say why):
 - Goals "UM" (scenarios 1-3): 26 points on a 210 m lattice, so goals are >= 2 R_c = 203 m apart
   (Assumption 3: sensing regions of agents resting at their goals do not overlap). With the
   looser > R_c of Sec. V's text, an agent bound for an inner goal meets two agents resting 112 m

@@ -1,7 +1,7 @@
 """Scenario files (``config/scenarios/*.yaml``): agents, obstacles, wind, sensing, law parameters.
 
 Loaded strictly by ``guidance.config`` (unknown keys, wrong types: an error naming key and line).
-``check_assumptions`` reports which of the paper's assumptions (SPEC section 10) a scenario
+``check_assumptions`` reports which of the paper's assumptions (docs/spec.md section 10) a scenario
 violates; violations are reported, not crashes (the paper's scenarios 3 and 4 violate them on
 purpose), and refused only when the caller asks for strictness.
 """
@@ -218,7 +218,7 @@ def check_product_conditions(sc: Scenario) -> list[Violation]:
 
 
 def check_assumptions(sc: Scenario, sample_hz: float = 1.0) -> list[Violation]:
-    """Which of Assumptions 3 and 5 (SPEC section 10) and of the product's conditions
+    """Which of Assumptions 3 and 5 (docs/spec.md section 10) and of the product's conditions
     (``check_product_conditions``, docs/safety.md) the scenario violates, with figures."""
     p = sc.law
     out: list[Violation] = []

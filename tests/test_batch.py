@@ -169,7 +169,7 @@ def test_cli_run_check_and_exit_codes(tmp_path: Path) -> None:
     "overrides", [["plant=autopilot"], ["plant=autopilot", "law.w_av=[0, 0]", "law.delta_w=0.3"]]
 )
 def test_autopilot_plant_same_law(overrides: list[str]) -> None:
-    """SPEC 12: the same law and mapping fly the autopilot plant (velocity tracking, wind rejected
+    """docs/spec.md section 12: the same law and mapping fly the autopilot plant (velocity tracking, wind rejected
     to a residual); with a real autopilot's w_av ~ 0 too."""
     sc, _ = load_scenario(SCEN / "cross-4.yaml", overrides)
     res = run_scenario(sc)

@@ -220,7 +220,7 @@ def test_safety_derivative_nonnegative_at_ds(
     assert rate >= -1e-9
 
 
-# ---- singular points (SPEC section 7): finite, saturated outputs everywhere --------------------
+# ---- singular points (docs/spec.md section 7): finite, saturated outputs everywhere --------------------
 
 coord = st.floats(-300.0, 300.0, allow_nan=False)
 vel = st.floats(-30.0, 30.0, allow_nan=False)

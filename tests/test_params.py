@@ -1,4 +1,4 @@
-"""The paper's numbers and the parameter rules (SPEC section 2, issue 2 item 2)."""
+"""The paper's numbers and the parameter rules (docs/spec.md section 2, issue 2 item 2)."""
 
 from __future__ import annotations
 

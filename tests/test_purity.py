@@ -23,7 +23,7 @@ CORE = (
     "observer",  # eq. 18
     "neighbours",  # the fleet neighbour search
     "sensing",  # bounded sensing-error models
-    "mapping",  # paper plant to autopilot setpoint (SPEC 12)
+    "mapping",  # paper plant to autopilot setpoint (docs/spec.md section 12)
     "geo",  # flat-earth frames
     "safety",  # the safety filter D18, closing deadband D19, the product's conditions
 )

@@ -129,7 +129,7 @@ class Timeouts:
 
 @dataclass(frozen=True)
 class Altitude:
-    """Vertical channel: v_down = gain x (down_target - down), clipped (held separately, SPEC 1)."""
+    """Vertical channel: v_down = gain x (down_target - down), clipped (held separately, docs/spec.md section 1)."""
 
     gain_per_s: float = 1.0
     max_speed_mps: float = 2.0

@@ -1,4 +1,4 @@
-"""One control tick per position sample: observer (eq. 18), law (N = 1), SPEC 12 mapping.
+"""One control tick per position sample: observer (eq. 18), law (N = 1), docs/spec.md section 12 mapping.
 
 This is the service's use of the pure core, nothing more: ``guidance.observer.ObserverState``,
 ``guidance.law`` and ``guidance.mapping.setpoint_from_state`` do the math; here live only the
