@@ -20,14 +20,14 @@ import pytest
 
 from guidance.exitcodes import ExitCode
 from guidance.ports import free_port
-from guidance.service.bus import MemoryBus, MemoryHub, cmd_key
 from guidance.service.config import load_service_config
 from guidance.service.link import MavlinkLink
 from guidance.service.modes import PX4_MAIN_POSCTL, px4_mode
 from guidance.service.records import load
 from guidance.service.service import Service, State
 from guidance.testing.fakeap import MiniAutopilot
-from guidance.wire import NeighbourState, goal_key, state_key, status_key
+from guidance.testing.memorybus import MemoryBus, MemoryHub
+from guidance.wire import NeighbourState, cmd_key, goal_key, state_key, status_key
 
 from .helpers import wait_for
 

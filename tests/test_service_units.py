@@ -17,7 +17,6 @@ from guidance.law import FLAG_BRAKE, Neighbours, make_law
 from guidance.params import LawParams
 from guidance.sensing import SensingError
 from guidance.service import api, modes
-from guidance.service.bus import MemoryBus, MemoryHub
 from guidance.service.config import eps_s_warnings, load_service_config
 from guidance.service.controller import FLAG_INACTIVE, FLAG_RESTARTED, Controller
 from guidance.service.envelope import Limits
@@ -26,6 +25,7 @@ from guidance.service.neighbours import NeighbourTable, StaleRule
 from guidance.service.service import Service, State
 from guidance.service.streamer import Streamer
 from guidance.testing.fakelink import FakeLink
+from guidance.testing.memorybus import MemoryBus, MemoryHub
 from guidance.wire import NeighbourState
 from tests.helpers import wait_for
 

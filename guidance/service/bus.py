@@ -1,4 +1,5 @@
-"""The fleet bus: a narrow ``Bus`` port, its Zenoh implementation and an in-memory fake.
+"""The fleet bus: a narrow ``Bus`` port and its Zenoh implementation (the in-memory fake is
+``guidance.testing.memorybus``).
 
 What the service needs: publish bytes on a key, subscribe to a key expression with a callback,
 answer queries on a key (request bytes -> reply bytes). Callbacks run on the transport's
@@ -10,15 +11,11 @@ The ground-station tools talk through ``ZenohBus`` too.
 
 from __future__ import annotations
 
-import fnmatch
 import logging
 import threading
-from collections import deque
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from ..wire import cmd_key as cmd_key  # re-exported: the service's modules import it from here
-from ..wire import goal_wildcard as goal_wildcard
 from ..zenoh_session import BusError as BusError
 from ..zenoh_session import Mode, ZenohConfig, open_session
 
@@ -140,63 +137,3 @@ class ZenohBus:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-class MemoryHub:
-    """Shared in-memory 'network' for ``MemoryBus`` instances (fakes), with drop on demand."""
-
-    def __init__(self) -> None:
-        self.subs: list[tuple[str, SampleHandler, deque[tuple[str, bytes]] | None]] = []
-        self.queryables: dict[str, QueryHandler] = {}
-        self.drop = False
-        self.lock = threading.Lock()
-
-
-class MemoryBus:
-    """In-memory ``Bus``: synchronous delivery to every matching subscriber of the hub."""
-
-    def __init__(self, hub: MemoryHub) -> None:
-        self.hub = hub
-        self.published: list[tuple[str, bytes]] = []
-        self._polled: list[tuple[SampleHandler, deque[tuple[str, bytes]]]] = []
-
-    def publish(self, key: str, payload: bytes) -> None:
-        self.published.append((key, payload))
-        if self.hub.drop:
-            return
-        with self.hub.lock:
-            subs = list(self.hub.subs)
-        for expr, handler, queue in subs:
-            if fnmatch.fnmatchcase(key, expr):
-                if queue is None:
-                    handler(key, payload)
-                else:
-                    queue.append((key, payload))  # like Zenoh's ring channel
-
-    def subscribe(self, key_expr: str, handler: SampleHandler, polled: bool = False) -> None:
-        queue: deque[tuple[str, bytes]] | None = deque(maxlen=POLL_CAPACITY) if polled else None
-        with self.hub.lock:
-            self.hub.subs.append((key_expr, handler, queue))
-        if queue is not None:
-            self._polled.append((handler, queue))
-
-    def poll(self) -> int:
-        n = 0
-        for handler, queue in self._polled:
-            while queue:
-                key, payload = queue.popleft()
-                handler(key, payload)
-                n += 1
-        return n
-
-    def serve(self, key: str, handler: QueryHandler) -> None:
-        with self.hub.lock:
-            self.hub.queryables[key] = handler
-
-    def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]:
-        with self.hub.lock:
-            handler = self.hub.queryables.get(key)
-        return [] if handler is None else [handler(key, payload)]
-
-    def close(self) -> None:
-        pass

@@ -6,4 +6,5 @@
   sample: that is why it lives in the package and not under ``tests/``). It can refuse modes and
   arming and fall silent, on demand.
 - ``fakelink.FakeLink``: an honest in-memory ``Link`` (tests).
+- ``memorybus.MemoryBus`` / ``MemoryHub``: an in-memory ``Bus`` (tests).
 """

@@ -1,0 +1,70 @@
+"""An in-memory ``Bus`` (a test double): synchronous delivery to every matching subscriber of
+one hub, polled subscriptions queued like Zenoh's ring channel, drop on demand."""
+
+from __future__ import annotations
+
+import fnmatch
+import threading
+from collections import deque
+
+from ..service.bus import POLL_CAPACITY, QueryHandler, SampleHandler
+
+
+class MemoryHub:
+    """Shared in-memory 'network' for ``MemoryBus`` instances (fakes), with drop on demand."""
+
+    def __init__(self) -> None:
+        self.subs: list[tuple[str, SampleHandler, deque[tuple[str, bytes]] | None]] = []
+        self.queryables: dict[str, QueryHandler] = {}
+        self.drop = False
+        self.lock = threading.Lock()
+
+
+class MemoryBus:
+    """In-memory ``Bus``: synchronous delivery to every matching subscriber of the hub."""
+
+    def __init__(self, hub: MemoryHub) -> None:
+        self.hub = hub
+        self.published: list[tuple[str, bytes]] = []
+        self._polled: list[tuple[SampleHandler, deque[tuple[str, bytes]]]] = []
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self.published.append((key, payload))
+        if self.hub.drop:
+            return
+        with self.hub.lock:
+            subs = list(self.hub.subs)
+        for expr, handler, queue in subs:
+            if fnmatch.fnmatchcase(key, expr):
+                if queue is None:
+                    handler(key, payload)
+                else:
+                    queue.append((key, payload))  # like Zenoh's ring channel
+
+    def subscribe(self, key_expr: str, handler: SampleHandler, polled: bool = False) -> None:
+        queue: deque[tuple[str, bytes]] | None = deque(maxlen=POLL_CAPACITY) if polled else None
+        with self.hub.lock:
+            self.hub.subs.append((key_expr, handler, queue))
+        if queue is not None:
+            self._polled.append((handler, queue))
+
+    def poll(self) -> int:
+        n = 0
+        for handler, queue in self._polled:
+            while queue:
+                key, payload = queue.popleft()
+                handler(key, payload)
+                n += 1
+        return n
+
+    def serve(self, key: str, handler: QueryHandler) -> None:
+        with self.hub.lock:
+            self.hub.queryables[key] = handler
+
+    def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]:
+        with self.hub.lock:
+            handler = self.hub.queryables.get(key)
+        return [] if handler is None else [handler(key, payload)]
+
+    def close(self) -> None:
+        pass
