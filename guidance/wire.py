@@ -53,6 +53,11 @@ def check_chunk(name: str, value: str) -> str:
     return value
 
 
+def fleet_keys(fleet: str) -> str:
+    """Every key of fleet F (``fts/F/**``): what the fleet-tls access control list scopes."""
+    return f"fts/{check_chunk('fleet', fleet)}/**"
+
+
 def state_key(fleet: str, vehicle_id: str) -> str:
     return f"fts/{check_chunk('fleet', fleet)}/state/{check_chunk('id', vehicle_id)}"
 

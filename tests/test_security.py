@@ -1,0 +1,255 @@
+"""The fleet-tls profile (guidance.zenoh_session, tools/keys.py): real certificates made by
+fts-keys, a real router session with the generated access control list, real mTLS clients on
+loopback (multicast scouting off, free ports)."""
+
+from __future__ import annotations
+
+import json
+import stat
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from cryptography import x509
+from cryptography.x509.oid import NameOID
+
+from guidance.ports import free_port
+from guidance.service.bus import ZenohBus
+from guidance.wire import (
+    KIND_OBSTACLE,
+    KIND_VEHICLE,
+    NeighbourState,
+    cmd_key,
+    goal_key,
+    goal_wildcard,
+    state_key,
+    state_wildcard,
+    status_key,
+)
+from guidance.zenoh_session import (
+    BusError,
+    ZenohConfig,
+    access_control,
+    cert_file,
+    key_file,
+    open_session,
+    session_config,
+)
+from tests.helpers import wait_for
+from tools.keys import main as keys_main
+from tools.keys import make_keys
+
+FLEET = "F"
+IDS = ("a0", "a1")
+LINK_S = 5.0
+
+
+def _state(vid: str, seq: int, kind: int = KIND_VEHICLE) -> bytes:
+    return NeighbourState(vid, kind, seq, 1.0, 1.0, 2.0, -5.0, 0.0, 0.0).encode()
+
+
+@pytest.fixture(scope="module")
+def keys(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("keys") / "fleet"
+    make_keys(FLEET, IDS, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def router(keys: Path) -> Iterator[str]:
+    ep = f"tls/127.0.0.1:{free_port()}"
+    zc = ZenohConfig(listen=(ep,), profile="fleet-tls", keys_dir=str(keys), identity="router")
+    session = open_session(zc, mode="router", acl=access_control(FLEET, IDS))
+    try:
+        yield ep
+    finally:
+        session.close()
+
+
+def tls(router: str, keys: Path, identity: str) -> ZenohConfig:
+    return ZenohConfig(
+        connect=(router,), profile="fleet-tls", keys_dir=str(keys), identity=identity
+    )
+
+
+def linked(session: Any) -> bool:
+    return bool(list(session.info.routers_zid()))
+
+
+@pytest.fixture
+def bus_of(router: str, keys: Path) -> Iterator[Any]:
+    opened: list[ZenohBus] = []
+
+    def make(identity: str) -> ZenohBus:
+        bus = ZenohBus(tls(router, keys, identity), link_wait_s=LINK_S)
+        opened.append(bus)
+        return bus
+
+    try:
+        yield make
+    finally:
+        for b in opened:
+            b.close()
+
+
+# ------------------------------------------------------------------------------- fts-keys
+
+
+def test_keys_are_0600_and_named_by_identity(keys: Path) -> None:
+    ca = x509.load_pem_x509_certificate((keys / "ca.crt").read_bytes())
+    for ident in (*IDS, "gcs", "sim", "router"):
+        mode = stat.S_IMODE(key_file(keys, ident).stat().st_mode)
+        assert mode == 0o600, f"{ident}.key mode {oct(mode)}"
+        cert = x509.load_pem_x509_certificate(cert_file(keys, ident).read_bytes())
+        cn = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value
+        assert cn == ident
+        cert.verify_directly_issued_by(ca)
+    assert stat.S_IMODE((keys / "ca.key").stat().st_mode) == 0o600
+
+
+def test_keys_cli_never_prints_a_key_and_refuses_to_overwrite(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml"
+    assert keys_main(["--config", str(cfg), "--out", str(tmp_path / "k")]) == 0
+    out = capsys.readouterr()
+    assert "PRIVATE KEY" not in out.out + out.err
+    assert keys_main(["--config", str(cfg), "--out", str(tmp_path / "k")]) != 0
+    assert "exists" in capsys.readouterr().err
+    before = cert_file(tmp_path / "k", "gcs").read_bytes()
+    assert keys_main(["--config", str(cfg), "--out", str(tmp_path / "k"), "--only", "gcs"]) == 0
+    assert cert_file(tmp_path / "k", "gcs").read_bytes() != before  # rotated, same CA
+
+
+# ------------------------------------------------------------------------- profile rules
+
+
+def test_fleet_tls_refuses_plain_endpoints_and_missing_keys(keys: Path) -> None:
+    with pytest.raises(BusError, match="not a tls/ endpoint"):
+        session_config(
+            ZenohConfig(
+                connect=("tcp/127.0.0.1:7447",),
+                profile="fleet-tls",
+                keys_dir=str(keys),
+                identity="a0",
+            )
+        )
+    with pytest.raises(BusError, match=r"nobody\.crt is missing"):
+        session_config(
+            ZenohConfig(
+                connect=("tls/127.0.0.1:7447",),
+                profile="fleet-tls",
+                keys_dir=str(keys),
+                identity="nobody",
+            )
+        )
+
+
+def test_user_zenoh_file_is_merged_under_our_settings(tmp_path: Path, keys: Path) -> None:
+    f = tmp_path / "zenoh.json5"
+    f.write_text(
+        '{ mode: "router", scouting: { multicast: { enabled: true } },\n'
+        "  // a setting we do not make: kept\n"
+        "  queries_default_timeout: 4321 }\n"
+    )
+    conf = session_config(ZenohConfig(connect=("tcp/127.0.0.1:7447",), config_file=str(f)))
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("queries_default_timeout")) == 4321
+    conf = session_config(tls("tls/127.0.0.1:7447", keys, "a0"))
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("listen/endpoints")) == []
+    assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    with pytest.raises(BusError, match="config_file"):
+        session_config(ZenohConfig(config_file=str(tmp_path / "missing.json5")))
+
+
+# ---------------------------------------------------------------------- mTLS and the ACL
+
+
+def test_no_certificate_no_link(router: str, keys: Path, tmp_path: Path) -> None:
+    """A client that trusts the CA but has no certificate, and one with a certificate of
+    another CA, never get a link to the router (the router asks for a client certificate)."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([router]))
+    conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(keys / "ca.crt")))
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(conf)  # a client that reaches no router does not open
+    other = tmp_path / "other"
+    make_keys(FLEET, IDS, other)
+    forged = ZenohConfig(
+        connect=(router,), profile="fleet-tls", keys_dir=str(other), identity="gcs"
+    )
+    with pytest.raises(BusError):
+        open_session(forged)
+
+
+def test_vehicle_cannot_speak_for_another(bus_of: Any) -> None:
+    gcs, a1 = bus_of("gcs"), bus_of("a1")
+    got: list[str] = []
+    lock = threading.Lock()
+
+    def on_state(key: str, payload: bytes) -> None:
+        with lock:
+            got.append(key)
+
+    gcs.subscribe(state_wildcard(FLEET), on_state)
+
+    def own_arrived() -> bool:
+        a1.publish(state_key(FLEET, "a0"), _state("a0", 1))  # forged: denied by the router
+        a1.publish(state_key(FLEET, "a1"), _state("a1", 1))  # its own: allowed
+        with lock:
+            return state_key(FLEET, "a1") in got
+
+    wait_for(own_arrived, LINK_S, "a1's own state at the ground station", every_s=0.05)
+    with lock:
+        assert state_key(FLEET, "a0") not in got  # sent before each own state, never delivered
+
+
+def test_only_the_ground_station_commands(bus_of: Any) -> None:
+    a0, a1, gcs = bus_of("a0"), bus_of("a1"), bus_of("gcs")
+    asked: list[tuple[str, bytes]] = []
+    for key in (goal_key(FLEET, "a0"), cmd_key(FLEET, "a0"), status_key(FLEET, "a0")):
+        a0.serve(key, lambda k, p: (asked.append((k, p)), b'{"ok": true}')[1])
+    wait_for(
+        lambda: gcs.query(status_key(FLEET, "a0"), b"", 1.0),
+        LINK_S,
+        "a0's status at the ground station",
+    )
+    asked.clear()
+    for key in (goal_key(FLEET, "a0"), cmd_key(FLEET, "a0")):
+        assert a1.query(key, b'{"cmd": "hold"}', 0.5) == [], key
+    assert gcs.query(goal_wildcard(FLEET), b'{"north_m": 0, "east_m": 0}', 0.5) == []
+    assert asked == []  # neither a1's queries nor the wildcard reached the vehicle
+    assert gcs.query(cmd_key(FLEET, "a0"), b'{"cmd": "hold"}', 2.0) == [b'{"ok": true}']
+    assert asked == [(cmd_key(FLEET, "a0"), b'{"cmd": "hold"}')]
+
+
+def test_a_vehicle_cannot_serve_another_and_sim_puts_only_obstacles(bus_of: Any) -> None:
+    a1, gcs, sim = bus_of("a1"), bus_of("gcs"), bus_of("sim")
+    a1.serve(cmd_key(FLEET, "a0"), lambda k, p: b'{"ok": "impostor"}')
+    got: list[str] = []
+    lock = threading.Lock()
+
+    def on_state(key: str, payload: bytes) -> None:
+        with lock:
+            got.append(key)
+
+    gcs.subscribe(state_wildcard(FLEET), on_state)
+
+    def obstacle_arrived() -> bool:
+        sim.publish(state_key(FLEET, "a0"), _state("a0", 1))  # a vehicle's: denied
+        sim.publish(state_key(FLEET, "o1"), _state("o1", 1, KIND_OBSTACLE))
+        with lock:
+            return state_key(FLEET, "o1") in got
+
+    wait_for(obstacle_arrived, LINK_S, "the obstacle state at the ground station", every_s=0.05)
+    with lock:
+        assert state_key(FLEET, "a0") not in got
+    assert gcs.query(cmd_key(FLEET, "a0"), b'{"cmd": "hold"}', 0.5) == []  # no impostor reply
