@@ -19,6 +19,9 @@ zenoh:
   connect: []                      # e.g. [tcp/127.0.0.1:7447]; --zenoh overrides
   listen: []                       # none: loopback only (tcp/127.0.0.1:0); other hosts need an address
   multicast_scouting: false
+  profile: insecure-loopback       # or fleet-tls: mTLS + the router's access control (docs/security.md)
+  config_file: ""                  # a Zenoh JSON5 file merged under these settings ("": none)
+  keys_dir: ""                     # fleet-tls: the directory fts-keys wrote
 
 rates:
   setpoint_hz: 25.0                # streamer re-send rate (PX4 wants > 2 Hz)

@@ -253,3 +253,59 @@ def test_a_vehicle_cannot_serve_another_and_sim_puts_only_obstacles(bus_of: Any)
     with lock:
         assert state_key(FLEET, "a0") not in got
     assert gcs.query(cmd_key(FLEET, "a0"), b'{"cmd": "hold"}', 0.5) == []  # no impostor reply
+
+
+# ------------------------------------------------------------------------------- the CLIs
+
+
+def test_router_cli_and_ground_station_tools_over_fleet_tls(tmp_path: Path) -> None:
+    """fts-keys + fts-router (a subprocess) + a vehicle + the tools' FleetView (identity gcs):
+    the fleet config alone carries the profile to every program."""
+    import subprocess
+    import sys
+
+    from tools.common import FleetView, fleet_status, load_config, open_bus
+
+    ep = f"tls/127.0.0.1:{free_port()}"
+    src = (Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml").read_text()
+    cfg_path = tmp_path / "fleet.yaml"
+    cfg_path.write_text(
+        src.replace("profile: insecure-loopback", "profile: fleet-tls")
+        .replace('keys_dir: ""', f"keys_dir: {tmp_path / 'keys'}")
+        .replace("connect: []", f"connect: [{ep}]")
+    )
+    assert keys_main(["--config", str(cfg_path), "--out", str(tmp_path / "keys")]) == 0
+    cfg = load_config(cfg_path)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.router", "--config", str(cfg_path), "--listen", ep],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert "fleet-tls" in line, line
+        zc = cfg.zenoh
+        vehicle = ZenohBus(
+            ZenohConfig(zc.connect, (), False, zc.profile, "", zc.keys_dir, "v0"), link_wait_s=5.0
+        )
+        try:
+            vehicle.serve(status_key("demo", "v0"), lambda k, p: b'{"id": "v0"}')
+            gcs = open_bus(FleetView(cfg, cfg.zenoh.connect).zenoh)
+            try:
+                got = wait_for(
+                    lambda: fleet_status(gcs, "demo", 1.0), 10.0, "v0's status at the tools"
+                )
+                assert set(got) == {"v0"}
+            finally:
+                gcs.close()
+        finally:
+            vehicle.close()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()

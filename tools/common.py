@@ -34,7 +34,7 @@ from guidance.exitcodes import ExitCode
 from guidance.service.bus import Bus, BusError, ZenohBus
 from guidance.service.config import ServiceConfig, load_service_config
 from guidance.wire import status_wildcard
-from guidance.zenoh_session import Mode, ZenohConfig
+from guidance.zenoh_session import GCS_IDENTITY, Mode, ZenohConfig
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +78,7 @@ class FleetView:
     connect: tuple[str, ...]  # Zenoh endpoints to connect to
     links: dict[str, VehicleLinks] = field(default_factory=dict)
     config_path: Path | None = None
+    zenoh_config: str = ""  # --zenoh-config (a Zenoh JSON5 file), over the config's
 
     @property
     def name(self) -> str:
@@ -91,7 +92,16 @@ class FleetView:
     def zenoh(self) -> ZenohConfig:
         """The fleet config's ``zenoh`` section with the tool's endpoints: it connects and
         never takes the services' listen endpoints."""
-        return ZenohConfig(self.connect, (), self.cfg.zenoh.multicast_scouting)
+        z = self.cfg.zenoh
+        return ZenohConfig(
+            self.connect,
+            (),
+            z.multicast_scouting,
+            z.profile,
+            self.zenoh_config or z.config_file,
+            z.keys_dir,
+            GCS_IDENTITY,  # fleet-tls: the tools are the ground station
+        )
 
     def check_vehicle(self, vid: str) -> str:
         if vid not in self.ids:
@@ -111,6 +121,11 @@ def add_fleet_args(p: argparse.ArgumentParser) -> None:
         "--zenoh",
         metavar="EP[,EP]",
         help="Zenoh endpoints to connect to (default: the swarm's router or the config's zenoh.connect)",
+    )
+    src.add_argument(
+        "--zenoh-config",
+        metavar="ZENOH.json5",
+        help="a Zenoh configuration file merged under the fleet's settings (zenoh.config_file)",
     )
 
 
@@ -174,12 +189,16 @@ def fleet_from_args(args: argparse.Namespace) -> FleetView:
                     f"{swarm_file(args.swarm)}: bad vehicle entry {v!r} ({exc})"
                 ) from None
         connect = split_endpoints(args.zenoh) or tuple(data["zenoh"])
-        return FleetView(cfg, connect, links, cfg_path)
+        return FleetView(cfg, connect, links, cfg_path, _zenoh_file(args))
     if args.config:
         cfg = load_config(args.config)
         connect = split_endpoints(args.zenoh) or cfg.zenoh.connect
-        return FleetView(cfg, tuple(connect), {}, Path(args.config))
+        return FleetView(cfg, tuple(connect), {}, Path(args.config), _zenoh_file(args))
     raise ToolError("no fleet: give --swarm DIR (from fts-swarm) or --config FLEET.yaml")
+
+
+def _zenoh_file(args: argparse.Namespace) -> str:
+    return str(getattr(args, "zenoh_config", None) or "")
 
 
 def mavsdk_url(url: str) -> str:

@@ -1,6 +1,7 @@
 """``fts-guidance``: one process per vehicle.
 
     fts-guidance --config FILE --vehicle ID --mavlink URL [--zenoh ENDPOINTS] [--listen EP]
+                 [--zenoh-config ZENOH.json5]
                  [--set key=value ...] [--arm-takeoff] [--no-engage] [--record FILE]
 
 Exit codes (``guidance.exitcodes.ExitCode``, the README's table; scripts rely on them):
@@ -53,6 +54,12 @@ def _parser() -> argparse.ArgumentParser:
         help="comma-separated Zenoh connect endpoints (tcp/127.0.0.1:7447); overrides the config",
     )
     p.add_argument("--listen", default=None, help="comma-separated Zenoh listen endpoints")
+    p.add_argument(
+        "--zenoh-config",
+        default=None,
+        metavar="ZENOH.json5",
+        help="a Zenoh configuration file merged under the fleet's settings (zenoh.config_file)",
+    )
     p.add_argument("--no-zenoh", action="store_true", help="fly alone, without the fleet bus")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     p.add_argument("--arm-takeoff", action="store_true", help="arm and take off to the band")
@@ -113,6 +120,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     cfg.zenoh,
                     connect=cfg.zenoh.connect if connect is None else connect,
                     listen=cfg.zenoh.listen if listen is None else listen,
+                    config_file=args.zenoh_config or cfg.zenoh.config_file,
+                    identity=args.vehicle,  # fleet-tls: this vehicle's certificate
                 )
             )
         except BusError as exc:

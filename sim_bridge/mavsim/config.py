@@ -132,6 +132,11 @@ class SimConfig:
     zenoh: bool = False
     zenoh_listen: tuple[str, ...] = ()
     zenoh_connect: tuple[str, ...] = ()
+    # Security (guidance.zenoh_session, docs/security.md): the profile, a Zenoh JSON5 file
+    # merged under our settings, the fts-keys directory (fleet-tls: the simulator is "sim").
+    zenoh_profile: Literal["insecure-loopback", "fleet-tls"] = "insecure-loopback"
+    zenoh_config_file: str = ""
+    zenoh_keys_dir: str = ""
     fleet: str = "fleet"
     # Faults: vehicle index -> VehicleFaults (YAML mapping {0: {...}}); "all" faults every vehicle.
     faults: dict[str, VehicleFaults] = field(default_factory=dict)

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from guidance.geo import GeoPoint, ned_to_geodetic, origin_offset_ned
 from guidance.params import LawParams
 from guidance.wire import KIND_OBSTACLE, NeighbourState, state_key
-from guidance.zenoh_session import ZenohConfig, open_session
+from guidance.zenoh_session import SIM_IDENTITY, ZenohConfig, open_session
 from sim_bridge.metrics import trajectory_metrics, write_json_atomic
 from sim_bridge.plant import Plant
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec, WindSpec
@@ -226,7 +226,14 @@ class SimServer:
                 pass
 
     def _open_zenoh(self) -> None:
-        zc = ZenohConfig(connect=self.cfg.zenoh_connect, listen=self.cfg.zenoh_listen)
+        zc = ZenohConfig(
+            connect=self.cfg.zenoh_connect,
+            listen=self.cfg.zenoh_listen,
+            profile=self.cfg.zenoh_profile,
+            config_file=self.cfg.zenoh_config_file,
+            keys_dir=self.cfg.zenoh_keys_dir,
+            identity=SIM_IDENTITY,  # fleet-tls: the simulator's certificate (obstacle states)
+        )
         self._zenoh = open_session(zc)  # BusError names the endpoints
         self._zpubs = [
             self._zenoh.declare_publisher(state_key(self.cfg.fleet, o.id))
