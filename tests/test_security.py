@@ -309,3 +309,42 @@ def test_router_cli_and_ground_station_tools_over_fleet_tls(tmp_path: Path) -> N
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+# -------------------------------------------------------------- identity binding (service)
+
+
+def test_a_state_speaks_only_for_its_key() -> None:
+    from guidance.service.neighbours import NeighbourTable, StaleRule
+
+    t = NeighbourTable("me", 101.5, StaleRule())
+    t.offer(_state("a0", 1), 1.0, key_id="a1")  # a0's payload on a1's key: dropped, counted
+    t.offer(_state("a1", 1), 1.0, key_id="a1")
+    assert t.snapshot((0.0, 0.0), 1.0).ids == ("a1",)
+    assert t.counters["id_mismatch"] == 1
+
+
+def test_wildcard_goal_and_command_requests_are_refused() -> None:
+    from guidance.law import make_law
+    from guidance.params import LawParams
+    from guidance.service.bus import MemoryBus, MemoryHub
+    from guidance.service.config import load_service_config
+    from guidance.service.service import Service
+    from guidance.testing.fakelink import FakeLink
+
+    example = Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml"
+    cfg, _ = load_service_config(example, ["records.dir=''"])
+    law = make_law(LawParams(w_av=(0.0, 0.0), delta_w=0.5))
+    svc = Service(cfg, "v0", FakeLink(), MemoryBus(MemoryHub()), law=law)
+    for key, payload in (
+        ("fts/demo/cmd/*", b'{"cmd": "hold"}'),
+        ("fts/demo/goal/**", b'{"north_m": 1, "east_m": 1}'),
+    ):
+        handler = svc._serve_cmd if "/cmd/" in key else svc._serve_goal
+        reply = json.loads(handler(key, payload))
+        assert reply["accepted"] is False and "does not name this vehicle" in reply["reason"]
+    assert svc.status()["counters"]["wildcard_request_refused"] == 2
+    assert svc.goals.goal_m == (250.0, 0.0)  # unchanged
+    assert json.loads(svc._serve_cmd(cmd_key("demo", "v0"), b'{"cmd": "hold"}'))["accepted"]
+    svc.goals.on_announcement("fts/demo/goal/*", b'{"north_m": 1, "east_m": 1}')
+    assert "*" not in svc.goals.other_goals

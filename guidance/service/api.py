@@ -94,6 +94,9 @@ class Goals:
         vid = key.rsplit("/", 1)[-1]
         if vid == self.id:
             return
+        if any(ch in vid for ch in "*$"):  # a put on a wildcard key speaks for nobody
+            self.counters["goal_announcement_rejected"] += 1
+            return
         try:
             req = json.loads(payload)
             n, e = float(req["north_m"]), float(req["east_m"])

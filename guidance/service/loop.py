@@ -73,8 +73,9 @@ class TickLoop:
         self._reported_lost: set[str] = set()
 
     def on_state(self, key: str, payload: bytes) -> None:
-        """A neighbour's state from the bus: stored, latest wins (neighbours.py)."""
-        self.table.offer(payload, self.wall())
+        """A neighbour's state from the bus: stored, latest wins (neighbours.py); its payload
+        id must be its key's (``fts/F/state/<id>``)."""
+        self.table.offer(payload, self.wall(), key.rpartition("/")[2])
 
     def _neighbours_at(self, r_hat: tuple[float, float]) -> tuple[Neighbours, bool]:
         snap = self.table.snapshot(r_hat, self.wall())

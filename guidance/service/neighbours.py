@@ -80,8 +80,10 @@ class NeighbourTable:
         self.counters: Counter[str] = Counter()
 
     # -- transport side -------------------------------------------------------------------------
-    def offer(self, payload: bytes, now_s: float) -> None:
-        """Decode and store (latest wins). Malformed: counted rejection, never raises."""
+    def offer(self, payload: bytes, now_s: float, key_id: str | None = None) -> None:
+        """Decode and store (latest wins). Malformed: counted rejection, never raises.
+        ``key_id``: the id of the key it came on (``fts/F/state/<id>``); a payload that speaks
+        for another id is dropped and counted (``id_mismatch``, identity binding)."""
         try:
             st = NeighbourState.decode(payload)
         except WireError as exc:
@@ -89,6 +91,16 @@ class NeighbourTable:
             if self.counters["rejected"] <= 5 or self.counters["rejected"] % 100 == 0:
                 log.warning(
                     "rejected neighbour payload (%d so far): %s", self.counters["rejected"], exc
+                )
+            return
+        if key_id is not None and st.id != key_id:
+            self.counters["id_mismatch"] += 1
+            if self.counters["id_mismatch"] <= 5 or self.counters["id_mismatch"] % 100 == 0:
+                log.warning(
+                    "dropped a state for %r sent on the key of %r (%d so far)",
+                    st.id,
+                    key_id,
+                    self.counters["id_mismatch"],
                 )
             return
         if st.id == self.own_id:

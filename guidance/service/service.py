@@ -148,13 +148,27 @@ class Service:
         except GuidanceError as exc:
             log.warning("goal not announced: %s", exc)
 
+    def _one_vehicle(self, key: str, own: str) -> bytes | None:
+        """A goal or command names exactly one vehicle: a query on any other key expression
+        (a wildcard ``fts/F/cmd/*``) is refused, with its reason, and counted."""
+        if key == own:
+            return None
+        self.counters["wildcard_request_refused"] += 1
+        return api.Reply(False, f"refused: {key!r} does not name this vehicle ({own})").encode()
+
     def _serve_goal(self, key: str, payload: bytes) -> bytes:
+        refused = self._one_vehicle(key, goal_key(self.cfg.fleet.name, self.id))
+        if refused is not None:
+            return refused
         reply, changed = self.goals.request(payload)
         if changed:
             self._goal_changed()
         return reply.encode()
 
     def _serve_cmd(self, key: str, payload: bytes) -> bytes:
+        refused = self._one_vehicle(key, cmd_key(self.cfg.fleet.name, self.id))
+        if refused is not None:
+            return refused
         reply, cmd = api.command_request(payload)
         if cmd == "reset_stats":
             self.loop.latency_us.clear()
