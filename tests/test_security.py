@@ -348,3 +348,26 @@ def test_wildcard_goal_and_command_requests_are_refused() -> None:
     assert json.loads(svc._serve_cmd(cmd_key("demo", "v0"), b'{"cmd": "hold"}'))["accepted"]
     svc.goals.on_announcement("fts/demo/goal/*", b'{"north_m": 1, "east_m": 1}')
     assert "*" not in svc.goals.other_goals
+
+
+def test_router_prints_a_zenohd_config_with_the_acl(
+    keys: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tools.router import main as router_main
+
+    src = (Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml").read_text()
+    cfg_path = tmp_path / "fleet.yaml"
+    cfg_path.write_text(
+        src.replace("profile: insecure-loopback", "profile: fleet-tls").replace(
+            'keys_dir: ""', f"keys_dir: {keys}"
+        )
+    )
+    # keys were made for F/a0,a1: the router's files are what matter here
+    argv = ["--config", str(cfg_path), "--listen", "tls/0.0.0.0:7447", "--print-config"]
+    assert router_main(argv) == 0
+    conf = json.loads(capsys.readouterr().out)
+    assert conf["mode"] == "router" and conf["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    assert conf["transport"]["link"]["tls"]["enable_mtls"] is True
+    acl = conf["access_control"]
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert {"vehicle-v0", "gcs", "sim"} <= {p["id"] for p in acl["policies"]}

@@ -1,9 +1,11 @@
 """``fts-router``: the fleet's Zenoh router, with the fleet-tls access control list.
 
     fts-router --config FLEET.yaml --listen tls/0.0.0.0:7447 [--zenoh-config ZENOH.json5]
+    fts-router --config FLEET.yaml --listen tls/0.0.0.0:7447 --print-config > zenohd.json5
 
 A Python Zenoh session in router mode (this project ships no zenohd binary; a zenohd with
-the same JSON5 file does the same job, docs/security.md). With ``zenoh.profile: fleet-tls``
+the same settings does the same job: ``--print-config`` prints them, as a JSON file for
+``zenohd -c``, docs/security.md). With ``zenoh.profile: fleet-tls``
 it presents the ``router`` certificate of ``zenoh.keys_dir``, requires a fleet certificate of
 every client (mTLS) and enforces ``guidance.zenoh_session.access_control`` for the fleet's
 vehicles; with ``insecure-loopback`` it is a plain router (no access control: nothing to
@@ -26,6 +28,7 @@ from guidance.zenoh_session import (
     ZenohConfig,
     access_control,
     open_session,
+    session_config,
 )
 
 from .common import ToolError, ToolParser, load_config, split_endpoints
@@ -50,6 +53,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--config", required=True, metavar="FLEET.yaml", help="the fleet config")
     p.add_argument("--listen", metavar="EP[,EP]", help="listen endpoints (default zenoh.listen)")
     p.add_argument("--zenoh-config", metavar="ZENOH.json5", help="a Zenoh file merged under ours")
+    p.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the router's whole Zenoh configuration (JSON, for zenohd -c) and exit",
+    )
     args = p.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -74,6 +82,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ToolError, BusError) as exc:
         print(f"fts-router: {exc}", file=sys.stderr)
         return int(ExitCode.BAD_INPUT)
+    if args.print_config:
+        try:
+            print(str(session_config(zc, "router", acl)))
+        except BusError as exc:
+            print(f"fts-router: {exc}", file=sys.stderr)
+            return int(ExitCode.BAD_INPUT)
+        return 0
     try:
         session = open_session(zc, mode="router", acl=acl)
     except BusError as exc:
