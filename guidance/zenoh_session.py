@@ -205,6 +205,7 @@ def open_session(
     import zenoh
 
     listen = list(zc.listen or LOOPBACK_LISTEN)
+    eff = check_zenoh(zc, mode)
     try:
         session = zenoh.open(session_config(zc, mode, acl))
     except zenoh.ZError as exc:
@@ -225,7 +226,7 @@ def open_session(
         log.info(
             "zenoh: security profile fleet-tls (mTLS, identity %r, %s%s)",
             zc.identity,
-            mode,
+            eff,
             ", access control on" if acl else "",
         )
     if zc.connect and link_wait_s > 0.0:

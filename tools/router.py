@@ -19,9 +19,13 @@ import signal
 import sys
 import threading
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from types import FrameType
+from typing import Any
 
 from guidance.exitcodes import ExitCode
+from guidance.service.bus import ZenohBus
 from guidance.zenoh_session import (
     ROUTER_IDENTITY,
     BusError,
@@ -32,8 +36,47 @@ from guidance.zenoh_session import (
 )
 
 from .common import ToolError, ToolParser, load_config, split_endpoints
+from .keys import make_keys
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SwarmSecurity:
+    """``fts-swarm --secure``: keys made in the run directory, a tls/ router with the ACL,
+    and what the fleet config, fts-sim and the services need to use them."""
+
+    keys_dir: Path
+    fleet: str
+    ids: tuple[str, ...]
+
+    @staticmethod
+    def make(out: Path, fleet: str, ids: Sequence[str]) -> SwarmSecurity:
+        keys = (out / "keys").resolve()
+        make_keys(fleet, ids, keys, force=True)
+        return SwarmSecurity(keys, fleet, tuple(ids))
+
+    @staticmethod
+    def endpoint(port: int) -> str:
+        return f"tls/127.0.0.1:{port}"
+
+    def zenoh_section(self) -> dict[str, Any]:
+        return {"profile": "fleet-tls", "keys_dir": str(self.keys_dir)}
+
+    def sim_sets(self) -> list[str]:
+        return ["sim.zenoh_profile=fleet-tls", f"sim.zenoh_keys_dir={self.keys_dir}"]
+
+    def open_router(self, endpoint: str) -> ZenohBus:
+        zc = ZenohConfig(
+            listen=(endpoint,),
+            profile="fleet-tls",
+            keys_dir=str(self.keys_dir),
+            identity=ROUTER_IDENTITY,
+        )
+        try:
+            return ZenohBus(zc, "router", acl=access_control(self.fleet, self.ids))
+        except BusError as exc:
+            raise ToolError(str(exc)) from None
 
 
 def router_config(cfg_zenoh: ZenohConfig, listen: Sequence[str], zenoh_file: str) -> ZenohConfig:

@@ -47,11 +47,17 @@ class ZenohBus:
     """The ``Bus`` over a Zenoh session opened by ``open_session`` (explicit endpoints, loopback
     listener unless ``listen`` is given, multicast scouting off); ``BusError`` if it cannot."""
 
-    def __init__(self, zc: ZenohConfig, mode: Mode = "peer", link_wait_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        zc: ZenohConfig,
+        mode: Mode = "peer",
+        link_wait_s: float = 0.0,
+        acl: dict[str, Any] | None = None,  # a router's access control (zenoh_session)
+    ) -> None:
         import zenoh
 
         self._zenoh = zenoh
-        self._session: Any = open_session(zc, mode, link_wait_s)
+        self._session: Any = open_session(zc, mode, link_wait_s, acl)
         self._keep: list[Any] = []
         self._polled: list[tuple[str, Any, SampleHandler]] = []
         self._poll_lock = threading.Lock()
