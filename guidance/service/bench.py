@@ -8,6 +8,13 @@ pymavlink parse, observer, neighbour snapshot, law, mapping, pack, socket), both
 through the kernel. Each sample is tagged by its altitude (the setpoint's v_down = gain x
 altitude error is unique per sample), so re-sends of the streamer are never mistaken for it.
 
+``loop_latency_us_fleet_tls`` (K = 50, same run): the same path with the ``fleet-tls`` profile
+(docs/security.md): the service, the neighbour publisher (identity ``sim``) and the bench's
+queries (``gcs``) are mTLS clients of an in-bench router enforcing the generated access control
+list, so each neighbour state crosses two TLS links and the router; ``loop_fleet_tls_p99_ratio``
+is its p99 over the insecure profile's at K = 50. The keys are made by ``fts-keys`` (a
+subprocess: the service layer imports nothing of ``tools``).
+
 ``loop_cpu_share``: CPU time (user + system, all threads, Zenoh's included) of the process over
 wall time, at 50 Hz with 50 neighbours. 1.0 is one core. ``loop_latency_us`` is the service's own
 measurement (status ``loop_latency_us``); ``loop_roundtrip_us`` the peer's (see ``run``).
@@ -33,15 +40,15 @@ from ..ports import free_port
 from ..testing.fakeap import DEFAULT_ORIGIN as O
 from ..testing.fakeap import MiniAutopilot
 from ..wire import KIND_VEHICLE, NeighbourState, cmd_key, state_key, status_key
-from ..zenoh_session import ZenohConfig
+from ..zenoh_session import ZenohConfig, access_control
 from .bus import ZenohBus
 
 RATE_HZ = 50.0
 ALT_M = 20.0
 
 
-def _config(path: Path) -> None:
-    cfg = {
+def _config(path: Path, zenoh: dict[str, Any] | None = None) -> None:
+    cfg: dict[str, Any] = {
         "schema_version": 1,
         "fleet": {
             "name": "bench",
@@ -54,6 +61,8 @@ def _config(path: Path) -> None:
         "records": {"dir": ""},
         "law": {"w_av": [0.0, 0.0], "delta_w": 0.5},
     }
+    if zenoh is not None:
+        cfg["zenoh"] = zenoh
     path.write_text(yaml.safe_dump(cfg))
 
 
@@ -68,12 +77,45 @@ def _status(bus: ZenohBus) -> dict[str, Any]:
     return {}
 
 
+def _secure_buses(tmp: Path, endpoint: str) -> tuple[ZenohBus, ZenohBus, ZenohBus]:
+    """fleet-tls: keys by fts-keys, the router with the ACL, the ``sim`` and ``gcs`` clients."""
+    cfg, keys = tmp / "bench.yaml", tmp / "keys"
+    _config(cfg, {"connect": [endpoint], "profile": "fleet-tls", "keys_dir": str(keys)})
+    subprocess.run(
+        [sys.executable, "-m", "tools.keys", "--config", str(cfg), "--out", str(keys)],
+        check=True,
+        capture_output=True,
+    )
+
+    def zc(identity: str) -> ZenohConfig:
+        return ZenohConfig(
+            connect=() if identity == "router" else (endpoint,),
+            listen=(endpoint,) if identity == "router" else (),
+            profile="fleet-tls",
+            keys_dir=str(keys),
+            identity=identity,
+        )
+
+    router = ZenohBus(zc("router"), "router", acl=access_control("bench", ["me"]))
+    return router, ZenohBus(zc("sim"), link_wait_s=5.0), ZenohBus(zc("gcs"), link_wait_s=5.0)
+
+
 def _case(
-    k: int, n_samples: int, measure_cpu: bool
+    k: int, n_samples: int, measure_cpu: bool, secure: bool = False
 ) -> tuple[list[float], float | None, dict[str, Any]]:
     udp = free_port(socket.SOCK_DGRAM)
-    endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    bus = ZenohBus(ZenohConfig(listen=(endpoint,)))
+    tmpdir = tempfile.TemporaryDirectory()
+    tmp = Path(tmpdir.name)
+    port = free_port(socket.SOCK_STREAM)
+    router: ZenohBus | None = None
+    if secure:
+        endpoint = f"tls/127.0.0.1:{port}"
+        router, bus, gcs = _secure_buses(tmp, endpoint)
+    else:
+        endpoint = f"tcp/127.0.0.1:{port}"
+        _config(tmp / "bench.yaml")
+        bus = ZenohBus(ZenohConfig(listen=(endpoint,)))
+        gcs = bus
     ap = MiniAutopilot(f"udpout:127.0.0.1:{udp}", rate_hz=RATE_HZ, pos_ned_m=(0.0, 0.0, -ALT_M))
     ap.send_positions = False  # the bench sends them, one at a time, from a fixed position
     ap.step_once = lambda dt_s: None  # type: ignore[method-assign]
@@ -87,9 +129,8 @@ def _case(
 
     ap.on_setpoint = on_setpoint
     ap.start()
-    with tempfile.TemporaryDirectory() as tmp:
-        cfg = Path(tmp) / "bench.yaml"
-        _config(cfg)
+    with tmpdir:
+        cfg = tmp / "bench.yaml"
         proc = subprocess.Popen(
             [sys.executable, "-m", "guidance.service.cli", "--config", str(cfg), "--vehicle",
              "me", "--mavlink", f"udpin:127.0.0.1:{udp}", "--zenoh", endpoint,
@@ -129,12 +170,12 @@ def _case(
                 send(tag)
                 tag = tag % 400 + 1
                 time.sleep(1.0 / RATE_HZ)
-                if tag % 25 == 0 and _status(bus).get("active"):
+                if tag % 25 == 0 and _status(gcs).get("active"):
                     break
             else:
                 raise RuntimeError(f"fts-guidance did not engage (exit {proc.poll()})")
             # the service's own latency window starts here
-            bus.query(cmd_key("bench", "me"), b'{"cmd": "reset_stats"}', 10.0)
+            gcs.query(cmd_key("bench", "me"), b'{"cmd": "reset_stats"}', 10.0)
             sent: dict[int, float] = {}
             lat: list[float] = []
             cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
@@ -153,7 +194,7 @@ def _case(
                             lat.append((t_arr - sent.pop(t_tag)) * 1e6)
                             del arrivals[t_tag]
             cpu = (_cpu_s(proc.pid) - cpu0) / (time.monotonic() - wall0) if measure_cpu else None
-            inside = _status(bus).get("loop_latency_us") or {}
+            inside = _status(gcs).get("loop_latency_us") or {}
             return lat, cpu, inside
         finally:
             proc.terminate()
@@ -163,7 +204,8 @@ def _case(
                 proc.kill()
                 proc.wait(5.0)
             ap.close()
-            bus.close()
+            for b in {id(x): x for x in (gcs, bus, router) if x is not None}.values():
+                b.close()
 
 
 def run(quick: bool = False) -> dict[str, Any]:
@@ -190,6 +232,11 @@ def run(quick: bool = False) -> dict[str, Any]:
         }
         if cpu is not None:
             out["loop_cpu_share"] = round(cpu, 4)
+    _lat, _cpu, inside = _case(50, n, measure_cpu=False, secure=True)
+    if not inside:
+        raise RuntimeError("no setpoint came back with 50 neighbours over fleet-tls")
+    out["loop_latency_us_fleet_tls"] = {"50": {"p50": inside["p50"], "p99": inside["p99"]}}
+    out["loop_fleet_tls_p99_ratio"] = round(inside["p99"] / out["loop_latency_us"]["50"]["p99"], 3)
     return out
 
 
