@@ -371,3 +371,36 @@ def test_router_prints_a_zenohd_config_with_the_acl(
     acl = conf["access_control"]
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     assert {"vehicle-v0", "gcs", "sim"} <= {p["id"] for p in acl["policies"]}
+
+
+def _fleet_tls_data(**zenoh: Any) -> dict[str, Any]:
+    import yaml
+
+    example = Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml"
+    data: dict[str, Any] = yaml.safe_load(example.read_text())
+    data["zenoh"].update(profile="fleet-tls", keys_dir="keys", connect=["tls/h:7447"])
+    data["zenoh"].update(zenoh)
+    return data
+
+
+@pytest.mark.parametrize(
+    ("data", "key", "rule"),
+    [
+        (_fleet_tls_data(connect=["tcp/127.0.0.1:7447"]), "zenoh.connect[0]", "tls/ endpoints"),
+        (_fleet_tls_data(listen=["udp/0.0.0.0:7447"]), "zenoh.listen[0]", "tls/ endpoints"),
+        (_fleet_tls_data(keys_dir=""), "zenoh.keys_dir", "fts-keys"),
+        ("gcs-vehicle", "vehicles[0].id", "reserved"),
+    ],
+)
+def test_fleet_tls_config_rules_name_the_key(data: Any, key: str, rule: str) -> None:
+    from guidance.config import build
+    from guidance.errors import ConfigError
+    from guidance.service.config import ServiceConfig, validate_service
+
+    if data == "gcs-vehicle":
+        data = _fleet_tls_data()
+        data["vehicles"][0]["id"] = "gcs"
+    with pytest.raises(ConfigError, match=rule) as exc:
+        validate_service(build(ServiceConfig, data, "", {}), {})
+    assert exc.value.key == key
+    validate_service(build(ServiceConfig, _fleet_tls_data(), "", {}), {})  # the valid one

@@ -27,7 +27,7 @@ from ..geo import GeoPoint
 from ..params import LawParams
 from ..sensing import SENSING_MODELS
 from ..wire import WireError, check_chunk
-from ..zenoh_session import ZenohConfig
+from ..zenoh_session import RESERVED_IDENTITIES, ZenohConfig
 
 
 @dataclass(frozen=True)
@@ -218,6 +218,7 @@ def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
                 continue
             _positive(f"{section}.{name}", value, marks)
     _positive("records.flush_hz", cfg.records.flush_hz, marks)
+    _validate_zenoh(cfg, marks)
     n = cfg.neighbours
     if not n.stale_s <= n.hold_s <= n.forget_s:
         raise ConfigError("neighbours.hold_s", n.hold_s, "needs stale_s <= hold_s <= forget_s")
@@ -235,6 +236,36 @@ def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
         )
     warnings.extend(eps_s_warnings(cfg))
     return warnings
+
+
+def _validate_zenoh(cfg: ServiceConfig, marks: Marks) -> None:
+    """The security profile's rules (docs/security.md), at load time with file:line."""
+    z = cfg.zenoh
+    if z.profile != "fleet-tls":
+        return
+    for name, eps in (("zenoh.connect", z.connect), ("zenoh.listen", z.listen)):
+        for i, ep in enumerate(eps):
+            if not ep.startswith("tls/"):
+                key = f"{name}[{i}]"
+                raise ConfigError(
+                    key, ep, "profile fleet-tls opens tls/ endpoints only", marks.get(key)
+                )
+    if not z.keys_dir:
+        raise ConfigError(
+            "zenoh.keys_dir",
+            z.keys_dir,
+            "profile fleet-tls needs the directory fts-keys wrote",
+            marks.get("zenoh.keys_dir", marks.get("zenoh.profile")),
+        )
+    for i, v in enumerate(cfg.vehicles):
+        if v.id in RESERVED_IDENTITIES:
+            key = f"vehicles[{i}].id"
+            raise ConfigError(
+                key,
+                v.id,
+                f"is reserved for an identity ({', '.join(RESERVED_IDENTITIES)})",
+                marks.get(key),
+            )
 
 
 def eps_s_warnings(cfg: ServiceConfig) -> list[str]:
