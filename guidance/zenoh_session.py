@@ -112,6 +112,14 @@ def is_loopback(endpoint: str) -> bool:
         return False
 
 
+def exposed(zc: ZenohConfig) -> list[str]:
+    """The listen endpoints of an ``insecure-loopback`` session beyond loopback (warned about
+    loudly at open); none for ``fleet-tls``."""
+    if zc.profile != "insecure-loopback":
+        return []
+    return [ep for ep in (zc.listen or LOOPBACK_LISTEN) if not is_loopback(ep)]
+
+
 def check_zenoh(zc: ZenohConfig, mode: Mode = "peer") -> Mode:
     """The rules of ``zc``'s profile (``BusError`` names key, value and rule); returns the
     session's effective mode (``fleet-tls``: a peer is the router's client)."""
@@ -214,7 +222,7 @@ def open_session(
             f"connect={list(zc.connect)}, listen={listen}): {exc}"
         ) from None
     if zc.profile == "insecure-loopback":
-        wide = [ep for ep in listen if not is_loopback(ep)]
+        wide = exposed(zc)
         if wide:
             log.warning(
                 "zenoh: INSECURE profile insecure-loopback listens beyond loopback on %s: any "

@@ -404,3 +404,20 @@ def test_fleet_tls_config_rules_name_the_key(data: Any, key: str, rule: str) -> 
         validate_service(build(ServiceConfig, data, "", {}), {})
     assert exc.value.key == key
     validate_service(build(ServiceConfig, _fleet_tls_data(), "", {}), {})  # the valid one
+
+
+def test_insecure_beyond_loopback_is_flagged_and_the_profile_logged(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from guidance.zenoh_session import exposed
+
+    assert exposed(ZenohConfig()) == []
+    assert exposed(ZenohConfig(listen=("tcp/127.0.0.1:7447", "tcp/[::1]:7447"))) == []
+    wide = ("tcp/0.0.0.0:7447", "tcp/192.168.1.10:7447", "udp/[::]:7447")
+    assert exposed(ZenohConfig(listen=wide)) == list(wide)
+    tls = ZenohConfig(listen=("tls/0.0.0.0:7447",), profile="fleet-tls")
+    assert exposed(tls) == []
+    with caplog.at_level("INFO", logger="guidance.zenoh_session"):
+        open_session(ZenohConfig()).close()
+    assert "security profile insecure-loopback" in caplog.text
+    assert "INSECURE" not in caplog.text
