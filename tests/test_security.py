@@ -421,3 +421,43 @@ def test_insecure_beyond_loopback_is_flagged_and_the_profile_logged(
         open_session(ZenohConfig()).close()
     assert "security profile insecure-loopback" in caplog.text
     assert "INSECURE" not in caplog.text
+
+
+# ---------------------------------------------------------------- requests: strict schema
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b'{"north_m": true, "east_m": 0}', "must be a number"),
+        (b'{"north_m": "5", "east_m": 0}', "must be a number"),
+        (b'{"north_m": 1, "east_m": 0, "cmd": "hold"}', "unknown ['cmd']"),
+        (b'{"north_m": 1e999999, "east_m": 0}', "not finite"),
+        (b'{"north_m": ' + b"1" * 5000 + b', "east_m": 0}', "at most 4096"),
+    ],
+)
+def test_goal_requests_are_typed_and_capped(payload: bytes, reason: str) -> None:
+    from guidance.service import api
+    from guidance.service.config import load_service_config
+
+    example = Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml"
+    cfg, _ = load_service_config(example, ["records.dir=''"])
+    goals = api.Goals(cfg, "v0")
+    reply, changed = goals.request(payload)
+    assert not reply.accepted and not changed and reason in reply.reason, reply.reason
+    assert goals.goal_m == (250.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b'{"cmd": true}', "must be a string"),
+        (b'{"cmd": "hold", "vehicle": "*"}', "unknown ['vehicle']"),
+        (b'{"cmd": "' + b"h" * 5000 + b'"}', "at most 4096"),
+    ],
+)
+def test_command_requests_are_typed_and_capped(payload: bytes, reason: str) -> None:
+    from guidance.service import api
+
+    reply, cmd = api.command_request(payload)
+    assert not reply.accepted and cmd is None and reason in reply.reason, reply.reason

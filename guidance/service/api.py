@@ -27,6 +27,30 @@ log = logging.getLogger(__name__)
 
 COMMANDS = ("engage", "hold", "arm_takeoff", "brake", "release", "reset_stats")
 IMMEDIATE = ("reset_stats",)  # no vehicle effect: done at once, in the bus thread
+MAX_REQUEST_BYTES = 4096  # a goal or command request is a few dozen bytes; checked before parsing
+
+
+def _json_object(payload: bytes, keys: tuple[str, ...]) -> dict[str, Any]:
+    """A request: at most ``MAX_REQUEST_BYTES`` (checked before any parse), a JSON object with
+    exactly ``keys``. Raises ValueError / TypeError naming the rule."""
+    if len(payload) > MAX_REQUEST_BYTES:
+        raise ValueError(f"{len(payload)} bytes, at most {MAX_REQUEST_BYTES}")
+    req = json.loads(payload)
+    if not isinstance(req, dict):
+        raise TypeError("request must be a JSON object")
+    missing = [k for k in keys if k not in req]
+    extra = sorted(set(req) - set(keys))
+    if missing or extra:
+        raise KeyError(f"missing {missing}, unknown {extra}" if extra else f"missing {missing}")
+    return req
+
+
+def _number(req: dict[str, Any], key: str) -> float:
+    """A JSON number (``true`` and ``"5"`` are not); NaN / inf pass here, the goal rules refuse them."""
+    v = req[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise TypeError(f"{key} must be a number, got {v!r}")
+    return float(v)
 
 
 @dataclass(frozen=True)
@@ -74,11 +98,9 @@ class Goals:
     def request(self, payload: bytes) -> tuple[Reply, bool]:
         """A goal request ``{"north_m", "east_m"}``: the reply, and whether the goal changed."""
         try:
-            req = json.loads(payload)
-            if not isinstance(req, dict):
-                raise TypeError("request must be a JSON object")
-            n, e = float(req["north_m"]), float(req["east_m"])
-        except (ValueError, KeyError, TypeError) as exc:
+            req = _json_object(payload, ("north_m", "east_m"))
+            n, e = _number(req, "north_m"), _number(req, "east_m")
+        except (ValueError, KeyError, TypeError, OverflowError) as exc:
             self.counters["goal_refused"] += 1
             return Reply(False, f'bad request ({exc}): want {{"north_m", "east_m"}}'), False
         ok, reason = self.set_goal(n, e)
@@ -110,8 +132,10 @@ class Goals:
 def command_request(payload: bytes) -> tuple[Reply, str | None]:
     """A command request ``{"cmd": ...}``: the reply, and the command to carry out (or None)."""
     try:
-        req = json.loads(payload)
-        cmd = str(req["cmd"])
+        req = _json_object(payload, ("cmd",))
+        cmd = req["cmd"]
+        if not isinstance(cmd, str):
+            raise TypeError(f"cmd must be a string, got {cmd!r}")
     except (ValueError, KeyError, TypeError) as exc:
         return Reply(False, f"bad request ({exc})"), None
     if cmd not in COMMANDS:
