@@ -461,3 +461,29 @@ def test_command_requests_are_typed_and_capped(payload: bytes, reason: str) -> N
 
     reply, cmd = api.command_request(payload)
     assert not reply.accepted and cmd is None and reason in reply.reason, reply.reason
+
+
+def test_requests_beyond_the_rate_cap_are_refused_with_reason() -> None:
+    from guidance.law import make_law
+    from guidance.params import LawParams
+    from guidance.service import api
+    from guidance.service.bus import MemoryBus, MemoryHub
+    from guidance.service.config import load_service_config
+    from guidance.service.service import Service
+    from guidance.testing.fakelink import FakeLink
+
+    cap = api.RateCap(rate_hz=2.0, burst=3)
+    assert [cap.allow(0.0) for _ in range(4)] == [True, True, True, False]
+    assert cap.allow(0.5) and not cap.allow(0.5)  # 2/s: one more after 0.5 s
+    now = [100.0]
+    example = Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml"
+    cfg, _ = load_service_config(example, ["records.dir=''"])
+    law = make_law(LawParams(w_av=(0.0, 0.0), delta_w=0.5))
+    svc = Service(cfg, "v0", FakeLink(), MemoryBus(MemoryHub()), law=law, clock=lambda: now[0])
+    key = cmd_key("demo", "v0")
+    answers = [json.loads(svc._serve_cmd(key, b'{"cmd": "reset_stats"}')) for _ in range(25)]
+    assert [a["accepted"] for a in answers] == [True] * api.REQUEST_BURST + [False] * 5
+    assert "requests/s" in answers[-1]["reason"]
+    assert svc.status()["counters"]["request_rate_refused"] == 5
+    now[0] += 1.0  # ten more tokens
+    assert json.loads(svc._serve_cmd(key, b'{"cmd": "reset_stats"}'))["accepted"]

@@ -30,6 +30,30 @@ IMMEDIATE = ("reset_stats",)  # no vehicle effect: done at once, in the bus thre
 MAX_REQUEST_BYTES = 4096  # a goal or command request is a few dozen bytes; checked before parsing
 
 
+REQUEST_RATE_HZ = 10.0  # goal + command requests a service answers per second, sustained
+REQUEST_BURST = 20  # ... and in a burst
+
+
+class RateCap:
+    """Token bucket: ``allow(now_s)`` is False beyond ``rate_hz`` sustained / ``burst`` at once.
+    One per service for its goal and command requests: a requester's identity is the
+    router's to check (fleet-tls: only ``gcs`` may ask at all), so the cap is per vehicle."""
+
+    def __init__(self, rate_hz: float = REQUEST_RATE_HZ, burst: int = REQUEST_BURST) -> None:
+        self.rate_hz, self.burst = rate_hz, float(burst)
+        self._tokens: float = float(burst)
+        self._last_s: float | None = None
+
+    def allow(self, now_s: float) -> bool:
+        if self._last_s is not None:
+            self._tokens = min(self.burst, self._tokens + (now_s - self._last_s) * self.rate_hz)
+        self._last_s = now_s
+        if self._tokens < 1.0:
+            return False
+        self._tokens -= 1.0
+        return True
+
+
 def _json_object(payload: bytes, keys: tuple[str, ...]) -> dict[str, Any]:
     """A request: at most ``MAX_REQUEST_BYTES`` (checked before any parse), a JSON object with
     exactly ``keys``. Raises ValueError / TypeError naming the rule."""

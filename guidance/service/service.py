@@ -74,6 +74,7 @@ class Service:
         self.law = law if law is not None else make_law(cfg.law)
         self.stop_event = stop_event if stop_event is not None else threading.Event()
         self.counters: Counter[str] = Counter()
+        self._request_cap = api.RateCap()  # goal + command requests (docs/security.md)
         self.streamer = Streamer(
             link,
             cfg.rates.setpoint_hz,
@@ -150,11 +151,19 @@ class Service:
 
     def _one_vehicle(self, key: str, own: str) -> bytes | None:
         """A goal or command names exactly one vehicle: a query on any other key expression
-        (a wildcard ``fts/F/cmd/*``) is refused, with its reason, and counted."""
-        if key == own:
-            return None
-        self.counters["wildcard_request_refused"] += 1
-        return api.Reply(False, f"refused: {key!r} does not name this vehicle ({own})").encode()
+        (a wildcard ``fts/F/cmd/*``) is refused, with its reason, and counted; so is one
+        beyond the request rate cap (``api.RateCap``)."""
+        if key != own:
+            self.counters["wildcard_request_refused"] += 1
+            return api.Reply(False, f"refused: {key!r} does not name this vehicle ({own})").encode()
+        if not self._request_cap.allow(self.clock()):
+            self.counters["request_rate_refused"] += 1
+            return api.Reply(
+                False,
+                f"refused: more than {api.REQUEST_RATE_HZ:g} requests/s "
+                f"(burst {api.REQUEST_BURST}); try again later",
+            ).encode()
+        return None
 
     def _serve_goal(self, key: str, payload: bytes) -> bytes:
         refused = self._one_vehicle(key, goal_key(self.cfg.fleet.name, self.id))
