@@ -38,7 +38,7 @@ def test_secure_swarm_flies_through_a_rogue_with_a_stolen_vehicle_key(
         ZenohBus(ZenohConfig((router,), profile="fleet-tls", keys_dir=str(tmp_path), identity="x"))
 
     # a rogue with v1's certificate: v0's state parked on v1's goal, fresh ids on v0's goal,
-    # hold / re-target commands to v0 and to every vehicle
+    # hold / engage / brake / re-target commands to v0, hold to every vehicle
     rogue = ZenohBus(
         ZenohConfig((router,), profile="fleet-tls", keys_dir=str(keys), identity="v1"),
         link_wait_s=5.0,
@@ -60,7 +60,8 @@ def test_secure_swarm_flies_through_a_rogue_with_a_stolen_vehicle_key(
                     f"x{seq}-{j}", KIND_VEHICLE, 1, 0.0, g0[0], g0[1], -5.0, 0, 0
                 )
                 rogue.publish(state_key(fleet, fresh.id), fresh.encode())
-            replies.extend(rogue.query(cmd_key(fleet, "v0"), b'{"cmd": "hold"}', 0.2))
+            for cmd in (b'{"cmd": "hold"}', b'{"cmd": "engage"}', b'{"cmd": "brake"}'):
+                replies.extend(rogue.query(cmd_key(fleet, "v0"), cmd, 0.2))
             replies.extend(rogue.query(f"fts/{fleet}/cmd/*", b'{"cmd": "hold"}', 0.2))
             body = json.dumps({"north_m": g1[0], "east_m": g1[1]}).encode()
             replies.extend(rogue.query(goal_key(fleet, "v0"), body, 0.2))
