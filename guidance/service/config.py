@@ -28,7 +28,7 @@ from ..geo import GeoPoint
 from ..params import LawParams
 from ..sensing import SENSING_MODELS
 from ..wire import WireError, check_chunk
-from ..zenoh_session import ZenohConfig
+from ..zenoh_session import RESERVED_IDENTITIES, ZenohConfig
 from .controller import PositionGate
 from .envelope import Limits
 from .neighbours import Gates
@@ -486,6 +486,7 @@ def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
             "the observer before the own position is declared unreliable)",
             marks.get("position_gate.unreliable_s", marks.get("timeouts.sample_s")),
         )
+    _validate_zenoh(cfg, marks)
     n = cfg.neighbours
     if not n.stale_s <= n.hold_s <= n.forget_s:
         raise ConfigError(
@@ -507,6 +508,36 @@ def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
         )
     warnings.extend(eps_s_warnings(cfg))
     return warnings
+
+
+def _validate_zenoh(cfg: ServiceConfig, marks: Marks) -> None:
+    """The security profile's rules (docs/security.md), at load time with file:line."""
+    z = cfg.zenoh
+    if z.profile != "fleet-tls":
+        return
+    for name, eps in (("zenoh.connect", z.connect), ("zenoh.listen", z.listen)):
+        for i, ep in enumerate(eps):
+            if not ep.startswith("tls/"):
+                key = f"{name}[{i}]"
+                raise ConfigError(
+                    key, ep, "profile fleet-tls opens tls/ endpoints only", marks.get(key)
+                )
+    if not z.keys_dir:
+        raise ConfigError(
+            "zenoh.keys_dir",
+            z.keys_dir,
+            "profile fleet-tls needs the directory fts-keys wrote",
+            marks.get("zenoh.keys_dir", marks.get("zenoh.profile")),
+        )
+    for i, v in enumerate(cfg.vehicles):
+        if v.id in RESERVED_IDENTITIES:
+            key = f"vehicles[{i}].id"
+            raise ConfigError(
+                key,
+                v.id,
+                f"is reserved for an identity ({', '.join(RESERVED_IDENTITIES)})",
+                marks.get(key),
+            )
 
 
 def eps_s_warnings(cfg: ServiceConfig) -> list[str]:

@@ -132,6 +132,11 @@ class SimConfig:
     zenoh: bool = False
     zenoh_listen: tuple[str, ...] = ()
     zenoh_connect: tuple[str, ...] = ()
+    # Security (guidance.zenoh_session, docs/security.md): the profile, a Zenoh JSON5 file
+    # merged under our settings, the fts-keys directory (fleet-tls: the simulator is "sim").
+    zenoh_profile: Literal["insecure-loopback", "fleet-tls"] = "insecure-loopback"
+    zenoh_config_file: str = ""
+    zenoh_keys_dir: str = ""
     fleet: str = "fleet"
     # MAVLink 2 signing (PX4 MAV_SIGN_CFG / ArduPilot SIGNING key): the 32-byte secret as 64 hex
     # digits; "" = unsigned. Set: every link signs and drops unsigned or wrongly signed frames.
