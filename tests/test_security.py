@@ -327,7 +327,7 @@ def test_a_state_speaks_only_for_its_key() -> None:
 def test_wildcard_goal_and_command_requests_are_refused() -> None:
     from guidance.law import make_law
     from guidance.params import LawParams
-    from guidance.service.bus import MemoryBus, MemoryHub
+    from guidance.testing.memorybus import MemoryBus, MemoryHub
     from guidance.service.config import load_service_config
     from guidance.service.service import Service
     from guidance.testing.fakelink import FakeLink
@@ -467,7 +467,7 @@ def test_requests_beyond_the_rate_cap_are_refused_with_reason() -> None:
     from guidance.law import make_law
     from guidance.params import LawParams
     from guidance.service import api
-    from guidance.service.bus import MemoryBus, MemoryHub
+    from guidance.testing.memorybus import MemoryBus, MemoryHub
     from guidance.service.config import load_service_config
     from guidance.service.service import Service
     from guidance.testing.fakelink import FakeLink
