@@ -327,10 +327,10 @@ def test_a_state_speaks_only_for_its_key() -> None:
 def test_wildcard_goal_and_command_requests_are_refused() -> None:
     from guidance.law import make_law
     from guidance.params import LawParams
-    from guidance.testing.memorybus import MemoryBus, MemoryHub
     from guidance.service.config import load_service_config
     from guidance.service.service import Service
     from guidance.testing.fakelink import FakeLink
+    from guidance.testing.memorybus import MemoryBus, MemoryHub
 
     example = Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml"
     cfg, _ = load_service_config(example, ["records.dir=''"])
@@ -467,10 +467,10 @@ def test_requests_beyond_the_rate_cap_are_refused_with_reason() -> None:
     from guidance.law import make_law
     from guidance.params import LawParams
     from guidance.service import api
-    from guidance.testing.memorybus import MemoryBus, MemoryHub
     from guidance.service.config import load_service_config
     from guidance.service.service import Service
     from guidance.testing.fakelink import FakeLink
+    from guidance.testing.memorybus import MemoryBus, MemoryHub
 
     cap = api.RateCap(rate_hz=2.0, burst=3)
     assert [cap.allow(0.0) for _ in range(4)] == [True, True, True, False]
