@@ -160,13 +160,6 @@ class TickLoop:
             except (OSError, ValueError) as exc:
                 self.record_failed(exc)
 
-    def flush_record(self) -> None:
-        if self.record is not None:
-            try:
-                self.record.flush()
-            except (OSError, ValueError) as exc:
-                self.record_failed(exc)
-
     def close_record(self) -> None:
         if self.record is not None:
             try:
