@@ -20,14 +20,15 @@ I64 = NDArray[np.int64]
 
 
 @njit(cache=True)
-def _search(pos: F64, queries: I64, radius: float, exclude_self: bool) -> I64:
-    """Counting-sort cell list over the finite bodies; non-finite bodies are listed for every
-    query (the law then brakes, D8: never silently dropped). A non-finite query lists nothing
-    (the law brakes on its own state anyway)."""
+def build_cells(
+    pos: F64, radius: float
+) -> tuple[NDArray[np.bool_], I64, float, float, float, int, int, int, I64, I64]:
+    """The counting-sort cell list over the finite bodies of ``pos`` (M, 2): (finite (M,),
+    non-finite indices, minx, miny, cell side, nx, ny, reach in cells, start (nx ny + 1,),
+    members (M,)). Cells of side ``radius``, coarsened for very sparse fleets."""
     m = pos.shape[0]
-    n = queries.shape[0]
     finite = np.empty(m, np.bool_)
-    bad = []
+    nbad = 0
     minx, miny = math.inf, math.inf
     maxx, maxy = -math.inf, -math.inf
     for j in range(m):
@@ -37,7 +38,13 @@ def _search(pos: F64, queries: I64, radius: float, exclude_self: bool) -> I64:
             minx, miny = min(minx, x), min(miny, y)
             maxx, maxy = max(maxx, x), max(maxy, y)
         else:
-            bad.append(j)
+            nbad += 1
+    bad = np.empty(nbad, np.int64)
+    nbad = 0
+    for j in range(m):
+        if not finite[j]:
+            bad[nbad] = j
+            nbad += 1
     if minx > maxx:  # no finite body
         minx = miny = maxx = maxy = 0.0
     cell = radius
@@ -64,40 +71,81 @@ def _search(pos: F64, queries: I64, radius: float, exclude_self: bool) -> I64:
         if cid[j] >= 0:
             members[fill[cid[j]]] = j
             fill[cid[j]] += 1
+    return finite, bad, minx, miny, cell, nx, ny, reach, start, members
+
+
+@njit(cache=True)
+def query_cells(
+    pos: F64,
+    q: int,
+    radius: float,
+    exclude_self: bool,
+    finite: NDArray[np.bool_],
+    bad: I64,
+    minx: float,
+    miny: float,
+    cell: float,
+    nx: int,
+    ny: int,
+    reach: int,
+    start: I64,
+    members: I64,
+    out: I64,
+) -> int:
+    """The bodies within ``radius`` of body ``q`` (itself excluded if asked), in cell order, then
+    every non-finite body (listed for every query, D8), written to ``out`` as far as it holds;
+    returns how many there are (> out.size: ``out`` was too short). A non-finite query lists
+    nothing."""
+    count = 0
+    if not finite[q]:
+        return 0
+    cap = out.shape[0]
     r2 = radius * radius
+    qx, qy = pos[q, 0], pos[q, 1]
+    gx = int((qx - minx) / cell)
+    gy = int((qy - miny) / cell)
+    for ix in range(max(gx - reach, 0), min(gx + reach, nx - 1) + 1):
+        for iy in range(max(gy - reach, 0), min(gy + reach, ny - 1) + 1):
+            c = ix * ny + iy
+            for t in range(start[c], start[c + 1]):
+                j = members[t]
+                if exclude_self and j == q:
+                    continue
+                ddx, ddy = pos[j, 0] - qx, pos[j, 1] - qy
+                if ddx * ddx + ddy * ddy > r2:
+                    continue
+                if count < cap:
+                    out[count] = j
+                count += 1
+    for j in bad:
+        if count < cap:
+            out[count] = j
+        count += 1
+    return count
+
+
+@njit(cache=True)
+def _search(pos: F64, queries: I64, radius: float, exclude_self: bool) -> I64:
+    """Counting-sort cell list over the finite bodies (``build_cells``, ``query_cells``);
+    non-finite bodies are listed for every query (the law then brakes, D8: never silently
+    dropped). A non-finite query lists nothing (the law brakes on its own state anyway)."""
+    n = queries.shape[0]
+    finite, bad, minx, miny, cell, nx, ny, reach, start, members = build_cells(pos, radius)
     counts = np.zeros(n, np.int64)
-    out = np.empty((0, 0), np.int64)
-    for pass_ in range(2):
-        if pass_ == 1:
-            kmax = 0
-            for i in range(n):
-                kmax = max(kmax, counts[i])
-            out = -np.ones((n, kmax), np.int64)
-            counts[:] = 0
-        for i in range(n):
-            q = queries[i]
-            if not finite[q]:
-                continue
-            qx, qy = pos[q, 0], pos[q, 1]
-            gx = int((qx - minx) / cell)
-            gy = int((qy - miny) / cell)
-            for ix in range(max(gx - reach, 0), min(gx + reach, nx - 1) + 1):
-                for iy in range(max(gy - reach, 0), min(gy + reach, ny - 1) + 1):
-                    c = ix * ny + iy
-                    for t in range(start[c], start[c + 1]):
-                        j = members[t]
-                        if exclude_self and j == q:
-                            continue
-                        ddx, ddy = pos[j, 0] - qx, pos[j, 1] - qy
-                        if ddx * ddx + ddy * ddy > r2:
-                            continue
-                        if pass_ == 1:
-                            out[i, counts[i]] = j
-                        counts[i] += 1
-            for j in bad:
-                if pass_ == 1:
-                    out[i, counts[i]] = j
-                counts[i] += 1
+    none = np.empty(0, np.int64)
+    kmax = 0
+    for i in range(n):
+        counts[i] = query_cells(
+            pos, queries[i], radius, exclude_self, finite, bad, minx, miny, cell, nx, ny,
+            reach, start, members, none,
+        )  # fmt: skip
+        kmax = max(kmax, counts[i])
+    out = -np.ones((n, kmax), np.int64)
+    for i in range(n):
+        query_cells(
+            pos, queries[i], radius, exclude_self, finite, bad, minx, miny, cell, nx, ny,
+            reach, start, members, out[i],
+        )  # fmt: skip
     return out
 
 

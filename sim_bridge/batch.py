@@ -18,21 +18,27 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from guidance.law import FLAG_NAMES, ControlMemory, make_law, warm_up
+from guidance.errors import ConfigError
+from guidance.law import FLAG_NAMES, ControlMemory, Law, make_law, warm_up
 from guidance.mapping import setpoint_from_state
 from guidance.neighbours import find_neighbours, gather
 from guidance.observer import ObserverState
 from guidance.sensing import SensingError
 
+from . import tick
 from .metrics import metrics_dict, write_json_atomic
+from .obstacles import ObstacleSet, obstacle_states
 from .plant import Plant
 from .scenario import Scenario, Violation, check_assumptions
+from .tick import TickState
 from .trajectory import Trajectory, pair_minima
+from .wind import _KINDS as WIND_KINDS
+from .wind import WindField
 
 F64 = NDArray[np.float64]
 
@@ -98,55 +104,170 @@ class SeparationTracker:
         return v
 
 
-def run_scenario(
-    sc: Scenario,
-    seed: int | None = None,
-    progress: Callable[[float], None] | None = None,
-) -> RunResult:
-    """Run ``sc``; ``progress(sim_time_s)`` is called about once per simulated second."""
+Engine = Literal["compiled", "reference"]
+ENGINES = ("compiled", "reference")
+_REC_KEYS = ("t", "pa", "pb", "rh", "uh", "ut", "uid", "acc", "spd", "wg", "ms")
+
+
+@dataclass
+class _Setup:
+    """What both engines start from (one place, so they cannot drift apart)."""
+
+    sc: Scenario
+    law: Law
+    n: int
+    m: int
+    obst: ObstacleSet
+    goals: F64
+    wind: WindField
+    sens: SensingError
+    plant: Plant
+    dt: float
+    sub: int
+    h: float
+    ticks: int
+    rec_every: int
+    tol: float
+    flag_bits: NDArray[np.int64]
+    flag_hist: NDArray[np.int64]
+
+
+def _setup(sc: Scenario, seed: int | None, record_every_s: float | None) -> _Setup:
     p = sc.law
     law = make_law(p)
     warm_up(law)
     n = len(sc.agents)
     obst = sc.obstacle_set()
     m = obst.count
-    goals = sc.goals()
-    wind = sc.wind_field()
-    w_av = np.asarray(p.w_av, dtype=np.float64)
-    rng_seed = sc.seed if seed is None else seed
     sens = SensingError(
         sc.sensing.model,
         p.eps_s if sc.sensing.pos_bound_m is None else sc.sensing.pos_bound_m,
         p.eps_s if sc.sensing.vel_bound_mps is None else sc.sensing.vel_bound_mps,
         n_observers=n,
         n_targets=n + m,
-        seed=rng_seed,
+        seed=sc.seed if seed is None else seed,
         walk_step=sc.sensing.walk_step,
     )
     plant = Plant(
         sc.plant, sc.starts(), np.zeros((n, 2)), w_av_mps=p.w_av_vec, delta_w_mps=p.delta_w
     )
-    obs = ObserverState.start(plant.pos_m)  # r_hat(0) = y(0), Thm 4
-    mem = ControlMemory.initial(n)
     dt = 1.0 / p.control_rate_hz
     sub = round(sc.plant_rate_hz / p.control_rate_hz)
-    h = dt / sub
-    ticks = math.ceil(sc.duration_s / dt - 1e-9)
-    rec_every = max(1, round(p.control_rate_hz / sc.record_rate_hz))
+    if record_every_s is not None and not (record_every_s > 0.0 and math.isfinite(record_every_s)):
+        raise ConfigError("record_every_s", record_every_s, "must be a finite number > 0")
+    rate = sc.record_rate_hz if record_every_s is None else 1.0 / record_every_s
+    flag_bits = np.array(list(FLAG_NAMES), dtype=np.int64)
+    return _Setup(
+        sc=sc,
+        law=law,
+        n=n,
+        m=m,
+        obst=obst,
+        goals=sc.goals(),
+        wind=sc.wind_field(),
+        sens=sens,
+        plant=plant,
+        dt=dt,
+        sub=sub,
+        h=dt / sub,
+        ticks=math.ceil(sc.duration_s / dt - 1e-9),
+        rec_every=max(1, round(p.control_rate_hz / rate)),
+        tol=sc.tolerance_m,
+        flag_bits=flag_bits,
+        # ticks per flags value, decoded at the end
+        flag_hist=np.zeros(2 * int(flag_bits.max()), np.int64),
+    )
+
+
+def run_scenario(
+    sc: Scenario,
+    seed: int | None = None,
+    progress: Callable[[float], None] | None = None,
+    engine: Engine = "compiled",
+    record_every_s: float | None = None,
+    check: bool = True,
+) -> RunResult:
+    """Run ``sc``; ``progress(sim_time_s)`` is called about once per simulated second.
+
+    ``engine``: ``compiled`` (``sim_bridge.tick``: the ticks between progress points in one
+    numba call) or ``reference`` (this module's readable Python/NumPy loop); both give the same
+    trajectories for a seed (tests/test_tick.py). ``record_every_s``: record interval [s]
+    (default: the scenario's ``record_rate_hz``). ``check``: run ``check_assumptions`` for
+    ``RunResult.violations`` (the CLI has them already)."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    su = _setup(sc, seed, record_every_s)
+    wall0 = time.perf_counter()
+    if engine == "reference":
+        out = _run_reference(su, progress)
+    else:
+        out = _run_compiled(su, progress)
+    wall = time.perf_counter() - wall0
+    rec, t, k, last_out, min_aa, min_ab = out
+    n, m, p, goals, tol = su.n, su.m, sc.law, su.goals, su.tol
+    values = np.arange(su.flag_hist.size)
+    guard_counts = [int(su.flag_hist[(values & bit) != 0].sum()) for bit in su.flag_bits]
+    final = rec["pos_final"]
+    final_err = np.hypot(*(final - goals).T)
+    reached = (final_err <= tol) & (t - last_out >= min(sc.hold_s, t))
+    ttg: list[float | None] = [float(last_out[i] + su.dt) if reached[i] else None for i in range(n)]
+    traj = Trajectory(
+        source="fts-scenario",
+        t_s=rec["t"],
+        pos_a_m=rec["pa"],
+        pos_b_m=rec["pb"] if m else np.zeros((rec["t"].shape[0], 0, 2)),
+        min_sep_m=rec["ms"],
+        goals_m=goals,
+        agent_ids=tuple(a.id for a in sc.agents),
+        obstacle_ids=tuple(su.obst.ids),
+        d_m=p.d_m,
+        d_s=p.d_s,
+        R_c=p.R_c,
+        Delta_e=p.Delta_e,
+        r_hat_m=rec["rh"],
+        u_hat_mps=rec["uh"],
+        u_true_mps=rec["ut"],
+        u_id_mps=rec["uid"],
+        accel_mps2=rec["acc"],
+        speed_mps=rec["spd"],
+        wind_goal_dev_mps=rec["wg"],
+        starts_m=sc.starts(),
+    )
+    return RunResult(
+        scenario=sc,
+        trajectory=traj,
+        min_sep_aa_m=min_aa,
+        min_sep_ab_m=min_ab,
+        final_goal_error_m=final_err,
+        reached=reached,
+        time_to_goal_s=ttg,
+        sim_time_s=t,
+        wall_time_s=wall,
+        agent_steps=(k + 1) * n,
+        guard_ticks={
+            name: int(c) for name, c in zip(FLAG_NAMES.values(), guard_counts, strict=True)
+        },
+        violations=check_assumptions(sc) if check else [],
+    )
+
+
+_RunOut = tuple[dict[str, F64], float, int, F64, float, float]
+
+
+def _run_reference(su: _Setup, progress: Callable[[float], None] | None) -> _RunOut:
+    """The readable reference: one Python iteration per control tick, NumPy around the law."""
+    sc, law, p = su.sc, su.law, su.sc.law
+    n, m, obst, goals, wind, sens, plant = su.n, su.m, su.obst, su.goals, su.wind, su.sens, su.plant
+    dt, sub, h, ticks, rec_every, tol = su.dt, su.sub, su.h, su.ticks, su.rec_every, su.tol
+    w_av = np.asarray(p.w_av, dtype=np.float64)
+    obs = ObserverState.start(plant.pos_m)  # r_hat(0) = y(0), Thm 4
+    mem = ControlMemory.initial(n)
     everyone = np.arange(n)
-    tol = sc.tolerance_m
     last_out = np.zeros(n)  # last time each agent was outside the tolerance
     seps = SeparationTracker(n)
     sub_a = np.zeros((sub, n, 2))  # positions at the plant steps of one control period
     sub_b = np.zeros((sub, m, 2))
-    rec: dict[str, list[F64]] = {
-        k: [] for k in ("t", "pa", "pb", "rh", "uh", "ut", "uid", "acc", "spd", "wg", "ms")
-    }
-    flag_bits = np.array(list(FLAG_NAMES), dtype=np.int64)
-    flag_hist = np.zeros(
-        2 * int(flag_bits.max()), np.int64
-    )  # ticks per flags value, decoded at the end
-    wall0 = time.perf_counter()
+    rec: dict[str, list[F64]] = {k: [] for k in _REC_KEYS}
     next_progress = 1.0
     t = 0.0
     k = 0
@@ -160,16 +281,19 @@ def run_scenario(
         vel_all = np.vstack([plant.ground_velocity(), vel_b]) if m else plant.ground_velocity()
         idx = find_neighbours(pos_all, everyone, p.R_c)  # what each agent's sensor can see
         nb = gather(pos_all, vel_all, idx)
-        dpos, dvel = sens.draw(everyone, np.where(idx >= 0, idx, 0))
+        found = idx >= 0
+        dpos, dvel = sens.draw(everyone, np.where(found, idx, 0), mask=found, tick=k)
         nb.pos_m[...] += dpos
         nb.vel_mps[...] += dvel
-        out, mem = law(obs.r_hat_m, obs.u_hat_mps, obs.e_m, goals, nb, dt, mem)
-        flag_hist += np.bincount(out.flags, minlength=flag_hist.size)[: flag_hist.size]
+        # liveness: goal_eff from liveness_step (lead plugs in at merge)
+        goal_eff = goals
+        out, mem = law(obs.r_hat_m, obs.u_hat_mps, obs.e_m, goal_eff, nb, dt, mem)
+        su.flag_hist += np.bincount(out.flags, minlength=su.flag_hist.size)[: su.flag_hist.size]
         obs = obs.with_command(out.accel_mps2)
         vel_sp, acc_sp = setpoint_from_state(obs.u_hat_mps, out.accel_mps2, p.w_av_vec)
 
         # --- ground truth: separations and goal errors at this tick ---
-        ii, kk = np.nonzero(idx >= 0)
+        ii, kk = np.nonzero(found)
         jj = idx[ii, kk]
 
         seps.pairs(ii, jj)
@@ -212,54 +336,99 @@ def run_scenario(
                 sub_b[s] = obst.state(ts + h)[0]
         seps.update(sub_a, sub_b)
 
-    wall = time.perf_counter() - wall0
-    values = np.arange(flag_hist.size)
-    guard_counts = [int(flag_hist[(values & bit) != 0].sum()) for bit in flag_bits]
-    final_err = np.hypot(*(plant.pos_m - goals).T)
-    reached = (final_err <= tol) & (t - last_out >= min(sc.hold_s, t))
-    ttg: list[float | None] = [float(last_out[i] + dt) if reached[i] else None for i in range(n)]
+    arrays = {key: np.asarray(np.stack(v), dtype=np.float64) for key, v in rec.items()}
+    arrays["pos_final"] = plant.pos_m.copy()
+    return arrays, t, k, last_out, seps.min_aa, seps.min_ab
 
-    def stack(key: str) -> F64:
-        return np.asarray(np.stack(rec[key]), dtype=np.float64)
 
-    traj = Trajectory(
-        source="fts-scenario",
-        t_s=stack("t"),
-        pos_a_m=stack("pa"),
-        pos_b_m=stack("pb") if m else np.zeros((len(rec["t"]), 0, 2)),
-        min_sep_m=stack("ms"),
-        goals_m=goals,
-        agent_ids=tuple(a.id for a in sc.agents),
-        obstacle_ids=tuple(obst.ids),
-        d_m=p.d_m,
-        d_s=p.d_s,
-        R_c=p.R_c,
-        Delta_e=p.Delta_e,
-        r_hat_m=stack("rh"),
-        u_hat_mps=stack("uh"),
-        u_true_mps=stack("ut"),
-        u_id_mps=stack("uid"),
-        accel_mps2=stack("acc"),
-        speed_mps=stack("spd"),
-        wind_goal_dev_mps=stack("wg"),
-        starts_m=sc.starts(),
-    )
-    return RunResult(
-        scenario=sc,
-        trajectory=traj,
-        min_sep_aa_m=seps.min_aa,
-        min_sep_ab_m=seps.min_ab,
-        final_goal_error_m=final_err,
-        reached=reached,
-        time_to_goal_s=ttg,
-        sim_time_s=t,
-        wall_time_s=wall,
-        agent_steps=(k + 1) * n,
-        guard_ticks={
-            name: int(c) for name, c in zip(FLAG_NAMES.values(), guard_counts, strict=True)
-        },
-        violations=check_assumptions(sc),
-    )
+def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunOut:
+    """``sim_bridge.tick.run_chunk`` over chunks of about one simulated second."""
+    sc, law, p = su.sc, su.law, su.sc.law
+    n, m, goals = su.n, su.m, su.goals
+    dt, sub, h, ticks, rec_every = su.dt, su.sub, su.h, su.ticks, su.rec_every
+    w = su.wind
+    st = TickState(n, m)
+    st.pos[:] = su.plant.pos_m
+    st.vel[:] = su.plant.vel_mps
+    st.r_hat[:] = su.plant.pos_m  # r_hat(0) = y(0), u_hat(0) = 0 (Thm 4)
+    fp = np.zeros(tick.FP_SIZE)
+    fp[tick.FP_DT], fp[tick.FP_H], fp[tick.FP_RC] = dt, h, p.R_c
+    fp[tick.FP_WAVX], fp[tick.FP_WAVY] = p.w_av_vec
+    pl = su.plant
+    fp[tick.FP_TAU] = pl.tau_s
+    fp[tick.FP_RES_SCALE] = pl.residual_max_mps / max(pl.delta_w_mps, 1e-9)
+    fp[tick.FP_ALPHA] = 1.0 - np.exp(-h / pl.tau_s)
+    fp[tick.FP_WX], fp[tick.FP_WY] = w.w_av
+    fp[tick.FP_OX], fp[tick.FP_OY] = w.offset
+    fp[tick.FP_WS] = w.delta_w * w.amplitude
+    fp[tick.FP_DRIFT], fp[tick.FP_OMEGA] = w.drift_mps, w.omega_rad_s
+    fp[tick.FP_POS_BOUND] = su.sens.pos_bound_m
+    fp[tick.FP_VEL_BOUND] = su.sens.vel_bound_mps
+    fp[tick.FP_WALK_STEP] = su.sens.walk_step
+    fp[tick.FP_TOL], fp[tick.FP_HOLD], fp[tick.FP_CLEAR] = su.tol, sc.hold_s, 2.0 * p.R_c
+    ip = np.zeros(tick.IP_SIZE, np.int64)
+    ip[tick.IP_SUB], ip[tick.IP_REC_EVERY], ip[tick.IP_TICKS] = sub, rec_every, ticks
+    ip[tick.IP_PLANT] = 0 if sc.plant == "paper" else 1
+    ip[tick.IP_WIND] = WIND_KINDS[w.kind]
+    ip[tick.IP_SENS], ip[tick.IP_SEED] = su.sens.code, su.sens.seed
+    ip[tick.IP_STOP] = int(sc.stop_when_reached)
+    walk_p, walk_v = su.sens.walk_state()
+    truth = np.array([math.inf, math.inf, math.inf])
+    chunk = max(rec_every, rec_every * round(p.control_rate_hz / rec_every))  # ~1 s of ticks
+    parts: dict[str, list[F64]] = {key: [] for key in _REC_KEYS}
+    k0 = 0
+    k = 0
+    t = 0.0
+    next_progress = 1.0
+    while True:
+        k1 = min(k0 + chunk, ticks + 1)
+        c = k1 - k0
+        kk = np.arange(k0, k1)
+        t_tick = np.asarray(kk * dt, np.float64)
+        t_sub = np.asarray(
+            (t_tick[:, None] + np.arange(sub)[None, :] * h) + h, np.float64
+        )  # as the reference path
+        pb_tick, vb_tick = obstacle_states(su.obst, t_tick)
+        pb_sub = obstacle_states(su.obst, t_sub.reshape(-1))[0].reshape(c, sub, m, 2)
+        r = int(np.count_nonzero(kk % rec_every == 0))
+        rec = {
+            "t": np.zeros(r),
+            "pa": np.zeros((r, n, 2)),
+            "pb": np.zeros((r, m, 2)),
+            "rh": np.zeros((r, n, 2)),
+            "uh": np.zeros((r, n, 2)),
+            "ut": np.zeros((r, n, 2)),
+            "uid": np.zeros((r, n, 2)),
+            "acc": np.zeros((r, n, 2)),
+            "spd": np.zeros((r, n)),
+            "wg": np.zeros((r, n)),
+            "ms": np.zeros(r),
+        }
+        k, stopped, n_rec, st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask = tick.run_chunk(
+            law.c_array, fp, ip, k0, k1,
+            st.pos, st.vel, st.last_wind, st.r_hat, st.u_hat, st.e, st.a,
+            st.u_id_prev, st.u_id_dot, st.has_prev, goals, st.goal_eff,
+            st.r_new, st.u_new, st.pos_all, st.vel_all, st.wbuf, st.last_out,
+            st.speed, st.direction, st.u_id, st.udot, st.acc, st.flags, st.nearest,
+            st.count, st.ok, st.counts,
+            st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask,
+            pb_tick, vb_tick, pb_sub, walk_p, walk_v, truth, su.flag_hist,
+            rec["t"], rec["pa"], rec["pb"], rec["rh"], rec["uh"], rec["ut"],
+            rec["uid"], rec["acc"], rec["spd"], rec["wg"], rec["ms"],
+        )  # fmt: skip
+        for key in _REC_KEYS:
+            parts[key].append(rec[key][:n_rec])
+        t = k * dt
+        if progress is not None:
+            while t >= next_progress:  # the reference path's calls, one per simulated second
+                next_progress += 1.0
+            progress(t)
+        if stopped:
+            break
+        k0 = k1
+    arrays = {key: np.concatenate(v) for key, v in parts.items()}
+    arrays["pos_final"] = st.pos.copy()
+    return arrays, t, k, st.last_out.copy(), float(truth[tick.TR_AA]), float(truth[tick.TR_AB])
 
 
 def result_metrics(res: RunResult) -> dict[str, Any]:

@@ -177,3 +177,45 @@ class ObstacleSet:
             return np.zeros((0, 2)), np.zeros((0, 2))
         parts = [_spec_state(s, t_s) for s in self.specs]
         return np.vstack([p for p, _ in parts]), np.vstack([v for _, v in parts])
+
+
+def _spec_states(spec: ObstacleSpec, times_s: F64) -> tuple[F64, F64]:
+    """``_spec_state`` at every time of ``times_s`` (T,): (T, bodies, 2) each, vectorised for
+    the closed-form motions (the batch simulator's compiled tick takes a chunk at once)."""
+    t_all = np.asarray(times_s, dtype=np.float64)
+    if spec.motion == "waypoints":  # piecewise: one time at a time
+        parts = [_spec_state(spec, float(t)) for t in t_all]
+        return np.stack([p for p, _ in parts]), np.stack([v for _, v in parts])
+    t = np.maximum(t_all - spec.start_time_s, 0.0)
+    moving = (t_all >= spec.start_time_s)[:, None]
+    start = np.asarray(spec.start, dtype=np.float64)
+    v = np.asarray(spec.velocity, dtype=np.float64)
+    if spec.motion == "constant":
+        pos = start[None, :] + v[None, :] * t[:, None]
+        vel = np.where(moving, v[None, :], 0.0)
+        return pos[:, None, :], vel[:, None, :]
+    if spec.motion == "circle":
+        c = np.asarray(spec.center, dtype=np.float64)
+        w = spec.speed_mps / spec.radius_m
+        ang = spec.phase_rad + w * t
+        cs, sn = np.cos(ang), np.sin(ang)
+        pos = np.stack([c[0] + spec.radius_m * cs, c[1] + spec.radius_m * sn], axis=1)
+        vel = np.where(moving, spec.speed_mps * np.stack([-sn, cs], axis=1), 0.0)
+        return pos[:, None, :], vel[:, None, :]
+    offsets = _spec_state(spec, 0.0)[0] - start[None, :]  # v_formation: fixed shape
+    lead = start[None, :] + v[None, :] * t[:, None]
+    pos = lead[:, None, :] + offsets[None, :, :]
+    vel = np.broadcast_to(np.where(moving, v[None, :], 0.0)[:, None, :], pos.shape).copy()
+    return pos, vel
+
+
+def obstacle_states(obst: ObstacleSet, times_s: F64) -> tuple[F64, F64]:
+    """``obst.state(t)`` for every t of ``times_s`` (T,): (pos (T, M, 2), vel (T, M, 2))."""
+    times = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    if not obst.specs:
+        return np.zeros((times.size, 0, 2)), np.zeros((times.size, 0, 2))
+    parts = [_spec_states(s, times) for s in obst.specs]
+    return (
+        np.ascontiguousarray(np.concatenate([p for p, _ in parts], axis=1)),
+        np.ascontiguousarray(np.concatenate([v for _, v in parts], axis=1)),
+    )

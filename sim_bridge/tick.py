@@ -1,0 +1,347 @@
+"""The batch simulator's compiled tick (issue 14): controller ticks and plant substeps between
+two progress points run in one numba call over preallocated arrays, with no Python per tick.
+
+Per control tick k (t = k dt), in the order of the reference path (``sim_bridge.batch``,
+``engine="reference"``), with the same arithmetic so the two give the same trajectories:
+
+1. ``observer``: eq. (18) over dt (``guidance.observer._observer_kernel``), then e = y - r_hat;
+2. ``neighbours``: the cell list over class A + class B (``guidance.neighbours.build_cells``,
+   ``query_cells``: the same search and order as ``find_neighbours``), then the gather;
+3. ``sensing``: the bounded error (``guidance.sensing.sensing_error``, the counter-based
+   generator keyed by (seed, tick, observer, target)) drawn only for the neighbours found;
+4. ``law``: ``guidance.law._law_kernel``, THE law (no copy), with the goal ``goal_eff``;
+5. ``truth``: ground-truth minima over the pairs found at the tick (``pair_minima``'s
+   semantics: the tick's positions, then every plant substep until the next tick), goal errors;
+6. ``plant``: ``sub`` substeps of the plant (eq. 1 or the autopilot model,
+   ``sim_bridge.plant``) in the wind (``sim_bridge.wind._wind_kernel``), command held.
+
+Class-B states are precomputed for the chunk in Python (``ObstacleSet.states``, vectorised).
+Each stage is also a compiled function of its own, which ``fts-bench`` times one by one for the
+per-stage breakdown (``sim_bridge.bench``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from guidance.law import _law_kernel
+from guidance.neighbours import build_cells, query_cells
+from guidance.observer import _observer_kernel
+from guidance.sensing import STREAM_POS, STREAM_VEL, sensing_error
+
+from .wind import _wind_kernel
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+B1 = NDArray[np.bool_]
+
+# float parameters (array ``fp``)
+FP_DT, FP_H, FP_RC, FP_WAVX, FP_WAVY = 0, 1, 2, 3, 4
+FP_TAU, FP_RES_SCALE, FP_ALPHA = 5, 6, 7  # autopilot plant: tau, residual scale, 1 - exp(-h/tau)
+FP_WX, FP_WY, FP_OX, FP_OY, FP_WS, FP_DRIFT, FP_OMEGA = 8, 9, 10, 11, 12, 13, 14  # wind
+FP_POS_BOUND, FP_VEL_BOUND, FP_WALK_STEP = 15, 16, 17  # sensing
+FP_TOL, FP_HOLD, FP_CLEAR = 18, 19, 20  # goal tolerance, hold_s, goals-clear radius
+FP_SIZE = 21
+# int parameters (array ``ip``)
+IP_SUB, IP_REC_EVERY, IP_TICKS, IP_PLANT, IP_WIND, IP_SENS, IP_SEED, IP_STOP = range(8)
+IP_SIZE = 8
+# truth accumulators (array ``truth``)
+TR_AA, TR_AB, TR_INTERVAL = 0, 1, 2
+
+
+class TickState:
+    """The arrays the compiled tick works on, allocated once per run (N agents, M bodies)."""
+
+    def __init__(self, n: int, m: int, k_cap: int = 8) -> None:
+        def z() -> F64:
+            return np.zeros((n, 2))
+
+        self.pos, self.vel, self.last_wind = z(), z(), z()
+        self.r_hat, self.u_hat, self.e, self.a = z(), z(), z(), z()
+        self.u_id_prev, self.u_id_dot = z(), z()
+        self.has_prev = np.zeros(n, np.bool_)
+        self.goal_eff = z()
+        self.r_new, self.u_new = z(), z()
+        self.pos_all = np.zeros((n + m, 2))
+        self.vel_all = np.zeros((n + m, 2))
+        self.wbuf = z()
+        self.last_out = np.zeros(n)
+        # law outputs
+        self.speed = np.zeros(n)
+        self.direction, self.u_id, self.udot, self.acc = z(), z(), z(), z()
+        self.flags = np.zeros(n, np.int64)
+        self.nearest = np.zeros(n)
+        self.count = np.zeros(n, np.int64)
+        self.ok = np.zeros(n, np.bool_)
+        self.counts = np.zeros(n, np.int64)
+        self.alloc(k_cap)
+
+    def alloc(self, k_cap: int) -> None:
+        n = self.pos.shape[0]
+        self.idx = -np.ones((n, k_cap), np.int64)
+        self.nbr_pos = np.zeros((n, k_cap, 2))
+        self.nbr_vel = np.zeros((n, k_cap, 2))
+        self.nbr_mask = np.zeros((n, k_cap), np.bool_)
+
+
+# ------------------------------------------------------------------------------------ stages
+
+
+@njit(cache=True)
+def stage_observer(
+    carr: NDArray[np.void], pos: F64, r_hat: F64, u_hat: F64, e: F64, a: F64, dt: float,
+    r_new: F64, u_new: F64,
+) -> None:  # fmt: skip
+    """Eq. (18) over dt with the held e and a, then the new sample: e = y - r_hat."""
+    _observer_kernel(carr, r_hat, u_hat, e, a, dt, r_new, u_new)
+    for i in range(pos.shape[0]):
+        r_hat[i, 0], r_hat[i, 1] = r_new[i, 0], r_new[i, 1]
+        u_hat[i, 0], u_hat[i, 1] = u_new[i, 0], u_new[i, 1]
+        e[i, 0] = pos[i, 0] - r_hat[i, 0]
+        e[i, 1] = pos[i, 1] - r_hat[i, 1]
+
+
+@njit(cache=True)
+def stage_bodies(
+    plant: int, pos: F64, vel: F64, last_wind: F64, w_av_x: float, w_av_y: float,
+    res_scale: float, pb: F64, vb: F64, pos_all: F64, vel_all: F64,
+) -> None:  # fmt: skip
+    """Class A (true position, ground velocity = the plant's position rate in the last wind)
+    then class B, as one body list."""
+    n = pos.shape[0]
+    for i in range(n):
+        pos_all[i, 0], pos_all[i, 1] = pos[i, 0], pos[i, 1]
+        if plant == 0:
+            vel_all[i, 0] = vel[i, 0] + last_wind[i, 0]
+            vel_all[i, 1] = vel[i, 1] + last_wind[i, 1]
+        else:
+            vel_all[i, 0] = vel[i, 0] + res_scale * (last_wind[i, 0] - w_av_x)
+            vel_all[i, 1] = vel[i, 1] + res_scale * (last_wind[i, 1] - w_av_y)
+    for b in range(pb.shape[0]):
+        pos_all[n + b, 0], pos_all[n + b, 1] = pb[b, 0], pb[b, 1]
+        vel_all[n + b, 0], vel_all[n + b, 1] = vb[b, 0], vb[b, 1]
+
+
+@njit(cache=True)
+def stage_neighbours(pos_all: F64, n: int, radius: float, idx: I64, counts: I64) -> int:
+    """The cell-list search for agents 0..n-1 into ``idx`` (as far as it holds); returns the
+    largest count (> idx.shape[1]: the caller grows ``idx`` and searches again)."""
+    finite, bad, minx, miny, cell, nx, ny, reach, start, members = build_cells(pos_all, radius)
+    kmax = 0
+    for i in range(n):
+        c = query_cells(
+            pos_all, i, radius, True, finite, bad, minx, miny, cell, nx, ny, reach, start,
+            members, idx[i],
+        )  # fmt: skip
+        counts[i] = c
+        kmax = max(kmax, c)
+    return kmax
+
+
+@njit(cache=True)
+def stage_sensing(
+    pos_all: F64, vel_all: F64, idx: I64, counts: I64, model: int, seed: int, tick: int,
+    pos_bound: float, vel_bound: float, walk_p: F64, walk_v: F64, walk_step: float,
+    nbr_pos: F64, nbr_vel: F64, nbr_mask: B1,
+) -> None:  # fmt: skip
+    """Gather the neighbours found, each with its sensing error (drawn only for those)."""
+    for i in range(idx.shape[0]):
+        c = counts[i]
+        for k in range(idx.shape[1]):
+            if k >= c:
+                nbr_mask[i, k] = False
+                continue
+            j = idx[i, k]
+            nbr_mask[i, k] = True
+            epx, epy = sensing_error(
+                model, seed, STREAM_POS, tick, i, j, pos_bound, walk_p, walk_step
+            )
+            evx, evy = sensing_error(
+                model, seed, STREAM_VEL, tick, i, j, vel_bound, walk_v, walk_step
+            )
+            nbr_pos[i, k, 0] = pos_all[j, 0] + epx
+            nbr_pos[i, k, 1] = pos_all[j, 1] + epy
+            nbr_vel[i, k, 0] = vel_all[j, 0] + evx
+            nbr_vel[i, k, 1] = vel_all[j, 1] + evy
+
+
+@njit(cache=True)
+def pair_min(pos: F64, pb: F64, idx: I64, counts: I64, truth: F64) -> None:
+    """``pair_minima`` at one instant over the tick's pairs (i, idx[i, k]): folds the smallest
+    class A - class A and class A - class B distances into ``truth``."""
+    n = pos.shape[0]
+    best_aa = math.inf
+    best_ab = math.inf
+    for i in range(n):
+        for k in range(counts[i]):
+            j = idx[i, k]
+            if j < n:
+                d = math.hypot(pos[i, 0] - pos[j, 0], pos[i, 1] - pos[j, 1])
+                if d < best_aa:
+                    best_aa = d
+            else:
+                b = j - n
+                d = math.hypot(pos[i, 0] - pb[b, 0], pos[i, 1] - pb[b, 1])
+                if d < best_ab:
+                    best_ab = d
+    truth[TR_AA] = min(truth[TR_AA], best_aa)
+    truth[TR_AB] = min(truth[TR_AB], best_ab)
+    truth[TR_INTERVAL] = min(truth[TR_INTERVAL], best_aa, best_ab)
+
+
+@njit(cache=True)
+def stage_plant(
+    fp: F64, ip: I64, t: float, pos: F64, vel: F64, last_wind: F64, u_hat: F64, acc: F64,
+    wbuf: F64, pb_sub: F64, idx: I64, counts: I64, truth: F64,
+) -> None:  # fmt: skip
+    """``sub`` plant steps of h over one control period with the command held
+    (v_sp = u_hat + w_av, a_sp = a: ``guidance.mapping``), in the wind at each step's start;
+    the ground-truth minima after each step."""
+    h = fp[FP_H]
+    wax, way = fp[FP_WAVX], fp[FP_WAVY]
+    hh = 0.5 * h * h
+    for s in range(ip[IP_SUB]):
+        ts = t + s * h
+        _wind_kernel(
+            pos, ts, ip[IP_WIND], fp[FP_WX], fp[FP_WY], fp[FP_OX], fp[FP_OY], fp[FP_WS],
+            fp[FP_DRIFT], fp[FP_OMEGA], wbuf,
+        )  # fmt: skip
+        for i in range(pos.shape[0]):
+            wx, wy = wbuf[i, 0], wbuf[i, 1]
+            last_wind[i, 0], last_wind[i, 1] = wx, wy
+            if ip[IP_PLANT] == 0:  # eq. (1)
+                pos[i, 0] = pos[i, 0] + h * (vel[i, 0] + wx) + hh * acc[i, 0]
+                pos[i, 1] = pos[i, 1] + h * (vel[i, 1] + wy) + hh * acc[i, 1]
+                vel[i, 0] = vel[i, 0] + h * acc[i, 0]
+                vel[i, 1] = vel[i, 1] + h * acc[i, 1]
+            else:  # autopilot: lag to v_sp with feed-forward, bounded wind residual
+                sc = fp[FP_RES_SCALE]
+                pos[i, 0] = pos[i, 0] + h * (vel[i, 0] + sc * (wx - wax))
+                pos[i, 1] = pos[i, 1] + h * (vel[i, 1] + sc * (wy - way))
+                tx = (u_hat[i, 0] + wax) + fp[FP_TAU] * acc[i, 0]
+                ty = (u_hat[i, 1] + way) + fp[FP_TAU] * acc[i, 1]
+                vel[i, 0] = vel[i, 0] + fp[FP_ALPHA] * (tx - vel[i, 0])
+                vel[i, 1] = vel[i, 1] + fp[FP_ALPHA] * (ty - vel[i, 1])
+        pair_min(pos, pb_sub[s], idx, counts, truth)
+
+
+# ------------------------------------------------------------------------------------ chunk
+
+
+@njit(cache=True)
+def run_chunk(
+    carr: NDArray[np.void], fp: F64, ip: I64, k0: int, k1: int,
+    pos: F64, vel: F64, last_wind: F64, r_hat: F64, u_hat: F64, e: F64, a: F64,
+    u_id_prev: F64, u_id_dot: F64, has_prev: B1, goals: F64, goal_eff: F64,
+    r_new: F64, u_new: F64, pos_all: F64, vel_all: F64, wbuf: F64, last_out: F64,
+    speed: F64, direction: F64, u_id: F64, udot: F64, acc: F64, flags: I64, nearest: F64,
+    count: I64, ok: B1, counts: I64,
+    idx: I64, nbr_pos: F64, nbr_vel: F64, nbr_mask: B1,
+    pb_tick: F64, vb_tick: F64, pb_sub: F64, walk_p: F64, walk_v: F64,
+    truth: F64, hist: I64,
+    rec_t: F64, rec_pa: F64, rec_pb: F64, rec_rh: F64, rec_uh: F64, rec_ut: F64,
+    rec_uid: F64, rec_acc: F64, rec_spd: F64, rec_wg: F64, rec_ms: F64,
+) -> tuple[int, bool, int, I64, F64, F64, B1]:  # fmt: skip
+    """Ticks k0 .. k1-1 (at most; stops after the tick ``ticks`` or when the run is done).
+    Obstacle arrays are indexed from k0. Returns (last tick run, stopped, records written,
+    and the neighbour buffers, grown if a tick needed more slots)."""
+    n = pos.shape[0]
+    dt = fp[FP_DT]
+    ticks = ip[IP_TICKS]
+    rec_every = ip[IP_REC_EVERY]
+    wax, way = fp[FP_WAVX], fp[FP_WAVY]
+    n_rec = 0
+    k = k0
+    stopped = False
+    for k in range(k0, k1):
+        t = k * dt
+        c = k - k0
+        # 1. observer
+        if k > 0:
+            stage_observer(carr, pos, r_hat, u_hat, e, a, dt, r_new, u_new)
+        # 2. neighbours (the cell list), grown when a tick finds more than the buffers hold
+        stage_bodies(
+            ip[IP_PLANT], pos, vel, last_wind, wax, way, fp[FP_RES_SCALE], pb_tick[c],
+            vb_tick[c], pos_all, vel_all,
+        )  # fmt: skip
+        kmax = stage_neighbours(pos_all, n, fp[FP_RC], idx, counts)
+        if kmax > idx.shape[1]:
+            cap = max(kmax, 2 * idx.shape[1])
+            idx = -np.ones((n, cap), np.int64)
+            nbr_pos = np.zeros((n, cap, 2))
+            nbr_vel = np.zeros((n, cap, 2))
+            nbr_mask = np.zeros((n, cap), np.bool_)
+            stage_neighbours(pos_all, n, fp[FP_RC], idx, counts)
+        # 3. sensing, only for the neighbours found
+        stage_sensing(
+            pos_all, vel_all, idx, counts, ip[IP_SENS], ip[IP_SEED], k, fp[FP_POS_BOUND],
+            fp[FP_VEL_BOUND], walk_p, walk_v, fp[FP_WALK_STEP], nbr_pos, nbr_vel, nbr_mask,
+        )  # fmt: skip
+        # 4. the law (one implementation: guidance.law)
+        # liveness: goal_eff from liveness_step (lead plugs in at merge)
+        for i in range(n):
+            goal_eff[i, 0], goal_eff[i, 1] = goals[i, 0], goals[i, 1]
+        _law_kernel(
+            carr, r_hat, u_hat, e, goal_eff, nbr_pos, nbr_vel, nbr_mask, dt if math.isfinite(dt) else 0.0,
+            u_id_prev, u_id_dot, has_prev, speed, direction, u_id, udot, acc, flags, nearest,
+            count, ok,
+        )  # fmt: skip
+        for i in range(n):
+            u_id_prev[i, 0], u_id_prev[i, 1] = u_id[i, 0], u_id[i, 1]
+            u_id_dot[i, 0], u_id_dot[i, 1] = udot[i, 0], udot[i, 1]
+            has_prev[i] = ok[i]
+            a[i, 0], a[i, 1] = acc[i, 0], acc[i, 1]
+            f = flags[i]
+            if 0 <= f < hist.shape[0]:
+                hist[f] += 1
+        # 5. ground truth at the tick
+        pair_min(pos, pb_tick[c], idx, counts, truth)
+        worst_t = -math.inf
+        for i in range(n):
+            err = math.hypot(pos[i, 0] - goals[i, 0], pos[i, 1] - goals[i, 1])
+            if err > fp[FP_TOL]:
+                last_out[i] = t
+            worst_t = max(worst_t, last_out[i])
+        if k % rec_every == 0:
+            r = n_rec
+            rec_t[r] = t
+            _wind_kernel(
+                goals, t, ip[IP_WIND], fp[FP_WX], fp[FP_WY], fp[FP_OX], fp[FP_OY], fp[FP_WS],
+                fp[FP_DRIFT], fp[FP_OMEGA], wbuf,
+            )  # fmt: skip
+            for i in range(n):
+                for d in range(2):
+                    rec_pa[r, i, d] = pos[i, d]
+                    rec_rh[r, i, d] = r_hat[i, d]
+                    rec_uh[r, i, d] = u_hat[i, d]
+                    rec_ut[r, i, d] = vel[i, d]
+                    rec_uid[r, i, d] = u_id[i, d]
+                    rec_acc[r, i, d] = acc[i, d]
+                rec_spd[r, i] = speed[i]
+                rec_wg[r, i] = math.hypot(wbuf[i, 0] - wax, wbuf[i, 1] - way)
+            for b in range(pb_tick.shape[1]):
+                rec_pb[r, b, 0], rec_pb[r, b, 1] = pb_tick[c, b, 0], pb_tick[c, b, 1]
+            rec_ms[r] = truth[TR_INTERVAL]
+            truth[TR_INTERVAL] = math.inf
+            n_rec += 1
+        if ip[IP_STOP] != 0 and t - worst_t >= fp[FP_HOLD] and t > 0:
+            clear = True
+            for b in range(pb_tick.shape[1]):
+                for i in range(n):
+                    dx = pb_tick[c, b, 0] - goals[i, 0]
+                    dy = pb_tick[c, b, 1] - goals[i, 1]
+                    if not math.sqrt(dx * dx + dy * dy) > fp[FP_CLEAR]:
+                        clear = False
+            if clear:
+                stopped = True
+                break
+        if k == ticks:
+            stopped = True
+            break
+        # 6. the plant over one control period, command held
+        stage_plant(fp, ip, t, pos, vel, last_wind, u_hat, acc, wbuf, pb_sub[c], idx, counts, truth)
+    return k, stopped, n_rec, idx, nbr_pos, nbr_vel, nbr_mask
