@@ -50,8 +50,9 @@ def build_cells(
     cell = radius
     nx = int((maxx - minx) / cell) + 1
     ny = int((maxy - miny) / cell) + 1
-    # Very sparse fleets: coarsen cells so the dense grid stays small (still correct, r2 test).
-    while nx * ny > 4 * m + 1024:
+    # Sparse fleets: coarsen cells so the dense grid stays O(m) (still correct: the r2 test;
+    # cleared and summed every tick, so its size is most of the search at small m).
+    while nx * ny > 4 * m + 64:
         cell *= 2.0
         nx = int((maxx - minx) / cell) + 1
         ny = int((maxy - miny) / cell) + 1

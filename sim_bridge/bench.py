@@ -1,24 +1,207 @@
-"""fts-bench suite ``scenario``: paper scenario 5 (48 agents) for 720 simulated seconds at the
-law's 50 Hz control rate, plant at 100 Hz, in the batch simulator (issue 3's target: <= 10 s)."""
+"""fts-bench suites of the batch simulator (dispatcher: ``tools/bench.py``).
+
+``tick`` (``run_tick_suite``): the compiled full tick (``sim_bridge.tick.run_chunk``: sensing
+error, observer, law, plant at 2 substeps, wind, ground truth) on a random fleet at constant
+density (48 agents per km^2) for N = 48, 1000, 10000 (``batch_tick_agent_steps_per_s``: N ->
+agent-steps per second, median of 3), and the share of each stage in the tick at N = 48 and
+1000 (``tick_stage_share``: "N/stage" -> fraction; each stage timed alone in a compiled loop,
+so no dispatch is counted).
+
+``scenario`` (``run_scenario_suite``): paper scenario 5 (48 agents) for 720 simulated seconds
+(``scenario5_wall_s``: the loop alone, compiled tick) and the whole ``fts-scenario run
+paper-5`` command with figures and GIF, as a user runs it (``paper5_command_wall_s``: wall time
+of the process, interpreter start and numba cache load included).
+
+Each suite returns a flat dict merged into fts-bench's JSON object.
+"""
 
 from __future__ import annotations
 
+import math
+import subprocess
+import sys
+import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from guidance.law import _law_kernel, make_law, warm_up
+from guidance.params import LawParams
+from guidance.sensing import MODEL_CODES
+
+from . import tick
 from .batch import run_scenario
 from .scenario import load_scenario
 
 PAPER5 = Path(__file__).resolve().parents[1] / "config" / "scenarios" / "paper-5.yaml"
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+STAGES = ("neighbours", "sensing", "observer", "law", "truth", "plant")
+
+
+class _Fleet:
+    """A random fleet at 48 agents per km^2 in the tick's arrays, flying to random goals."""
+
+    def __init__(self, n: int, seed: int = 0) -> None:
+        p = LawParams()
+        self.law = make_law(p)
+        warm_up(self.law)
+        rng = np.random.default_rng(seed)
+        side = 1000.0 * math.sqrt(n / 48.0)
+        self.n = n
+        self.st = tick.TickState(n, 0)
+        self.st.pos[:] = rng.uniform(-side / 2, side / 2, (n, 2))
+        self.st.r_hat[:] = self.st.pos
+        self.goals = rng.uniform(-side / 2, side / 2, (n, 2))
+        dt = 1.0 / p.control_rate_hz
+        fp = np.zeros(tick.FP_SIZE)
+        fp[tick.FP_DT], fp[tick.FP_H], fp[tick.FP_RC] = dt, dt / 2, p.R_c
+        fp[tick.FP_WAVX], fp[tick.FP_WAVY] = p.w_av_vec
+        fp[tick.FP_WX], fp[tick.FP_WY] = p.w_av_vec
+        fp[tick.FP_WS] = p.delta_w
+        fp[tick.FP_DRIFT], fp[tick.FP_OMEGA] = 2.0, 0.05
+        fp[tick.FP_POS_BOUND] = fp[tick.FP_VEL_BOUND] = p.eps_s
+        fp[tick.FP_TOL], fp[tick.FP_HOLD], fp[tick.FP_CLEAR] = p.Delta_e, 10.0, 2 * p.R_c
+        ip = np.zeros(tick.IP_SIZE, np.int64)
+        ip[tick.IP_SUB], ip[tick.IP_REC_EVERY], ip[tick.IP_TICKS] = 2, 1 << 40, 1 << 40
+        ip[tick.IP_WIND] = 1  # spatial
+        ip[tick.IP_SENS] = MODEL_CODES["uniform"]
+        self.fp, self.ip = fp, ip
+        self.truth = np.full(3, math.inf)
+        self.hist = np.zeros(4096, np.int64)
+        self.k = 1  # past the first tick: the observer runs
+        self.walk = np.zeros((0, 0, 2))
+
+    def run(self, ticks: int) -> float:
+        """Wall seconds of ``ticks`` full ticks in one compiled call."""
+        st, n = self.st, self.n
+        e0 = np.zeros((ticks, 0, 2))
+        es = np.zeros((ticks, 2, 0, 2))
+        r1 = lambda *s: np.zeros((1, *s))  # noqa: E731  (one record row at most)
+        t0 = time.perf_counter()
+        _, _, _, st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask = tick.run_chunk(
+            self.law.c_array, self.fp, self.ip, self.k, self.k + ticks,
+            st.pos, st.vel, st.last_wind, st.r_hat, st.u_hat, st.e, st.a,
+            st.u_id_prev, st.u_id_dot, st.has_prev, self.goals, st.goal_eff,
+            st.r_new, st.u_new, st.pos_all, st.vel_all, st.wbuf, st.last_out,
+            st.speed, st.direction, st.u_id, st.udot, st.acc, st.flags, st.nearest,
+            st.count, st.ok, st.counts, st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask,
+            e0, e0, es, self.walk, self.walk, self.truth, self.hist,
+            np.zeros(1), r1(n, 2), r1(0, 2), r1(n, 2), r1(n, 2), r1(n, 2), r1(n, 2), r1(n, 2),
+            r1(n), r1(n), np.zeros(1),
+        )  # fmt: skip
+        self.k += ticks
+        return time.perf_counter() - t0
+
+
+@njit(cache=True)
+def _reps_stage(
+    which: int, reps: int, carr: NDArray[np.void], fp: F64, ip: I64, st_pos: F64, vel: F64,
+    last_wind: F64, r_hat: F64, u_hat: F64, e: F64, a: F64, u_id_prev: F64, u_id_dot: F64,
+    has_prev: NDArray[np.bool_], goals: F64, r_new: F64, u_new: F64, pos_all: F64,
+    vel_all: F64, wbuf: F64, speed: F64, direction: F64, u_id: F64, udot: F64, acc: F64,
+    flags: I64, nearest: F64, count: I64, ok: NDArray[np.bool_], counts: I64, idx: I64,
+    nbr_pos: F64, nbr_vel: F64, nbr_mask: NDArray[np.bool_], walk: F64, truth: F64,
+) -> None:  # fmt: skip
+    """One stage of the tick, ``reps`` times, as ``tick.run_chunk`` calls it."""
+    pb = np.zeros((0, 2))
+    pb_sub = np.zeros((ip[tick.IP_SUB], 0, 2))
+    n = st_pos.shape[0]
+    for r in range(reps):
+        if which == 0:
+            tick.stage_bodies(0, st_pos, vel, last_wind, 0.0, 0.0, 0.0, pb, pb, pos_all, vel_all)
+            tick.stage_neighbours(pos_all, n, fp[tick.FP_RC], idx, counts)
+        elif which == 1:
+            tick.stage_sensing(
+                pos_all, vel_all, idx, counts, ip[tick.IP_SENS], 0, r, fp[tick.FP_POS_BOUND],
+                fp[tick.FP_VEL_BOUND], walk, walk, 0.05, nbr_pos, nbr_vel, nbr_mask,
+            )  # fmt: skip
+        elif which == 2:
+            tick.stage_observer(carr, st_pos, r_hat, u_hat, e, a, fp[tick.FP_DT], r_new, u_new)
+        elif which == 3:
+            _law_kernel(
+                carr, r_hat, u_hat, e, goals, nbr_pos, nbr_vel, nbr_mask, fp[tick.FP_DT],
+                u_id_prev, u_id_dot, has_prev, speed, direction, u_id, udot, acc, flags,
+                nearest, count, ok,
+            )  # fmt: skip
+        elif which == 4:
+            tick.pair_min(st_pos, pb, idx, counts, truth)
+        else:
+            tick.stage_plant(
+                fp, ip, 0.0, st_pos, vel, last_wind, u_hat, acc, wbuf, pb_sub, idx, counts, truth
+            )
+
+
+def _stage_seconds(f: _Fleet, which: int, reps: int) -> float:
+    st = f.st
+    t0 = time.perf_counter()
+    _reps_stage(
+        which, reps, f.law.c_array, f.fp, f.ip, st.pos, st.vel, st.last_wind, st.r_hat,
+        st.u_hat, st.e, st.a, st.u_id_prev, st.u_id_dot, st.has_prev, f.goals, st.r_new,
+        st.u_new, st.pos_all, st.vel_all, st.wbuf, st.speed, st.direction, st.u_id, st.udot,
+        st.acc, st.flags, st.nearest, st.count, st.ok, st.counts, st.idx, st.nbr_pos,
+        st.nbr_vel, st.nbr_mask, f.walk, f.truth,
+    )  # fmt: skip
+    return (time.perf_counter() - t0) / reps
+
+
+def _ticks_for(n: int, quick: bool) -> int:
+    steps = 2e5 if quick else 1e6  # agent-steps per timed call
+    return max(5, int(steps / n))
+
+
+def run_tick_suite(quick: bool = False) -> dict[str, Any]:
+    tick_rate: dict[str, float] = {}
+    share: dict[str, float] = {}
+    law_rate: dict[str, float] = {}
+    for n in (48, 1000, 10000):
+        f = _Fleet(n)
+        ticks = _ticks_for(n, quick)
+        f.run(2)  # compile / warm
+        walls = [f.run(ticks) for _ in range(3)]
+        tick_rate[str(n)] = round(n * ticks / float(np.median(walls)))
+        if n <= 1000:
+            reps = max(3, ticks // 2)
+            secs = {s: float(np.median([_stage_seconds(f, i, reps) for _ in range(3)]))
+                    for i, s in enumerate(STAGES)}  # fmt: skip
+            total = sum(secs.values())
+            for s, v in secs.items():
+                share[f"{n}/{s}"] = round(v / total, 3)
+            law_rate[str(n)] = round(n / secs["law"])
+    return {
+        "batch_tick_agent_steps_per_s": tick_rate,
+        "tick_stage_share": share,
+        "tick_law_agent_steps_per_s": law_rate,
+    }
 
 
 def run_scenario_suite(quick: bool = False) -> dict[str, Any]:
     seconds = 60.0 if quick else 720.0
     sc, _ = load_scenario(PAPER5, [f"duration_s={seconds}", "stop_when_reached=false"])
-    res = run_scenario(sc)  # the first call also compiles (cached on disk); timed below is wall
-    return {
-        "scenario5_wall_s": round(res.wall_time_s, 3),
+    run_scenario(sc, check=False)  # the first call also compiles (cached on disk)
+    walls = []
+    res = None
+    for _ in range(1 if quick else 3):
+        res = run_scenario(sc, check=False)
+        walls.append(res.wall_time_s)
+    assert res is not None
+    wall = float(np.median(walls))
+    out: dict[str, Any] = {
+        "scenario5_wall_s": round(wall, 3),
         "scenario5_sim_s": round(res.sim_time_s, 1),
-        "scenario5_agent_steps_per_s": round(res.agent_steps / res.wall_time_s),
+        "scenario5_agent_steps_per_s": round(res.agent_steps / wall),
         "scenario5_min_separation_m": round(min(res.min_sep_aa_m, res.min_sep_ab_m), 3),
     }
+    with tempfile.TemporaryDirectory(prefix="fts-bench-") as tmp:
+        cmd = [sys.executable, "-m", "sim_bridge.cli", "run", str(PAPER5), "--out", tmp,
+               "--no-progress"]  # fmt: skip
+        if quick:
+            cmd += ["--set", "duration_s=60"]
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True, timeout=600)
+        out["paper5_command_wall_s"] = round(time.perf_counter() - t0, 3)
+    return out

@@ -107,24 +107,10 @@ def _waypoints_state(spec: ObstacleSpec, t: float) -> tuple[F64, F64]:
     return pts[k] + s * direction, spec.speed_mps * direction
 
 
-def _spec_state(spec: ObstacleSpec, t_s: float) -> tuple[F64, F64]:
-    t = max(t_s - spec.start_time_s, 0.0)
-    moving = t_s >= spec.start_time_s
-    start = np.asarray(spec.start, dtype=np.float64)
+def _v_offsets(spec: ObstacleSpec) -> F64:
+    """A V formation's body offsets from its leader (count, 2): leader at index 0, then
+    alternately left and right arm."""
     v = np.asarray(spec.velocity, dtype=np.float64)
-    if spec.motion == "constant":
-        return (start + v * t)[None, :], (v if moving else np.zeros(2))[None, :]
-    if spec.motion == "waypoints":
-        p, vel = _waypoints_state(spec, t)
-        return p[None, :], (vel if moving else np.zeros(2))[None, :]
-    if spec.motion == "circle":
-        c = np.asarray(spec.center, dtype=np.float64)
-        w = spec.speed_mps / spec.radius_m
-        ang = spec.phase_rad + w * t
-        p = c + spec.radius_m * np.array([math.cos(ang), math.sin(ang)])
-        vel = spec.speed_mps * np.array([-math.sin(ang), math.cos(ang)])
-        return p[None, :], (vel if moving else np.zeros(2))[None, :]
-    # v_formation: leader at index 0, then alternately left and right arm
     speed = math.hypot(*spec.velocity)
     fwd = v / speed if speed > 0 else np.array([1.0, 0.0])
     back = -fwd
@@ -145,8 +131,29 @@ def _spec_state(spec: ObstacleSpec, t_s: float) -> tuple[F64, F64]:
     for k in range(1, spec.count):
         rank = (k + 1) // 2
         offsets.append((left if k % 2 else right) * spec.spacing_m * rank)
+    return np.asarray(offsets)
+
+
+def _spec_state(spec: ObstacleSpec, t_s: float) -> tuple[F64, F64]:
+    t = max(t_s - spec.start_time_s, 0.0)
+    moving = t_s >= spec.start_time_s
+    start = np.asarray(spec.start, dtype=np.float64)
+    v = np.asarray(spec.velocity, dtype=np.float64)
+    if spec.motion == "constant":
+        return (start + v * t)[None, :], (v if moving else np.zeros(2))[None, :]
+    if spec.motion == "waypoints":
+        p, vel = _waypoints_state(spec, t)
+        return p[None, :], (vel if moving else np.zeros(2))[None, :]
+    if spec.motion == "circle":
+        c = np.asarray(spec.center, dtype=np.float64)
+        w = spec.speed_mps / spec.radius_m
+        ang = spec.phase_rad + w * t
+        p = c + spec.radius_m * np.array([math.cos(ang), math.sin(ang)])
+        vel = spec.speed_mps * np.array([-math.sin(ang), math.cos(ang)])
+        return p[None, :], (vel if moving else np.zeros(2))[None, :]
+    offsets = _v_offsets(spec)
     lead = start + v * t
-    pos = lead[None, :] + np.asarray(offsets)
+    pos = lead[None, :] + offsets
     vel = np.repeat((v if moving else np.zeros(2))[None, :], spec.count, axis=0)
     return pos, vel
 
@@ -202,7 +209,7 @@ def _spec_states(spec: ObstacleSpec, times_s: F64) -> tuple[F64, F64]:
         pos = np.stack([c[0] + spec.radius_m * cs, c[1] + spec.radius_m * sn], axis=1)
         vel = np.where(moving, spec.speed_mps * np.stack([-sn, cs], axis=1), 0.0)
         return pos[:, None, :], vel[:, None, :]
-    offsets = _spec_state(spec, 0.0)[0] - start[None, :]  # v_formation: fixed shape
+    offsets = _v_offsets(spec)
     lead = start[None, :] + v[None, :] * t[:, None]
     pos = lead[:, None, :] + offsets[None, :, :]
     vel = np.broadcast_to(np.where(moving, v[None, :], 0.0)[:, None, :], pos.shape).copy()

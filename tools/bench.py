@@ -29,6 +29,7 @@ Suite = Callable[[bool], dict[str, Any]]
 # suite name -> "module:function" (imported lazily so one suite's dependencies don't load others)
 SUITES: dict[str, str] = {
     "core": "guidance.bench:run_core",
+    "tick": "sim_bridge.bench:run_tick_suite",
     "scenario": "sim_bridge.bench:run_scenario_suite",
     "sim": "sim_bridge.mavsim.bench:run",
     "loop": "guidance.service.bench:run",
