@@ -81,7 +81,10 @@ class _Fleet:
         st, n = self.st, self.n
         e0 = np.zeros((ticks, 0, 2))
         es = np.zeros((ticks, 2, 0, 2))
-        r1 = lambda *s: np.zeros((1, *s))  # noqa: E731  (one record row at most)
+
+        def r1(*shape: int) -> F64:  # one record row at most
+            return np.zeros((1, *shape))
+
         t0 = time.perf_counter()
         _, _, _, st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask = tick.run_chunk(
             self.law.c_array, self.fp, self.ip, self.k, self.k + ticks,
