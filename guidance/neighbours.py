@@ -191,3 +191,69 @@ def gather(pos_m: F64, vel_mps: F64, idx: I64) -> Neighbours:
     else:
         mask[:] = False
     return Neighbours(out_p, out_v, mask)
+
+
+@njit(cache=True)
+def _closest_pair(pos: F64, radius: float, first: int) -> tuple[float, int, int]:
+    finite, bad, minx, miny, cell, nx, ny, reach, start, members = build_cells(pos, radius)
+    best, bi, bj = math.inf, -1, -1
+    buf = np.empty(max(pos.shape[0], 1), np.int64)
+    for q in range(min(first, pos.shape[0])):
+        c = query_cells(
+            pos, q, radius, True, finite, bad, minx, miny, cell, nx, ny, reach, start,
+            members, buf,
+        )  # fmt: skip
+        for t in range(c):
+            j = buf[t]
+            if j <= q or not finite[j]:
+                continue
+            d = math.hypot(pos[q, 0] - pos[j, 0], pos[q, 1] - pos[j, 1])
+            if d < best or (d == best and (q < bi or (q == bi and j < bj))):
+                best, bi, bj = d, q, j
+    return best, bi, bj
+
+
+def closest_pair(pos_m: F64, within_m: float, first: int | None = None) -> tuple[float, int, int]:
+    """The closest pair (distance [m], i, j), i < j, among those no farther apart than about
+    ``within_m`` (every pair <= within_m is searched; a farther one may be returned or not),
+    ties to the smallest (i, j); with ``first``, only pairs with i < first. (inf, -1, -1) if
+    there is none. The cell list: O(N x local density), not O(N^2). Finite positions only."""
+    p = np.ascontiguousarray(pos_m, dtype=np.float64).reshape(-1, 2)
+    if p.shape[0] < 2 or not within_m > 0.0:
+        return math.inf, -1, -1
+    r = float(within_m) * (1.0 + 1e-9) + 1e-9  # the squared-distance test must not lose one
+    d, i, j = _closest_pair(p, r, p.shape[0] if first is None else int(first))
+    return float(d), int(i), int(j)
+
+
+@njit(cache=True)
+def _closest_between(a: F64, b: F64, radius: float) -> float:
+    m = b.shape[0]
+    both = np.empty((m + a.shape[0], 2))
+    both[:m] = b
+    both[m:] = a
+    finite, bad, minx, miny, cell, nx, ny, reach, start, members = build_cells(both, radius)
+    best = math.inf
+    buf = np.empty(both.shape[0], np.int64)
+    for q in range(m, both.shape[0]):
+        c = query_cells(
+            both, q, radius, True, finite, bad, minx, miny, cell, nx, ny, reach, start,
+            members, buf,
+        )  # fmt: skip
+        for t in range(c):
+            j = buf[t]
+            if j >= m:
+                continue
+            dx, dy = both[j, 0] - both[q, 0], both[j, 1] - both[q, 1]
+            best = min(best, math.sqrt(dx * dx + dy * dy))
+    return best
+
+
+def closest_between(a_m: F64, b_m: F64, within_m: float) -> float:
+    """Smallest distance [m] between a point of ``a_m`` and one of ``b_m`` (each (K, 2)), over
+    the pairs no farther apart than about ``within_m`` (inf if none); the cell list."""
+    a = np.ascontiguousarray(a_m, dtype=np.float64).reshape(-1, 2)
+    b = np.ascontiguousarray(b_m, dtype=np.float64).reshape(-1, 2)
+    if a.shape[0] == 0 or b.shape[0] == 0 or not within_m > 0.0:
+        return math.inf
+    return float(_closest_between(a, b, float(within_m) * (1.0 + 1e-9) + 1e-9))

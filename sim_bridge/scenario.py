@@ -19,6 +19,7 @@ import numpy as np
 
 from guidance.config import load_file, validated_law
 from guidance.errors import ConfigError
+from guidance.neighbours import closest_between, closest_pair
 from guidance.params import LawParams
 from guidance.safety import law_conditions, start_distance_min_m
 
@@ -153,8 +154,9 @@ class Violation:
         return f"{self.assumption}: {self.detail}"
 
 
-def _min_pair(points: np.ndarray, first: int | None = None) -> tuple[float, int, int]:
-    """Closest pair (distance, i, j); with ``first``, only pairs whose i < first."""
+def _min_pair_all(points: np.ndarray, first: int | None = None) -> tuple[float, int, int]:
+    """Closest pair (distance, i, j) by every pair (O(N^2): the tests' reference for
+    ``_min_pair``); with ``first``, only pairs whose i < first."""
     best = (math.inf, -1, -1)
     for i, j in itertools.combinations(range(len(points)), 2):
         if first is not None and i >= first:
@@ -163,6 +165,14 @@ def _min_pair(points: np.ndarray, first: int | None = None) -> tuple[float, int,
         if d < best[0]:
             best = (d, i, j)
     return best
+
+
+def _min_pair(
+    points: np.ndarray, within_m: float, first: int | None = None
+) -> tuple[float, int, int]:
+    """``_min_pair_all``'s answer whenever the closest pair is within ``within_m`` (the only
+    case the checks report), by the cell list (``guidance.neighbours.closest_pair``)."""
+    return closest_pair(points, within_m, first)
 
 
 def obstacle_accel_mps2(spec: ObstacleSpec) -> float:
@@ -194,17 +204,20 @@ def check_product_conditions(sc: Scenario) -> list[Violation]:
     ids = [a.id for a in sc.agents]
     need_aa = start_distance_min_m(p)
     worst: tuple[float, str, float] | None = None
-    for i, j in itertools.combinations(range(len(starts)), 2):
-        d = float(np.hypot(*(starts[i] - starts[j])))
-        if d < need_aa and (worst is None or d - need_aa < worst[0]):
-            worst = (d - need_aa, f"{ids[i]} and {ids[j]} start {d:.2f} m apart", need_aa)
+    d, i, j = _min_pair(starts, need_aa)  # the closest pair is the worst one below need_aa
+    if d < need_aa:
+        worst = (d - need_aa, f"{ids[i]} and {ids[j]} start {d:.2f} m apart", need_aa)
     pos_b0, vel_b0 = obst.state(0.0)
     for k, bid in enumerate(obst.ids):
         need = start_distance_min_m(p, float(np.hypot(*vel_b0[k])))
-        for i in range(len(starts)):
-            d = float(np.hypot(*(starts[i] - pos_b0[k])))
-            if d < need and (worst is None or d - need < worst[0]):
-                worst = (d - need, f"{ids[i]} and {bid} start {d:.2f} m apart", need)
+        dk = np.hypot(starts[:, 0] - pos_b0[k, 0], starts[:, 1] - pos_b0[k, 1])
+        short = np.where(dk < need, dk - need, np.inf)
+        if not short.size:
+            continue
+        i = int(np.argmin(short))  # the first of the worst, as a loop over i would find
+        if short[i] < np.inf and (worst is None or short[i] < worst[0]):
+            d = float(dk[i])
+            worst = (d - need, f"{ids[i]} and {bid} start {d:.2f} m apart", need)
     if worst is not None:
         out.append(
             Violation(
@@ -227,7 +240,8 @@ def check_assumptions(sc: Scenario, sample_hz: float = 1.0) -> list[Violation]:
     pos_b0, _ = obst.state(0.0)
     starts = np.vstack([sc.starts(), pos_b0])
     all_ids = ids + list(obst.ids)
-    d, i, j = _min_pair(starts, first=len(ids))  # pairs with a class-A agent (B-B is Assumption 5)
+    # pairs with a class-A agent (B-B is Assumption 5)
+    d, i, j = _min_pair(starts, p.d_s, first=len(ids))
     if d <= p.d_s:
         out.append(
             Violation(
@@ -235,7 +249,7 @@ def check_assumptions(sc: Scenario, sample_hz: float = 1.0) -> list[Violation]:
                 f"{all_ids[i]} and {all_ids[j]} start {d:.1f} m apart <= d_s = {p.d_s}",
             )
         )
-    d, i, j = _min_pair(sc.goals())
+    d, i, j = _min_pair(sc.goals(), 2 * p.R_c)
     if d < 2 * p.R_c:
         where = "; Sec. V's own rule (> R_c) holds" if d > p.R_c else f"; also <= R_c = {p.R_c}"
         out.append(
@@ -253,13 +267,11 @@ def check_assumptions(sc: Scenario, sample_hz: float = 1.0) -> list[Violation]:
         goals = sc.goals()
         for ti, t in enumerate(times):
             pb, _ = obst.state(float(t))
-            if obst.count > 1:
-                dd = np.linalg.norm(pb[:, None] - pb[None], axis=-1)
-                np.fill_diagonal(dd, np.inf)
-                m = float(dd.min())
+            if obst.count > 1:  # the closest pair, when within 2 d_s (all that is reported)
+                m = _min_pair(pb, 2 * p.d_s)[0]
                 worst_bb = min(worst_bb, m)
                 close_pairs += m <= 2 * p.d_s
-            dg = float(np.linalg.norm(pb[:, None] - goals[None], axis=-1).min())
+            dg = closest_between(pb, goals, p.R_c + p.delta_e)  # likewise within R_c + delta_e
             worst_goal = min(worst_goal, dg)
             near_goal_t[ti] = dg < p.R_c + p.delta_e
         frac_bb = close_pairs / len(times)
