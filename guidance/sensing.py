@@ -62,16 +62,26 @@ def _mix(z: np.uint64) -> np.uint64:
 
 
 @njit(cache=True)
-def hash_uniform(seed: int, stream: int, tick: int, observer: int, target: int, n: int) -> float:
-    """The n-th uniform number in [0, 1) of key (seed, stream, tick, observer, target): 53 bits
-    of a SplitMix64 hash chain over the key's words (each int taken modulo 2**64)."""
+def hash_key(seed: int, stream: int, tick: int, observer: int, target: int) -> np.uint64:
+    """The 64-bit hash of a key (seed, stream, tick, observer, target), each int taken modulo
+    2**64: a SplitMix64 chain over the words."""
     h = _mix(np.uint64(seed) + _GOLDEN)
     h = _mix(h ^ np.uint64(stream))
     h = _mix(h ^ np.uint64(tick))
     h = _mix(h ^ np.uint64(observer))
-    h = _mix(h ^ np.uint64(target))
-    h = _mix(h + np.uint64(n) * _GOLDEN)
-    return float(h >> _S11) * _INV53
+    return _mix(h ^ np.uint64(target))
+
+
+@njit(cache=True)
+def key_uniform(key: np.uint64, n: int) -> float:
+    """The n-th uniform number in [0, 1) of a hashed key: 53 bits of mix(key + n golden)."""
+    return float(_mix(key + np.uint64(n) * _GOLDEN) >> _S11) * _INV53
+
+
+@njit(cache=True)
+def hash_uniform(seed: int, stream: int, tick: int, observer: int, target: int, n: int) -> float:
+    """The n-th uniform number in [0, 1) of key (seed, stream, tick, observer, target)."""
+    return key_uniform(hash_key(seed, stream, tick, observer, target), n)
 
 
 @njit(cache=True)
@@ -80,10 +90,11 @@ def disc_sample(
 ) -> tuple[float, float]:
     """Uniform over the disc of the given radius, by rejection from the square [-1, 1)^2
     (acceptance pi/4; no trigonometry). Deterministic in the key."""
+    key = hash_key(seed, stream, tick, observer, target)
     n = 0
     while True:
-        x = 2.0 * hash_uniform(seed, stream, tick, observer, target, n) - 1.0
-        y = 2.0 * hash_uniform(seed, stream, tick, observer, target, n + 1) - 1.0
+        x = 2.0 * key_uniform(key, n) - 1.0
+        y = 2.0 * key_uniform(key, n + 1) - 1.0
         n += 2
         if x * x + y * y < 1.0:
             return radius * x, radius * y
@@ -94,10 +105,11 @@ def gauss_pair(
     seed: int, stream: int, tick: int, observer: int, target: int
 ) -> tuple[float, float]:
     """Two independent standard normal numbers (Marsaglia's polar method: no trigonometry)."""
+    key = hash_key(seed, stream, tick, observer, target)
     n = 0
     while True:
-        x = 2.0 * hash_uniform(seed, stream, tick, observer, target, n) - 1.0
-        y = 2.0 * hash_uniform(seed, stream, tick, observer, target, n + 1) - 1.0
+        x = 2.0 * key_uniform(key, n) - 1.0
+        y = 2.0 * key_uniform(key, n + 1) - 1.0
         n += 2
         s = x * x + y * y
         if 0.0 < s < 1.0:

@@ -1,7 +1,8 @@
 """``fts-scenario``: run a scenario in the batch simulator, check its assumptions, list scenarios.
 
     fts-scenario run SCENARIO.yaml --out DIR [--seed S] [--set key=value ...] [--strict]
-                     [--no-progress] [--no-figures] [--no-gif]
+                     [--record-every SECONDS] [--engine compiled|reference]
+                     [--no-progress] [--no-figures] [--no-gif] [--figure-workers N]
     fts-scenario check SCENARIO.yaml [--set key=value ...]
     fts-scenario list
 
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -60,9 +62,30 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="refuse a scenario that violates the paper's assumptions",
     )
+    run.add_argument(
+        "--record-every",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="record interval of trajectories.npz [s] (default: 1/record_rate_hz of the "
+        "scenario, 0.1 s); separations are still checked at every plant step",
+    )
+    run.add_argument(
+        "--engine",
+        choices=("compiled", "reference"),
+        default="compiled",
+        help="compiled tick (default) or the readable Python reference loop (same results)",
+    )
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
-    run.add_argument("--no-figures", action="store_true", help="do not draw figures")
-    run.add_argument("--no-gif", action="store_true", help="draw PNG figures but no animated GIF")
+    run.add_argument("--no-figures", action="store_true", help="do not draw the PNG figures")
+    run.add_argument("--no-gif", action="store_true", help="do not draw the animated GIF")
+    run.add_argument(
+        "--figure-workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="draw the figures in N processes (default: the CPU count, at most 6; 1: in this one)",
+    )
     chk = sub.add_parser(
         "check", help="load a scenario and report the paper's assumptions it violates"
     )
@@ -72,13 +95,13 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _figures(out: Path, gif: bool) -> None:
+def _figures(out: Path, pngs: bool, gif: bool, workers: int) -> None:
     try:
         from .figures import write_figures
     except ImportError as exc:  # figures are optional for a run's success
         log.warning("figures not drawn: %s", exc)
         return
-    for p in write_figures(out, out, gif=gif):
+    for p in write_figures(out, out, gif=gif, pngs=pngs, workers=workers):
         print(f"figure: {p}")
 
 
@@ -126,8 +149,29 @@ def main(argv: Sequence[str] | None = None) -> int:
         if bar is not None:
             bar.update(round(t_s) - bar.n)
 
+    if args.record_every is not None and not (
+        args.record_every > 0.0 and args.record_every < float("inf")
+    ):
+        print(
+            f"fts-scenario: --record-every = {args.record_every}: must be a number of seconds > 0",
+            file=sys.stderr,
+        )
+        return EXIT_CONFIG
+    if args.figure_workers is not None and args.figure_workers < 1:
+        print(
+            f"fts-scenario: --figure-workers = {args.figure_workers}: must be >= 1", file=sys.stderr
+        )
+        return EXIT_CONFIG
     try:
-        res = run_scenario(sc, seed=args.seed, progress=progress)
+        res = run_scenario(
+            sc,
+            seed=args.seed,
+            progress=progress,
+            engine=args.engine,
+            record_every_s=args.record_every,
+            check=False,  # checked above
+        )
+        res.violations = violations
     except KeyboardInterrupt:
         print("fts-scenario: interrupted; nothing written", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -142,8 +186,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{sum(m['reached'])}/{len(m['reached'])} reached within {sc.tolerance_m} m, "
         f"max final error {max(m['final_goal_error_m']):.4f} m, sim {m['sim_time_s']} s in {m['wall_time_s']} s"
     )
-    if not args.no_figures:
-        _figures(args.out, gif=not args.no_gif)
+    if not (args.no_figures and args.no_gif):
+        workers = args.figure_workers or min(os.cpu_count() or 1, 6)
+        _figures(args.out, pngs=not args.no_figures, gif=not args.no_gif, workers=workers)
     return EXIT_OK if m["min_separation_ok"] else EXIT_UNSAFE
 
 

@@ -651,13 +651,46 @@ def write_figures(
     trail_s: float | None = None,
     max_frames: int = 150,
     sensing_circles: bool = False,
+    pngs: bool = True,
+    workers: int = 1,
 ) -> list[Path]:
     """Write the figures of ``run_dir`` into ``out_dir`` (default: ``run_dir``); returns paths.
 
     ``agent`` (id or index) picks the agent of speed_accel.png (default: the first);
     ``snapshot_times_s`` the instants of snapshots.png (default: 4 evenly spaced);
     ``trail_s`` the trail length (default: a quarter of the run, a sixth in the GIF).
+    ``pngs``, ``gif``: which to draw. ``workers`` > 1: drawn in that many processes (a
+    process pool; each loads the record itself), the GIF first, as it is the longest.
     """
+    opts = {
+        "agent": agent,
+        "snapshot_times_s": snapshot_times_s,
+        "trail_s": trail_s,
+        "max_frames": max_frames,
+        "sensing_circles": sensing_circles,
+    }
+    names = ([GIF_NAME] if gif else []) + (list(PNG_NAMES) if pngs else [])
+    if workers > 1 and len(names) > 1:
+        load_run(run_dir)  # bad input is an error here, in this process, before any worker
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=min(workers, len(names))) as pool:
+            futures = [pool.submit(_draw_some, run_dir, out_dir, [n], opts) for n in names]
+            done = [f.result() for f in futures]
+        by_name = {p.name: p for ps in done for p in ps}
+        return [by_name[n] for n in (*PNG_NAMES, GIF_NAME) if n in by_name]
+    return _draw_some(run_dir, out_dir, [n for n in (*PNG_NAMES, GIF_NAME) if n in names], opts)
+
+
+def _draw_some(
+    run_dir: str | Path, out_dir: str | Path | None, names: list[str], opts: dict[str, Any]
+) -> list[Path]:
+    """Draw the named figures of ``run_dir`` (one process: ``write_figures`` or a worker)."""
+    agent = opts["agent"]
+    snapshot_times_s = opts["snapshot_times_s"]
+    trail_s = opts["trail_s"]
+    max_frames = opts["max_frames"]
+    sensing_circles = opts["sensing_circles"]
     run = load_run(run_dir)
     out = Path(out_dir) if out_dir is not None else Path(run_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -673,8 +706,8 @@ def write_figures(
             ),
         ),
     ]
-    if gif:
-        jobs.append((GIF_NAME, lambda: write_gif(run, out / GIF_NAME, max_frames, trail_s=trail_s)))
+    jobs.append((GIF_NAME, lambda: write_gif(run, out / GIF_NAME, max_frames, trail_s=trail_s)))
+    jobs = [j for j in jobs if j[0] in names]
     paths: list[Path] = []
     with warnings.catch_warnings(), np.errstate(all="ignore"):
         # All-NaN slices and log axes with nothing positive are handled; their warnings are noise.
@@ -696,6 +729,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("run_dir", help="directory with trajectories.npz (and metrics.json)")
     ap.add_argument("--out", default=None, help="output directory (default: RUN_DIR)")
     ap.add_argument("--no-gif", action="store_true", help="skip the animated GIF (the slow part)")
+    ap.add_argument("--no-png", action="store_true", help="skip the PNG figures")
+    ap.add_argument(
+        "--workers", type=int, default=1, help="draw in this many processes (default 1)"
+    )
     ap.add_argument("--agent", default=None, help="agent id or index for speed_accel.png")
     ap.add_argument(
         "--times", default=None, help="snapshot instants [s], comma separated (e.g. 0,280,420,700)"
@@ -724,6 +761,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             trail_s=args.trail_s,
             max_frames=args.max_frames,
             sensing_circles=args.sensing,
+            pngs=not args.no_png,
+            workers=args.workers,
         )
     except FiguresError as exc:
         log.error("%s", exc)

@@ -38,7 +38,11 @@ F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 B = NDArray[np.bool_]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: per-record float arrays stored as float32 (1: float64), see ``save``
+READABLE_VERSIONS = (1, 2)
+# Kept float64 on disk in every version: exact times, separations compared with d_m, and the
+# small per-agent arrays.
+_EXACT = ("t_s", "min_sep_m", "goals_m", "starts_m", "home_ne_m")
 FILE_NAME = "trajectories.npz"
 SOURCES = ("fts-scenario", "fts-sim", "fts-swarm", "fts-guidance")
 
@@ -243,9 +247,14 @@ class Trajectory:
         return replace(self, **changes)
 
     # -- file
-    def save(self, out: str | Path) -> Path:
+    def save(self, out: str | Path, compress: bool = False) -> Path:
         """Write ``out/trajectories.npz`` (``out`` a directory) or ``out`` (a ``.npz`` path),
-        atomically; returns the file's path."""
+        atomically; returns the file's path.
+
+        Schema 2: the per-record float arrays (positions, estimates, commands, ...) are stored
+        as float32 (7 significant digits: 0.1 mm at 1 km), the times, separations and
+        per-agent arrays (``_EXACT``) as float64; ``load`` returns float64 either way and reads
+        schema 1 (all float64) too. Uncompressed unless ``compress`` (smaller, ~10x slower)."""
         p = _file(out)
         p.parent.mkdir(parents=True, exist_ok=True)
         arrays: dict[str, Any] = {
@@ -260,10 +269,11 @@ class Trajectory:
         for name in (*_REQUIRED, *_OPTIONAL):
             a = getattr(self, name)
             if a is not None:
-                arrays[name] = a
+                kind = {**_REQUIRED, **_OPTIONAL}[name][0]
+                arrays[name] = a.astype(np.float32) if kind == "f" and name not in _EXACT else a
         tmp = p.with_name(p.stem + ".tmp.npz")
         try:
-            np.savez_compressed(tmp, **arrays)
+            (np.savez_compressed if compress else np.savez)(tmp, **arrays)
             os.replace(tmp, p)
         finally:
             tmp.unlink(missing_ok=True)
@@ -286,10 +296,11 @@ class Trajectory:
     def from_arrays(cls, z: Mapping[str, Any], where: str) -> Trajectory:
         found = z.get("schema_version")
         version = None if found is None else int(np.asarray(found).reshape(-1)[0])
-        if version != SCHEMA_VERSION:
+        if version not in READABLE_VERSIONS:
             raise TrajectoryError(
                 f"{where}: trajectory schema_version {version} found, {SCHEMA_VERSION} expected "
-                "(write it again with this version's tools)"
+                f"(this version reads {', '.join(map(str, READABLE_VERSIONS))}; write it again "
+                "with this version's tools)"
             )
         for k in ("source", "positions_true", "agent_ids", "obstacle_ids", *_SCALARS, *_REQUIRED):
             if k not in z:

@@ -17,6 +17,7 @@ from sim_bridge.batch import RunResult, result_metrics, run_scenario, save_run
 from sim_bridge.metrics import REQUIRED_KEYS
 from sim_bridge.paper_scenarios import scenario_texts
 from sim_bridge.scenario import check_assumptions, load_scenario
+from sim_bridge.trajectory import Trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
 SCEN = ROOT / "config" / "scenarios"
@@ -143,11 +144,19 @@ def test_cli_run_check_and_exit_codes(tmp_path: Path) -> None:
         str(out),
         "--no-progress",
         "--no-figures",
+        "--no-gif",
+        "--record-every",
+        "0.5",
         cwd=ROOT,
     )
     assert r.returncode == 0, r.stderr
     assert "2/2 reached" in r.stdout
     assert json.loads((out / "metrics.json").read_text())["reached"] == [True, True]
+    assert not list(out.glob("*.png")) and not list(out.glob("*.gif"))
+    t_s = Trajectory.load(out).t_s
+    assert np.allclose(np.diff(t_s), 0.5)
+    r = _cli("run", str(SCEN / "swap-2.yaml"), "--out", str(out), "--record-every", "0", cwd=ROOT)
+    assert r.returncode == ExitCode.BAD_INPUT and "--record-every" in r.stderr
     r = _cli("run", str(SCEN / "paper-4.yaml"), "--out", str(tmp_path / "x"), "--strict", cwd=ROOT)
     assert r.returncode == ExitCode.REFUSED == 6 and "Assumption 5" in r.stderr
     assert not (tmp_path / "x").exists()

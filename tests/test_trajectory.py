@@ -49,14 +49,29 @@ def test_round_trip_keeps_every_field_and_none_stays_none(tmp_path: Path) -> Non
     assert not list((tmp_path / "run").glob("*.tmp*"))
     back = Trajectory.load(tmp_path / "run")
     assert back.source == "fts-sim" and back.agent_ids == ("v0", "v1") and back.R_c == 25.0
-    for k in ("t_s", "pos_a_m", "pos_b_m", "min_sep_m", "goals_m", "u_true_mps"):
+    for k in ("t_s", "min_sep_m", "goals_m"):  # float64 on disk
         assert np.array_equal(getattr(back, k), getattr(tr, k)), k
+    for k in ("pos_a_m", "pos_b_m", "u_true_mps"):  # float32 on disk (schema 2), float64 back
+        assert getattr(back, k).dtype == np.float64
+        assert np.array_equal(getattr(back, k), getattr(tr, k).astype(np.float32)), k
     assert back.r_hat_m is None and back.flags is None  # absent, not invented
     with np.load(p) as z:
-        assert "r_hat_m" not in z.files and int(z["schema_version"]) == SCHEMA_VERSION
+        assert "r_hat_m" not in z.files and int(z["schema_version"]) == SCHEMA_VERSION == 2
+        assert z["pos_a_m"].dtype == np.float32 and z["t_s"].dtype == np.float64
     # overwriting replaces the file whole
     tr.with_(d_m=2.0).save(p)
     assert Trajectory.load(p).d_m == 2.0
+
+
+def test_schema_1_float64_records_still_read(tmp_path: Path) -> None:
+    tr = truth()
+    p = tr.save(tmp_path, compress=True)
+    z = dict(np.load(p))
+    z["schema_version"] = np.array(1)
+    z["pos_a_m"] = tr.pos_a_m  # schema 1 wrote float64
+    np.savez_compressed(p, **z)
+    back = Trajectory.load(p)
+    assert np.array_equal(back.pos_a_m, tr.pos_a_m) and back.pos_a_m.dtype == np.float64
 
 
 def test_schema_and_shape_errors_name_the_file(tmp_path: Path) -> None:
