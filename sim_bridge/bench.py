@@ -160,7 +160,6 @@ def _ticks_for(n: int, quick: bool) -> int:
 def run_tick_suite(quick: bool = False) -> dict[str, Any]:
     tick_rate: dict[str, float] = {}
     share: dict[str, float] = {}
-    law_rate: dict[str, float] = {}
     for n in (48, 1000, 10000):
         f = _Fleet(n)
         ticks = _ticks_for(n, quick)
@@ -174,11 +173,9 @@ def run_tick_suite(quick: bool = False) -> dict[str, Any]:
             total = sum(secs.values())
             for s, v in secs.items():
                 share[f"{n}/{s}"] = round(v / total, 3)
-            law_rate[str(n)] = round(n / secs["law"])
     return {
         "batch_tick_agent_steps_per_s": tick_rate,
         "tick_stage_share": share,
-        "tick_law_agent_steps_per_s": law_rate,
     }
 
 

@@ -1,11 +1,17 @@
-"""``fts-bench [SUITE ...] [--json] [--quick]``: benchmarks that print figures (never timed tests).
+"""``fts-bench [SUITE ...] [--json] [--json-file FILE] [--quick]``: benchmarks that print figures (never timed tests).
 
-Suites (each a function returning a flat dict of figures, merged under its JSON keys):
+Suites (each a function ``run(quick) -> dict`` of figures; the dicts are merged, in the order
+run, into one JSON object: a new suite is one line in ``SUITES``):
 
 - ``core``: one vehicle's law + observer step with K = 0, 10, 50, 200 neighbours
-  (``vehicle_step_us``: K -> median microseconds) and a fleet step, neighbour search included,
-  for N = 48 and N = 1000 agents (``batch_agent_steps_per_s``: N -> figure).
-- ``scenario``: paper scenario 5 (``scenario5_wall_s``, ``scenario5_agent_steps_per_s``).
+  (``vehicle_step_us``: K -> median microseconds), the law step alone in a compiled loop for
+  N = 48, 1000, 10000 (``batch_agent_steps_per_s``) and the fleet step through the Python API,
+  neighbour search included, for N = 48 and 1000 (``batch_fleet_step_agent_steps_per_s``).
+- ``tick``: the batch simulator's compiled full tick for N = 48, 1000, 10000
+  (``batch_tick_agent_steps_per_s``) and each stage's share of it (``tick_stage_share``).
+- ``scenario``: paper scenario 5, the loop (``scenario5_wall_s``,
+  ``scenario5_agent_steps_per_s``) and the whole ``fts-scenario run paper-5`` command with
+  figures (``paper5_command_wall_s``).
 - ``sim``: fts-sim with 48 vehicles at 50 Hz (``sim48_cpu_share``).
 - ``loop``: the service's sample-to-setpoint latency and CPU share (``loop_latency_us``, ``loop_cpu_share``).
 
@@ -60,6 +66,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fts-bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("suites", nargs="*", help=f"suites to run (default: all): {', '.join(SUITES)}")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument(
+        "--json-file", default=None, metavar="FILE", help="also write it to FILE (atomically)"
+    )
     ap.add_argument("--quick", action="store_true", help="shorter runs (smoke check, noisier)")
     args = ap.parse_args(argv)
     names = args.suites or list(SUITES)
@@ -70,11 +79,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},
     }
     for name in names:
-        results.update(_load(name)(args.quick))
+        part = _load(name)(args.quick)
+        clash = sorted(set(part) & set(results))
+        if clash:
+            raise SystemExit(f"fts-bench: suite {name!r} repeats keys {clash}")
+        results.update(part)
     if args.json:
         print(json.dumps(results))
     else:
         _print_table(results)
+    if args.json_file:
+        tmp = f"{args.json_file}.tmp"
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(results, f, indent=1)
+        os.replace(tmp, args.json_file)
     return 0
 
 
