@@ -270,7 +270,10 @@ class Trajectory:
             a = getattr(self, name)
             if a is not None:
                 kind = {**_REQUIRED, **_OPTIONAL}[name][0]
-                arrays[name] = a.astype(np.float32) if kind == "f" and name not in _EXACT else a
+                if kind == "f" and name not in _EXACT:
+                    with np.errstate(over="ignore"):  # beyond 3.4e38 (diverged): inf
+                        a = a.astype(np.float32)
+                arrays[name] = a
         tmp = p.with_name(p.stem + ".tmp.npz")
         try:
             (np.savez_compressed if compress else np.savez)(tmp, **arrays)

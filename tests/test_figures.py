@@ -193,11 +193,11 @@ def test_bad_input_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(FiguresError, match=r"trajectories\.npz: no such file"):
         write_figures(tmp_path)
     np.savez(tmp_path / "trajectories.npz", pos_a_m=np.zeros((4, 2, 2)))  # an old file
-    with pytest.raises(FiguresError, match=r"trajectories\.npz: .*schema_version None found, 1"):
+    with pytest.raises(FiguresError, match=r"trajectories\.npz: .*schema_version None found, 2"):
         write_figures(tmp_path)
     z = {k: v for k, v in np.load(make_run(tmp_path / "ok", n_t=4) / "trajectories.npz").items()}
     for change, message in (
-        ({"schema_version": np.array(7)}, r"schema_version 7 found, 1 expected"),
+        ({"schema_version": np.array(7)}, r"schema_version 7 found, 2 expected"),
         ({"pos_a_m": np.zeros((4, 2))}, r"pos_a_m has shape \(4, 2\), expected \(T, N, 2\)"),
         ({"t_s": np.zeros(3)}, r"t_s has shape \(3,\), expected \(4,\) \(T\)"),
         ({"min_sep_m": None}, r"min_sep_m missing"),

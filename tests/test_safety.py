@@ -321,11 +321,11 @@ def _passing_a_resting_agent(seed: int, band_mps: float) -> tuple[int, float]:
 
 def test_bias_standstill_scenario_arrives_with_the_deadband() -> None:
     """Scenario-level C2: agent b passes agent a resting at its goal; constant-bias sensing. With
-    eq. (41) as printed, b stops about 300 m short for good in 5 of seeds 0-9 (seed 2 here);
-    with D19 all 10 arrive (min separation 72-79 m)."""
-    reached, err = _passing_a_resting_agent(2, 0.0)
+    eq. (41) as printed, b stops about 300 m short for good in 4 of seeds 0-9 (0, 1, 3, 9 with
+    the counter-based sensing generator of issue 14; seed 0 here); with D19 all 10 arrive."""
+    reached, err = _passing_a_resting_agent(0, 0.0)
     assert reached == 1 and err > 250.0
-    reached, err = _passing_a_resting_agent(2, P.closing_deadband_mps)
+    reached, err = _passing_a_resting_agent(0, P.closing_deadband_mps)
     assert reached == 2 and err < P.Delta_e
 
 
