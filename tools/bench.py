@@ -8,6 +8,8 @@ Suites (each a function returning a flat dict of figures, merged under its JSON 
 - ``scenario``: paper scenario 5 (``scenario5_wall_s``, ``scenario5_agent_steps_per_s``).
 - ``sim``: fts-sim with 48 vehicles at 50 Hz (``sim48_cpu_share``).
 - ``loop``: the service's sample-to-setpoint latency and CPU share (``loop_latency_us``, ``loop_cpu_share``).
+- ``service-start``: a fresh fts-guidance to its first setpoint, warm numba cache and read-only
+  install after ``--warm-cache`` (``service_cold_start_s``).
 
 The dispatcher lives here, above every package it times: the core (``guidance.bench``), the
 simulators (``sim_bridge``) and the service (``guidance.service.bench``) each hold their own suite
@@ -32,6 +34,7 @@ SUITES: dict[str, str] = {
     "scenario": "sim_bridge.bench:run_scenario_suite",
     "sim": "sim_bridge.mavsim.bench:run",
     "loop": "guidance.service.bench:run",
+    "service-start": "guidance.service.bench:run_start",
 }
 
 

@@ -15,6 +15,17 @@ list, so each neighbour state crosses two TLS links and the router; ``loop_fleet
 is its p99 over the insecure profile's at K = 50. The keys are made by ``fts-keys`` (a
 subprocess: the service layer imports nothing of ``tools``).
 
+``service_cold_start_s`` (suite ``service-start``, ``run_start``): a fresh ``fts-guidance``
+process, from its spawn to the first SET_POSITION_TARGET_LOCAL_NED at the MAVLink peer (the
+process start, imports, Zenoh session, link setup, kernels, engage; median of several starts;
+the peer answers the service's first hello with its heartbeat, so the 0-1 s phase of a 1 Hz
+autopilot heartbeat is not counted).
+``warm_cache``: the kernels in ``NUMBA_CACHE_DIR`` already (from an earlier run);
+``read_only_after_warmup``: the ``guidance`` package copied to an install directory made
+read-only and byte-compiled (as pip installs it), ``NUMBA_CACHE_DIR`` unset (so the default under
+``$XDG_CACHE_HOME``), after the documented ``fts-guidance --warm-cache``; the bench checks that
+no start wrote into the install directory.
+
 ``loop_cpu_share``: CPU time (user + system, all threads, Zenoh's included) of the process over
 wall time, at 50 Hz with 50 neighbours. 1.0 is one core. ``loop_latency_us`` is the service's own
 measurement (status ``loop_latency_us``); ``loop_roundtrip_us`` the peer's (see ``run``).
@@ -24,6 +35,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -208,6 +220,104 @@ def _case(
                 b.close()
 
 
+def _first_setpoint_s(cmd: list[str], env: dict[str, str], cwd: str) -> float:
+    """Spawn ``cmd`` (an fts-guidance), return seconds from the spawn to its first setpoint."""
+    udp = free_port(socket.SOCK_DGRAM)
+    port = free_port(socket.SOCK_STREAM)
+    endpoint = f"tcp/127.0.0.1:{port}"
+    bus = ZenohBus(ZenohConfig(listen=(endpoint,)))
+    first = threading.Event()
+    ap = MiniAutopilot(f"udpout:127.0.0.1:{udp}", rate_hz=RATE_HZ, pos_ned_m=(0.0, 0.0, -ALT_M))
+    t_first = [0.0]
+
+    def on_setpoint(t: float, msg: Any) -> None:
+        if not first.is_set():
+            t_first[0] = t
+            first.set()
+
+    ap.on_setpoint = on_setpoint
+    handle = ap._handle
+    answered = threading.Event()
+
+    def answer_hello(msg: Any) -> None:
+        # A real autopilot's 1 Hz heartbeat adds 0-1 s to the start (its phase, not the
+        # service's): the peer answers the service's first hello with its heartbeat at once.
+        if not answered.is_set() and msg.get_type() == "HEARTBEAT":
+            answered.set()
+            ap.heartbeat()
+        handle(msg)
+
+    ap._handle = answer_hello  # type: ignore[method-assign]
+    ap.start()
+    proc = None
+    try:
+        t0 = time.monotonic()
+        proc = subprocess.Popen(
+            [*cmd, "--mavlink", f"udpin:127.0.0.1:{udp}", "--zenoh", endpoint],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=cwd,
+        )  # fmt: skip
+        if not first.wait(120.0):
+            raise RuntimeError("fts-guidance sent no setpoint within 120 s")
+        return t_first[0] - t0
+    finally:
+        if proc is not None:
+            proc.terminate()
+            try:
+                proc.wait(20.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5.0)
+        ap.close()
+        bus.close()
+
+
+def _tree_state(root: Path) -> set[tuple[str, int]]:
+    return {(str(p), p.stat().st_mtime_ns) for p in root.rglob("*")}
+
+
+def run_start(quick: bool = False) -> dict[str, Any]:
+    """{"service_cold_start_s": {"warm_cache": s, "read_only_after_warmup": s}} (medians)."""
+    n = 3 if quick else 5
+    py = sys.executable
+    src = Path(__file__).resolve().parents[2]  # the directory holding the guidance package
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        cfg = tmp / "bench.yaml"
+        _config(cfg)
+        svc = ["-m", "guidance.service.cli", "--config", str(cfg), "--vehicle", "me",
+               "--log-level", "WARNING"]  # fmt: skip
+        # warm cache: this checkout, its own cache directory, filled by a first start
+        env = {**os.environ, "PYTHONPATH": str(src), "NUMBA_CACHE_DIR": str(tmp / "numba")}
+        subprocess.run([py, "-m", "guidance.service.cli", "--warm-cache"], env=env, cwd=d,
+                       check=True, capture_output=True)  # fmt: skip
+        starts = [_first_setpoint_s([py, *svc], env, d) for _ in range(n)]
+        out["warm_cache"] = round(float(np.median(starts)), 3)
+        # read-only install: a byte-compiled copy, write bits off, the documented warm-up
+        inst = tmp / "install"
+        shutil.copytree(src / "guidance", inst / "guidance",
+                        ignore=shutil.ignore_patterns("__pycache__", "*.nb[ic]"))  # fmt: skip
+        subprocess.run([py, "-m", "compileall", "-q", str(inst)], check=True)
+        for p in inst.rglob("*"):
+            p.chmod(p.stat().st_mode & ~0o222)
+        env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+        env.update(PYTHONPATH=str(inst), XDG_CACHE_HOME=str(tmp / "xdg"),
+                   PYTHONDONTWRITEBYTECODE="1")  # fmt: skip
+        before = _tree_state(inst)
+        subprocess.run([py, "-m", "guidance.service.cli", "--warm-cache"], env=env, cwd=d,
+                       check=True, capture_output=True)  # fmt: skip
+        starts = [_first_setpoint_s([py, *svc], env, d) for _ in range(n)]
+        if _tree_state(inst) != before:
+            raise RuntimeError("a start wrote into the read-only install directory")
+        if not any((tmp / "xdg" / "fts-guidance" / "numba").rglob("*.nbi")):
+            raise RuntimeError("--warm-cache left no kernels under $XDG_CACHE_HOME")
+        out["read_only_after_warmup"] = round(float(np.median(starts)), 3)
+        for p in inst.rglob("*"):  # let the temporary directory go
+            p.chmod(p.stat().st_mode | 0o200)
+        inst.chmod(0o755)
+    return {"service_cold_start_s": out}
+
+
 def run(quick: bool = False) -> dict[str, Any]:
     """{"loop_latency_us": {"0": {"p50", "p99"}, "10": ..., "50": ...}, "loop_cpu_share": x}.
 
@@ -240,5 +350,11 @@ def run(quick: bool = False) -> dict[str, Any]:
     return out
 
 
+def run_service(quick: bool = False) -> dict[str, Any]:
+    """Every service figure: ``service_cold_start_s`` and the ``loop`` suite's."""
+    return {**run_start(quick), **run(quick)}
+
+
 if __name__ == "__main__":
-    print(json.dumps(run(quick="--quick" in sys.argv), indent=2))
+    suite = run_start if "service-start" in sys.argv else run
+    print(json.dumps(suite(quick="--quick" in sys.argv), indent=2))

@@ -3,6 +3,12 @@
     fts-guidance --config FILE --vehicle ID --mavlink URL [--zenoh ENDPOINTS] [--listen EP]
                  [--zenoh-config ZENOH.json5]
                  [--set key=value ...] [--arm-takeoff] [--no-engage] [--record FILE]
+    fts-guidance --warm-cache [--config FILE]
+
+``--warm-cache`` compiles every kernel of the tick into numba's cache and exits 0 (images whose
+install directory is read-only: docs/service.md, "Start-up and the numba cache"). The cache is
+``NUMBA_CACHE_DIR``, by default under the user's cache directory (``numba_cache``): it is set
+here, before anything imports numba (numba reads it once, at import), hence the late imports.
 
 Exit codes (``guidance.exitcodes.ExitCode``, the README's table; scripts rely on them):
     0  clean shutdown (SIGINT / SIGTERM: brake, hold mode, stop streaming)
@@ -27,12 +33,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
-from ..errors import ConfigError
-from ..exitcodes import ExitCode
-from .bus import BusError, ZenohBus
-from .config import check_endpoint, load_service_config, load_signing_key
-from .link import LinkError, MavlinkLink
-from .service import Service, SetupError
+from . import numba_cache
+
+NUMBA_CACHE = numba_cache.configure()  # before numba is imported (by .config, .service)
+
+from ..errors import ConfigError  # noqa: E402
+from ..exitcodes import ExitCode  # noqa: E402
+from .bus import BusError, ZenohBus  # noqa: E402
+from .config import check_endpoint, load_service_config, load_signing_key  # noqa: E402
+from .link import LinkError, MavlinkLink  # noqa: E402
+from .service import Service, SetupError  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -44,10 +54,15 @@ def _parser() -> argparse.ArgumentParser:
         epilog="Exit codes: 0 ok, 2 config, 3 autopilot unreachable, 5 zenoh, 7 setup, "
         "70 internal (the README's table).",
     )
-    p.add_argument("--config", required=True, help="fleet YAML (config/fleet-example.yaml)")
-    p.add_argument("--vehicle", required=True, help="vehicle id in the config's vehicles list")
+    p.add_argument("--config", help="fleet YAML (config/fleet-example.yaml); required")
+    p.add_argument("--vehicle", help="vehicle id in the config's vehicles list; required")
     p.add_argument(
-        "--mavlink", required=True, help="pymavlink URL: udpin:0.0.0.0:14540, tcp:127.0.0.1:5760"
+        "--mavlink", help="pymavlink URL: udpin:0.0.0.0:14540, tcp:127.0.0.1:5760; required"
+    )
+    p.add_argument(
+        "--warm-cache",
+        action="store_true",
+        help="compile every kernel into the numba cache (NUMBA_CACHE_DIR) and exit 0",
     )
     p.add_argument(
         "--zenoh",
@@ -76,6 +91,23 @@ def _split(text: str | None) -> tuple[str, ...] | None:
     return tuple(x.strip() for x in text.split(",") if x.strip())
 
 
+def _warm_cache(args: argparse.Namespace) -> int:
+    """``--warm-cache``: exit 0 with the kernels in the cache, 2 on a bad ``--config``."""
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from .warm import warm_cache
+
+    cfg = None
+    if args.config is not None:
+        try:
+            cfg, _ = load_service_config(args.config, args.set)
+        except ConfigError as exc:
+            log.error("config error: %s", exc)
+            return ExitCode.BAD_INPUT
+    n, took_s = warm_cache(cfg)
+    log.info("%s: %d files, warm-up %.1f s", NUMBA_CACHE[1], n, took_s)
+    return ExitCode.OK
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     stop = threading.Event()
 
@@ -85,7 +117,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.warm_cache:
+        return _warm_cache(args)
+    missing = [f"--{n}" for n in ("config", "vehicle", "mavlink") if getattr(args, n) is None]
+    if missing:
+        parser.error(f"the following arguments are required: {', '.join(missing)}")
     # The control tick waits for the GIL when Zenoh callbacks run: a 1 ms switch interval (5 ms
     # by default) bounds that wait, which is most of the p99 sample-to-setpoint latency.
     sys.setswitchinterval(0.001)
@@ -107,6 +145,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return ExitCode.BAD_INPUT
     for w in warnings:
         log.warning("config: %s", w)
+    log.debug("%s", NUMBA_CACHE[1])
+    # the kernels load from the cache meanwhile (Zenoh, the heartbeat); Service.setup waits for them
+    from .warm import prime
+
+    threading.Thread(target=prime, args=(cfg,), name="kernels", daemon=True).start()
     record: Path | None
     if args.record:
         record = Path(args.record)

@@ -299,7 +299,6 @@ class Service:
     def setup(self) -> None:
         """Connect, learn the vehicle, request streams, build the controller, join the bus."""
         t = self.cfg.timeouts
-        warm_up(self.law)  # compile before the first sample arrives (cached on disk)
         self.session.open()
         self._rx_thread = threading.Thread(target=self._rx_loop, name="mavlink-rx", daemon=True)
         self._rx_thread.start()
@@ -311,6 +310,8 @@ class Service:
             raise SetupError(
                 f"{self.link.url}: no LOCAL_POSITION_NED within {t.first_sample_s:g} s"
             )
+        # compiled (cached on disk) before the first tick; fts-guidance loads them meanwhile
+        warm_up(self.law)
         self.loop.controller = Controller(
             self.law,
             self.goals.goal_m,
