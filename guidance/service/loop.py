@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections import Counter, deque
 from collections.abc import Callable
 
@@ -20,6 +21,7 @@ from ..wire import KIND_VEHICLE, NeighbourState, state_key
 from .bus import Bus
 from .config import ServiceConfig
 from .controller import Controller, TickResult
+from .ingest import gate_vector, offer_batch
 from .link import Link, PositionSample
 from .neighbours import NeighbourTable, Snapshot, StaleRule
 from .records import RunRecord
@@ -63,6 +65,9 @@ class TickLoop:
             else SensingError(sens.model, sens.pos_bound_m, sens.vel_bound_mps, 1, 0, sens.seed),
             cfg.neighbour_gates(),
         )
+        self._gate_vector = gate_vector(self.table)
+        self._batch: list[tuple[str, bytes]] = []
+        self._batch_thread: int | None = None
         self.controller: Controller | None = None
         self.first_sample: PositionSample | None = None  # before the controller exists
         self.brake_requested = False
@@ -80,8 +85,23 @@ class TickLoop:
 
     def on_state(self, key: str, payload: bytes) -> None:
         """A neighbour's state from the bus: stored, latest wins (neighbours.py); its payload
-        id must be its key's (``fts/F/state/<id>``)."""
-        self.table.offer(payload, self.wall(), key.rpartition("/")[2])
+        id must be its key's (``fts/F/state/<id>``). Drained by the tick: batched (ingest.py)."""
+        if self._batch_thread == threading.get_ident():
+            self._batch.append((key.rpartition("/")[2], payload))
+        else:
+            self.table.offer(payload, self.wall(), key.rpartition("/")[2])
+
+    def _drain_bus(self, bus: Bus) -> None:
+        """The states waiting since the last tick, into the table as one batch (``offer``'s
+        semantics, compiled: ingest.py)."""
+        self._batch_thread = threading.get_ident()
+        try:
+            bus.poll()
+        finally:
+            self._batch_thread = None
+        items, self._batch = self._batch, []
+        if items:
+            offer_batch(self.table, items, self.wall(), self._gate_vector)
 
     def _neighbours_at(self, r_hat: tuple[float, float]) -> tuple[Neighbours, bool]:
         snap = self.table.snapshot(r_hat, self.wall())
@@ -109,7 +129,7 @@ class TickLoop:
             self.first_sample = s
             return
         if self.bus is not None:
-            self.bus.poll()  # neighbour states waiting since the last tick (bus.py)
+            self._drain_bus(self.bus)  # neighbour states waiting since the last tick (bus.py)
         self._geofence(ctl, s)
         res = ctl.tick(s, self._neighbours_at, active, self.brake_requested)
         if ctl.unreliable and "position_unreliable" not in self.flags:

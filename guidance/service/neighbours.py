@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 from ..law import Neighbours
 from ..sensing import SensingError
 from ..wire import KIND_VEHICLE, NeighbourState, WireError
+from .snapcore import classify
 
 log = logging.getLogger(__name__)
 F64 = NDArray[np.float64]
@@ -235,42 +236,19 @@ class NeighbourTable:
         if n_items == 0:
             return Snapshot(Neighbours.empty(1), (), 0, 0, (), None, math.inf, 0.0)
         sx, sy = self_pos_m
-        age = np.maximum(np.maximum(now_s - raw[:, 4], now_s - raw[:, 5]), 0.0)
-        max_age = float(age.max())
-        live = age <= rule.hold_s
-        # lost: quiet beyond hold_s; brake if it could now be within R_c
-        lost = (age > rule.hold_s) & (age <= rule.forget_s)
-        d_last = np.hypot(sx - raw[:, 0], sy - raw[:, 1])
-        lost_near = tuple(
-            sorted(
-                ids_all[i]
-                for i in np.flatnonzero(lost & (d_last - age * rule.max_speed_mps <= R_c))
-            )
+        # the staleness rule, compiled (snapcore.classify; classify_numpy is the reference)
+        keep_i, p2, v2, near_i, forget_i, j, nearest, n_stale, max_age = classify(
+            raw, now_s, sx, sy, rule.stale_s, rule.hold_s, rule.forget_s, rule.max_speed_mps, R_c
         )
-        # fresh and stale: extrapolate with the last velocity over the age
-        px = raw[:, 0] + raw[:, 2] * age
-        py = raw[:, 1] + raw[:, 3] * age
-        dx, dy = sx - px, sy - py
-        d = np.hypot(dx, dy)
-        stale = live & (age > rule.stale_s)
-        # stale: the nearest point of its uncertainty disc, radius (age - stale_s) x v_max
-        grow = np.where(stale, np.minimum((age - rule.stale_s) * rule.max_speed_mps, d), 0.0)
-        unit = np.where(d > 0.0, 1.0 / np.where(d > 0.0, d, 1.0), 0.0)
-        px = px + dx * unit * grow
-        py = py + dy * unit * grow
-        d = d - grow
-        nearest_id, nearest = None, math.inf
-        if live.any():
-            j = int(np.argmin(np.where(live, d, np.inf)))
-            nearest_id, nearest = ids_all[j], float(d[j])
-        keep = np.flatnonzero(live & (d <= R_c))
-        forget = [ids_all[i] for i in np.flatnonzero(age > rule.forget_s)]
+        lost_near = tuple(sorted(ids_all[i] for i in near_i))
+        nearest_id = ids_all[j] if j >= 0 else None
+        forget = [ids_all[i] for i in forget_i]
         if forget:
             self._forget(forget, now_s)
-        k = len(keep)
-        p = np.stack([px[keep], py[keep]], axis=1).reshape(1, k, 2)
-        v = raw[keep][:, 2:4].reshape(1, k, 2)
-        ids = tuple(ids_all[i] for i in keep)
+        k = len(keep_i)
+        p = p2.reshape(1, k, 2)
+        v = v2.reshape(1, k, 2)
+        ids = tuple(ids_all[i] for i in keep_i)
         if self.sensing is not None and k:
             for vid in ids:
                 self._target_index.setdefault(vid, len(self._target_index))
@@ -282,7 +260,7 @@ class NeighbourTable:
             Neighbours(p, v, np.ones((1, k), dtype=bool)),
             ids,
             n_items,
-            int(stale.sum()),
+            n_stale,
             lost_near,
             nearest_id,
             nearest,

@@ -2,7 +2,7 @@
 
 The warm-up runs the service's own tick objects, not a list of kernels kept by hand: the
 ``Controller`` (observer eq. 18, the law, the mapping), the ``NeighbourTable`` snapshot with
-every sensing-error model, through the first tick (observer start), ticks with neighbours in
+every sensing-error model and the batch ingest of neighbour states, through the first tick (observer start), ticks with neighbours in
 range, a tick with none and the brake. Whatever kernel the tick calls is compiled with the
 argument types the live service passes, and written to numba's cache (``NUMBA_CACHE_DIR``,
 ``guidance.service.numba_cache``). The kernels' types do not depend on the parameters' values
@@ -26,6 +26,7 @@ from ..sensing import SENSING_MODELS, SensingError, SensingModel
 from ..wire import KIND_VEHICLE, NeighbourState
 from .config import ServiceConfig
 from .controller import Controller
+from .ingest import gate_vector, offer_batch
 from .link import PositionSample
 from .neighbours import Gates, NeighbourTable, StaleRule
 
@@ -47,6 +48,11 @@ def _tick_path(params: LawParams, gates: Gates, sensing: SensingError | None) ->
     for j, (n, e) in enumerate(((10.0, 0.0), (0.0, 12.0), (-9.0, -9.0))):
         table.offer(NeighbourState(f"n{j}", KIND_VEHICLE, 1, now, n, e, -20.0, 0.5, 0.0).encode(),
                     now, f"n{j}")  # fmt: skip
+
+    # the tick's batch ingest (ingest.py): updates of the ids just stored, 20 ms later
+    later = [(f"n{j}", NeighbourState(f"n{j}", KIND_VEHICLE, 2, now + 0.02, n, e, -20.0, 0.5,
+              0.0).encode()) for j, (n, e) in enumerate(((10.0, 0.0), (0.0, 12.0)))]  # fmt: skip
+    offer_batch(table, later, now + 0.02, gate_vector(table))
 
     def at(r: tuple[float, float]) -> tuple[object, bool]:
         snap = table.snapshot(r, time.time())
