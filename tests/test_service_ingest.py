@@ -74,12 +74,12 @@ def _stream(rng: np.random.Generator, n_ticks: int, now0: float) -> list[list[tu
                 payload = bytes([2]) + payload[1:]  # schema version
             elif case == 11:
                 payload = payload[:12] + struct.pack("<d", math.nan) + payload[20:]  # NaN stamp
-            items.append((str(key), payload))
+            items.append((f"fts/f/state/{key}", payload))
             if case == 12:  # the same id twice in one tick (rate gate, ordering)
                 st2 = NeighbourState(str(vid), kind, seq[str(vid)] + 1, stamp + 0.001,
                                      float(n), float(e), -20.0, vn, ve)  # fmt: skip
                 seq[str(vid)] += 1
-                items.append((str(key), st2.encode()))
+                items.append((f"fts/f/state/{key}", st2.encode()))
         ticks.append(items)
     return ticks
 
@@ -94,8 +94,8 @@ def test_offer_batch_is_offer_one_by_one(seed: int) -> None:
     gv = gate_vector(many)
     for t, items in enumerate(ticks):
         now = now0 + 0.02 * t + 0.01
-        for key_id, payload in items:
-            one.offer(payload, now, key_id)
+        for key, payload in items:
+            one.offer(payload, now, key.rpartition("/")[2])
         offer_batch(many, items, now, gv)
         n = len(one._ids)
         assert many._ids == one._ids and many._rows == one._rows
@@ -128,3 +128,27 @@ def test_classify_is_the_numpy_rule_bit_for_bit() -> None:
         a, b = classify(*args), classify_numpy(*args)
         for x, y in zip(a, b, strict=True):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_missed_ticks_are_the_periods_without_a_tick() -> None:
+    from pathlib import Path
+
+    from guidance.service.config import load_service_config
+    from guidance.service.loop import TickLoop
+    from guidance.service.streamer import Streamer
+    from guidance.testing.fakelink import FakeLink
+    from tools.swarm import missed_ticks
+
+    cfg, _ = load_service_config(Path(__file__).resolve().parents[1] / "config/fleet-example.yaml")
+    link = FakeLink()
+    loop = TickLoop(cfg, "v0", link, None, Streamer(link, 10.0, 1.0, limits=cfg.envelope_limits("v0")),
+                    None, lambda: 0.0)  # fmt: skip
+    period = 1.0 / cfg.position_hz
+    for k in (0, 1, 2, 5, 6, 7):  # periods 3 and 4 without a tick
+        loop._count_tick(100.0 + k * period + 0.3 * period)  # (jitter within a period)
+    assert loop.counters["ticks"] == 6 and loop.counters["missed_ticks"] == 2
+    share = missed_ticks({"v0": {"counters": dict(loop.counters)},
+                          "v1": {"counters": {"ticks": 92, "missed_ticks": 0}}, "v2": {}})  # fmt: skip
+    assert share["missed_tick_share"] == round(2 / 100, 5)
+    assert share["missed_tick_share_max"] == round(2 / 8, 5)
+    assert set(share["missed_ticks"]) == {"v0", "v1"}

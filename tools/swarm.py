@@ -192,6 +192,28 @@ class Arrival:
         return [v for v, t in self.since.items() if t is not None and now - t >= self.hold_s]
 
 
+def missed_ticks(status: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """``missed_tick_share``: control periods without a tick over all periods, every service
+    together (their ``ticks`` / ``missed_ticks`` counters, the latest status each answered);
+    ``missed_tick_share_max``: the worst service's; ``missed_ticks`` per vehicle. None when no
+    service answered."""
+    per: dict[str, dict[str, int]] = {}
+    for vid, st in status.items():
+        c = st.get("counters") or {}
+        ticks, missed = c.get("ticks"), c.get("missed_ticks", 0)
+        if isinstance(ticks, int) and isinstance(missed, int):
+            per[vid] = {"ticks": ticks, "missed": missed}
+    total = sum(v["ticks"] + v["missed"] for v in per.values())
+    shares = [v["missed"] / (v["ticks"] + v["missed"]) for v in per.values() if v["ticks"]]
+    return {
+        "missed_tick_share": round(sum(v["missed"] for v in per.values()) / total, 5)
+        if total
+        else None,
+        "missed_tick_share_max": round(max(shares), 5) if shares else None,
+        "missed_ticks": per,
+    }
+
+
 # ---------------------------------------------------------------------------------- the run
 
 
@@ -210,6 +232,7 @@ class Swarm:
         self.reason = ""
         self.failed: list[tuple[str, int]] = []
         self.goals: dict[str, tuple[float, float]] = {a.id: a.goal for a in sc.agents}
+        self.last_status: dict[str, dict[str, Any]] = {}  # per vehicle, the latest answer
 
     # -- setup
     def _sim_args(self, router: str) -> list[str]:
@@ -386,6 +409,7 @@ class Swarm:
                 return arr.arrived(time.monotonic())
             now = time.monotonic()
             status = fleet_status(self.router, self.name, 0.4)
+            self.last_status.update(status)
             arr.update(status, now)
             self._note_goals(status)
             done = arr.arrived(now)
@@ -469,6 +493,7 @@ class Swarm:
             "fleet": self.name,
             "child_exit_codes": self.info.get("exit_codes", {}),
             "failed_children": [n for n, _ in self.failed],
+            **missed_ticks(self.last_status),
         }
         if metrics and (sim_dir / FILE_NAME).is_file():
             try:

@@ -8,7 +8,7 @@ pymavlink parse, observer, neighbour snapshot, law, mapping, pack, socket), both
 through the kernel. Each sample is tagged by its altitude (the setpoint's v_down = gain x
 altitude error is unique per sample), so re-sends of the streamer are never mistaken for it.
 
-``loop_latency_us_fleet_tls`` (K = 50, same run): the same path with the ``fleet-tls`` profile
+``loop_latency_us_fleet_tls`` (K = 50, same run, interleaved): the same path with the ``fleet-tls`` profile
 (docs/security.md): the service, the neighbour publisher (identity ``sim``) and the bench's
 queries (``gcs``) are mTLS clients of an in-bench router enforcing the generated access control
 list, so each neighbour state crosses two TLS links and the router; ``loop_fleet_tls_p99_ratio``
@@ -112,112 +112,164 @@ def _secure_buses(tmp: Path, endpoint: str) -> tuple[ZenohBus, ZenohBus, ZenohBu
     return router, ZenohBus(zc("sim"), link_wait_s=5.0), ZenohBus(zc("gcs"), link_wait_s=5.0)
 
 
-def _case(
-    k: int, n_samples: int, measure_cpu: bool, secure: bool = False
-) -> tuple[list[float], float | None, dict[str, Any]]:
-    udp = free_port(socket.SOCK_DGRAM)
-    tmpdir = tempfile.TemporaryDirectory()
-    tmp = Path(tmpdir.name)
-    port = free_port(socket.SOCK_STREAM)
-    router: ZenohBus | None = None
-    if secure:
-        endpoint = f"tls/127.0.0.1:{port}"
-        router, bus, gcs = _secure_buses(tmp, endpoint)
-    else:
-        endpoint = f"tcp/127.0.0.1:{port}"
-        _config(tmp / "bench.yaml")
-        bus = ZenohBus(ZenohConfig(listen=(endpoint,)))
-        gcs = bus
-    ap = MiniAutopilot(f"udpout:127.0.0.1:{udp}", rate_hz=RATE_HZ, pos_ned_m=(0.0, 0.0, -ALT_M))
-    ap.send_positions = False  # the bench sends them, one at a time, from a fixed position
-    ap.step_once = lambda dt_s: None  # type: ignore[method-assign]
-    arrivals: dict[int, float] = {}
-    lock = threading.Lock()
+class _Rig:
+    """One fts-guidance process under test: its MAVLink peer, its neighbour publisher, and the
+    bench's side of the sample -> setpoint timing."""
 
-    def on_setpoint(t: float, msg: Any) -> None:
-        tag = round(-float(msg.vz) * 1e4)  # v_down = 1.0 x (down_target - down) = -tag x 1e-4
-        with lock:
-            arrivals.setdefault(tag, t)
+    def __init__(self, k: int, secure: bool) -> None:
+        self.k = k
+        self._tmpdir = tempfile.TemporaryDirectory()
+        tmp = Path(self._tmpdir.name)
+        udp = free_port(socket.SOCK_DGRAM)
+        port = free_port(socket.SOCK_STREAM)
+        self.router: ZenohBus | None = None
+        if secure:
+            endpoint = f"tls/127.0.0.1:{port}"
+            self.router, self.bus, self.gcs = _secure_buses(tmp, endpoint)
+        else:
+            endpoint = f"tcp/127.0.0.1:{port}"
+            _config(tmp / "bench.yaml")
+            self.bus = ZenohBus(ZenohConfig(listen=(endpoint,)))
+            self.gcs = self.bus
+        ap = MiniAutopilot(f"udpout:127.0.0.1:{udp}", rate_hz=RATE_HZ, pos_ned_m=(0.0, 0.0, -ALT_M))
+        ap.send_positions = False  # the bench sends them, one at a time, from a fixed position
+        ap.step_once = lambda dt_s: None  # type: ignore[method-assign]
+        self.ap = ap
+        self.arrivals: dict[int, float] = {}
+        self.lock = threading.Lock()
 
-    ap.on_setpoint = on_setpoint
-    ap.start()
-    with tmpdir:
-        cfg = tmp / "bench.yaml"
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "guidance.service.cli", "--config", str(cfg), "--vehicle",
-             "me", "--mavlink", f"udpin:127.0.0.1:{udp}", "--zenoh", endpoint,
+        def on_setpoint(t: float, msg: Any) -> None:
+            tag = round(-float(msg.vz) * 1e4)  # v_down = 1.0 x (down_target - down) = -tag x 1e-4
+            with self.lock:
+                self.arrivals.setdefault(tag, t)
+
+        ap.on_setpoint = on_setpoint
+        ap.start()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "guidance.service.cli", "--config", str(tmp / "bench.yaml"),
+             "--vehicle", "me", "--mavlink", f"udpin:127.0.0.1:{udp}", "--zenoh", endpoint,
              "--log-level", "WARNING"],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )  # fmt: skip
+        rng = np.random.default_rng(k)
+        ang = rng.uniform(0, 2 * np.pi, k)
+        rad = rng.uniform(40.0, 95.0, k)
+        self.nb = np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
+        self.keys = [state_key("bench", f"n{j}") for j in range(k)]
+        self.seq = 0
+        self.sent: dict[int, float] = {}
+        self.lat: list[float] = []
+        self.cpu0 = self.wall0 = 0.0
+        self.active = False
+
+    def publish_neighbours(self) -> None:
+        self.seq += 1
+        now = time.time()
+        for j, key in enumerate(self.keys):
+            st = NeighbourState(f"n{j}", KIND_VEHICLE, self.seq, now, self.nb[j, 0],
+                                self.nb[j, 1], -ALT_M, 0.5, -0.5)  # fmt: skip
+            self.bus.publish(key, st.encode())
+
+    def send(self, tag: int) -> float:
+        self.ap.pos = [0.0, 0.0, -ALT_M + tag * 1e-4]  # v_down tag: see on_setpoint
+        t = time.monotonic()
+        self.ap.send_position()
+        self.ap.t_ms += 20
+        return t
+
+    def warm_tick(self, tag: int) -> None:
+        """Samples until it is engaged (streams, OFFBOARD)."""
+        if self.proc.poll() is not None:
+            raise RuntimeError(f"fts-guidance did not engage (exit {self.proc.poll()})")
+        self.publish_neighbours()
+        self.send(tag)
+        if tag % 25 == 0 and not self.active:
+            self.active = bool(_status(self.gcs).get("active"))
+
+    def start_window(self) -> None:
+        """The service's own latency window starts here."""
+        self.gcs.query(cmd_key("bench", "me"), b'{"cmd": "reset_stats"}', 10.0)
+        self.cpu0, self.wall0 = _cpu_s(self.proc.pid), time.monotonic()
+
+    def sample(self, i: int) -> None:
+        tag = 1000 + (i % 4000)  # unique within the window a reply can come back in
+        self.publish_neighbours()
+        with self.lock:
+            self.arrivals.pop(tag, None)
+        self.sent[tag] = self.send(tag)
+
+    def collect(self) -> None:
+        with self.lock:
+            for t_tag, t_arr in list(self.arrivals.items()):
+                if t_tag in self.sent:
+                    self.lat.append((t_arr - self.sent.pop(t_tag)) * 1e6)
+                    del self.arrivals[t_tag]
+
+    def finish(self) -> tuple[list[float], float, dict[str, Any]]:
+        cpu = (_cpu_s(self.proc.pid) - self.cpu0) / (time.monotonic() - self.wall0)
+        inside = _status(self.gcs).get("loop_latency_us") or {}
+        return self.lat, cpu, inside
+
+    def close(self) -> None:
+        self.proc.terminate()
         try:
-            rng = np.random.default_rng(k)
-            ang = rng.uniform(0, 2 * np.pi, k)
-            rad = rng.uniform(40.0, 95.0, k)
-            nb = np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
-            keys = [state_key("bench", f"n{j}") for j in range(k)]
-            seq = 0
+            self.proc.wait(20.0)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5.0)
+        self.ap.close()
+        for b in {id(x): x for x in (self.gcs, self.bus, self.router) if x is not None}.values():
+            b.close()
+        self._tmpdir.cleanup()
 
-            def publish_neighbours() -> None:
-                nonlocal seq
-                seq += 1
-                now = time.time()
-                for j, key in enumerate(keys):
-                    st = NeighbourState(f"n{j}", KIND_VEHICLE, seq, now, nb[j, 0], nb[j, 1],
-                                        -ALT_M, 0.5, -0.5)  # fmt: skip
-                    bus.publish(key, st.encode())
 
-            def send(tag: int) -> float:
-                ap.pos = [0.0, 0.0, -ALT_M + tag * 1e-4]  # v_down tag: see on_setpoint
-                t = time.monotonic()
-                ap.send_position()
-                ap.t_ms += 20
-                return t
+def _cases(
+    k: int, n_samples: int, secure: tuple[bool, ...]
+) -> list[tuple[list[float], float, dict[str, Any]]]:
+    """One service per entry of ``secure``, all running at once and sampled interleaved: at
+    50 Hz each, their samples evenly spaced within each period (so each sees the same machine
+    over the same window, and only one of them handles a sample at a time)."""
+    rigs: list[_Rig] = []
+    try:
+        for sec in secure:
+            rigs.append(_Rig(k, sec))
+        period = 1.0 / RATE_HZ
+        deadline = time.monotonic() + 90.0
+        tag = 1
+        while not all(r.active for r in rigs):
+            if time.monotonic() > deadline:
+                raise RuntimeError("fts-guidance did not engage within 90 s")
+            for r in rigs:
+                r.warm_tick(tag)
+            tag = tag % 400 + 1
+            time.sleep(period)
+        for r in rigs:
+            r.start_window()
+        next_t = time.monotonic()
+        for i in range(n_samples):
+            for j, r in enumerate(rigs):
+                slot = next_t + j * period / len(rigs)
+                time.sleep(max(slot - time.monotonic(), 0.0))
+                r.sample(i)
+            next_t += period
+            for r in rigs:
+                r.collect()
+        time.sleep(0.1)
+        for r in rigs:
+            r.collect()
+        return [r.finish() for r in rigs]
+    finally:
+        for r in rigs:
+            r.close()
 
-            # warm up: samples until it is engaged (streams, OFFBOARD)
-            deadline = time.monotonic() + 60.0
-            tag = 1
-            while time.monotonic() < deadline and proc.poll() is None:
-                publish_neighbours()
-                send(tag)
-                tag = tag % 400 + 1
-                time.sleep(1.0 / RATE_HZ)
-                if tag % 25 == 0 and _status(gcs).get("active"):
-                    break
-            else:
-                raise RuntimeError(f"fts-guidance did not engage (exit {proc.poll()})")
-            # the service's own latency window starts here
-            gcs.query(cmd_key("bench", "me"), b'{"cmd": "reset_stats"}', 10.0)
-            sent: dict[int, float] = {}
-            lat: list[float] = []
-            cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
-            next_t = time.monotonic()
-            for i in range(n_samples):
-                tag = 1000 + (i % 4000)  # unique within the window a reply can come back in
-                publish_neighbours()
-                with lock:
-                    arrivals.pop(tag, None)
-                sent[tag] = send(tag)
-                next_t += 1.0 / RATE_HZ
-                time.sleep(max(next_t - time.monotonic(), 0.0))
-                with lock:
-                    for t_tag, t_arr in list(arrivals.items()):
-                        if t_tag in sent:
-                            lat.append((t_arr - sent.pop(t_tag)) * 1e6)
-                            del arrivals[t_tag]
-            cpu = (_cpu_s(proc.pid) - cpu0) / (time.monotonic() - wall0) if measure_cpu else None
-            inside = _status(gcs).get("loop_latency_us") or {}
-            return lat, cpu, inside
-        finally:
-            proc.terminate()
-            try:
-                proc.wait(20.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5.0)
-            ap.close()
-            for b in {id(x): x for x in (gcs, bus, router) if x is not None}.values():
-                b.close()
+
+def _case(
+    k: int, n_samples: int, measure_cpu: bool, secure: bool = False
+) -> tuple[list[float], float | None, dict[str, Any]]:
+    """One service alone (the earlier entry point, kept)."""
+    lat, cpu, inside = _cases(k, n_samples, (secure,))[0]
+    return lat, cpu if measure_cpu else None, inside
 
 
 def _first_setpoint_s(cmd: list[str], env: dict[str, str], cwd: str) -> float:
@@ -318,8 +370,15 @@ def run_start(quick: bool = False) -> dict[str, Any]:
     return {"service_cold_start_s": out}
 
 
+def _pct(lat: list[float]) -> dict[str, float]:
+    a = np.array(lat)
+    return {"p50": round(float(np.percentile(a, 50)), 1),
+            "p99": round(float(np.percentile(a, 99)), 1)}  # fmt: skip
+
+
 def run(quick: bool = False) -> dict[str, Any]:
-    """{"loop_latency_us": {"0": {"p50", "p99"}, "10": ..., "50": ...}, "loop_cpu_share": x}.
+    """{"loop_latency_us": {"0": {"p50", "p99"}, "10": ..., "50": ...}, "loop_cpu_share": x,
+    "loop_latency_us_fleet_tls": {"50": ...}, "loop_fleet_tls_p99_ratio": r}.
 
     ``loop_latency_us``: measured by the service itself, from the LOCAL_POSITION_NED's bytes
     arriving at its socket (select wake-up) to the setpoint handed to the socket write
@@ -327,26 +386,30 @@ def run(quick: bool = False) -> dict[str, Any]:
     ``loop_roundtrip_us``: seen from the MAVLink peer, send to receive, which adds both
     pymavlink parsers/packers and the peer's own thread wake-up (a pure pymavlink echo costs
     about 0.7 ms p50 on the 2-core CI machine).
+    K = 50: the insecure and the fleet-tls service run at once, sampled interleaved over the
+    same window (``_cases``), so ``loop_fleet_tls_p99_ratio`` compares like with like; the
+    CPU share is the insecure one's over that window.
     """
     n = 250 if quick else 1500
+    # the kernels in the cache first (the services under test load them, never compile them)
+    subprocess.run([sys.executable, "-m", "guidance.service.cli", "--warm-cache"], check=True,
+                   capture_output=True)  # fmt: skip
     out: dict[str, Any] = {"loop_latency_us": {}, "loop_roundtrip_us": {}}
-    for k in (0, 10, 50):
-        lat, cpu, inside = _case(k, n, measure_cpu=(k == 50))
+    for k in (0, 10):
+        lat, _cpu, inside = _cases(k, n, (False,))[0]
         if not lat or not inside:
             raise RuntimeError(f"no setpoint came back with {k} neighbours")
-        a = np.array(lat)
         out["loop_latency_us"][str(k)] = {"p50": inside["p50"], "p99": inside["p99"]}
-        out["loop_roundtrip_us"][str(k)] = {
-            "p50": round(float(np.percentile(a, 50)), 1),
-            "p99": round(float(np.percentile(a, 99)), 1),
-        }
-        if cpu is not None:
-            out["loop_cpu_share"] = round(cpu, 4)
-    _lat, _cpu, inside = _case(50, n, measure_cpu=False, secure=True)
-    if not inside:
-        raise RuntimeError("no setpoint came back with 50 neighbours over fleet-tls")
-    out["loop_latency_us_fleet_tls"] = {"50": {"p50": inside["p50"], "p99": inside["p99"]}}
-    out["loop_fleet_tls_p99_ratio"] = round(inside["p99"] / out["loop_latency_us"]["50"]["p99"], 3)
+        out["loop_roundtrip_us"][str(k)] = _pct(lat)
+    (lat, cpu, inside), (_lat_s, cpu_s, secure) = _cases(50, n, (False, True))
+    if not lat or not inside or not secure:
+        raise RuntimeError("no setpoint came back with 50 neighbours")
+    out["loop_latency_us"]["50"] = {"p50": inside["p50"], "p99": inside["p99"]}
+    out["loop_roundtrip_us"]["50"] = _pct(lat)
+    out["loop_cpu_share"] = round(cpu, 4)
+    out["loop_cpu_share_fleet_tls"] = round(cpu_s, 4)
+    out["loop_latency_us_fleet_tls"] = {"50": {"p50": secure["p50"], "p99": secure["p99"]}}
+    out["loop_fleet_tls_p99_ratio"] = round(secure["p99"] / inside["p99"], 3)
     return out
 
 

@@ -139,7 +139,8 @@ def gate_vector(table: NeighbourTable) -> F64:
 def offer_batch(
     table: NeighbourTable, items: Sequence[tuple[str, bytes]], now_s: float, gates: F64
 ) -> None:
-    """``table.offer(payload, now_s, key_id)`` for each (key_id, payload), in order."""
+    """``table.offer(payload, now_s, key_id)`` for each (key, payload), in order (key_id: the
+    key's last chunk, ``fts/F/state/<id>``)."""
     n = len(items)
     if n == 0:
         return
@@ -151,9 +152,15 @@ def offer_batch(
         h[f].copy() for f in HEAD_DTYPE.names or ()
     )
     i = 0
+    row = np.empty(0, np.int64)
+    shape = (-1, -1)
     while i < n:
-        row = _rows(table, items, i)
-        with table._lock:
+        with table._lock:  # rows looked up and written under the table's lock (offer's too)
+            # the rows move only with a new id or an eviction (offer, under this lock): look
+            # them up again then, not after every state offer decides
+            now_shape = (len(table._ids), table.counters["evicted"])
+            if now_shape != shape:
+                row, shape = _rows(table, items, i), now_shape
             j, stored, own = _kernel(i, ver, kind, id_len, seq, stamp, pn, pe, pd, vn, ve, length,
                                      row, table._data, now_s, gates)  # fmt: skip
         if stored:
@@ -161,8 +168,8 @@ def offer_batch(
         if own:
             table.counters["own"] += own
         if j < n:
-            key_id, payload = items[j]
-            table.offer(payload, now_s, key_id)
+            key, payload = items[j]
+            table.offer(payload, now_s, key.rpartition("/")[2])
         i = j + 1
 
 
@@ -173,13 +180,13 @@ def _rows(table: NeighbourTable, items: Sequence[tuple[str, bytes]], start: int)
     own = table.own_id
     out = np.full(len(items), NEEDS_OFFER, np.int64)
     for i in range(start, len(items)):
-        key_id, p = items[i]
+        key, p = items[i]
         if len(p) <= HEAD:
             continue
         try:
             vid = p[HEAD:].decode("utf-8")
         except UnicodeDecodeError:
             continue
-        if vid == key_id:
+        if key.rpartition("/")[2] == vid:  # the key's id is the payload's
             out[i] = OWN if vid == own else rows.get(vid, NEEDS_OFFER)
     return out

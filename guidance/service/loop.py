@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections import Counter, deque
 from collections.abc import Callable
 
@@ -29,6 +30,7 @@ from .streamer import Streamer
 
 log = logging.getLogger(__name__)
 
+_get_ident = threading.get_ident
 LATENCY_WINDOW = 5000  # loop latencies kept for the status percentiles
 
 
@@ -66,6 +68,8 @@ class TickLoop:
             cfg.neighbour_gates(),
         )
         self._gate_vector = gate_vector(self.table)
+        self._tick_period_s = 1.0 / cfg.position_hz
+        self._first_tick_s: float | None = None
         self._batch: list[tuple[str, bytes]] = []
         self._batch_thread: int | None = None
         self.controller: Controller | None = None
@@ -86,15 +90,28 @@ class TickLoop:
     def on_state(self, key: str, payload: bytes) -> None:
         """A neighbour's state from the bus: stored, latest wins (neighbours.py); its payload
         id must be its key's (``fts/F/state/<id>``). Drained by the tick: batched (ingest.py)."""
-        if self._batch_thread == threading.get_ident():
-            self._batch.append((key.rpartition("/")[2], payload))
+        if self._batch_thread == _get_ident():
+            self._batch.append((key, payload))  # (the key's id: ingest.offer_batch)
         else:
             self.table.offer(payload, self.wall(), key.rpartition("/")[2])
+
+    def _count_tick(self, now_s: float) -> None:
+        """``ticks`` and ``missed_ticks``: the control periods (1 / position_hz) since the first
+        tick in which no tick ran, by the monotonic clock: a late or silent autopilot /
+        simulator, dropped samples and a service that falls behind all count (docs/service.md,
+        "Missed ticks"; fts-swarm reports the share)."""
+        if self._first_tick_s is None:
+            self._first_tick_s = now_s
+        c = self.counters
+        c["ticks"] += 1
+        expected = int((now_s - self._first_tick_s) / self._tick_period_s) + 1
+        if expected - c["ticks"] > c["missed_ticks"]:
+            c["missed_ticks"] = expected - c["ticks"]
 
     def _drain_bus(self, bus: Bus) -> None:
         """The states waiting since the last tick, into the table as one batch (``offer``'s
         semantics, compiled: ingest.py)."""
-        self._batch_thread = threading.get_ident()
+        self._batch_thread = _get_ident()
         try:
             bus.poll()
         finally:
@@ -128,6 +145,7 @@ class TickLoop:
         if ctl is None:
             self.first_sample = s
             return
+        self._count_tick(time.monotonic())
         if self.bus is not None:
             self._drain_bus(self.bus)  # neighbour states waiting since the last tick (bus.py)
         self._geofence(ctl, s)

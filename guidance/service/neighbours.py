@@ -248,7 +248,7 @@ class NeighbourTable:
         k = len(keep_i)
         p = p2.reshape(1, k, 2)
         v = v2.reshape(1, k, 2)
-        ids = tuple(ids_all[i] for i in keep_i)
+        ids = tuple([ids_all[i] for i in keep_i.tolist()])
         if self.sensing is not None and k:
             for vid in ids:
                 self._target_index.setdefault(vid, len(self._target_index))
