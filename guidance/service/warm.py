@@ -7,7 +7,7 @@ range, a tick with none and the brake. Whatever kernel the tick calls is compile
 argument types the live service passes, and written to numba's cache (``NUMBA_CACHE_DIR``,
 ``guidance.service.numba_cache``). The kernels' types do not depend on the parameters' values
 (those travel in a constants record), so one warm-up serves every fleet config; ``--config``
-adds the config's own law, gates and sensing model all the same.
+adds the config's own law and sensing model all the same.
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ def warm_cache(cfg: ServiceConfig | None = None) -> tuple[int, float]:
             if s.model == "none"
             else SensingError(s.model, s.pos_bound_m, s.vel_bound_mps, 1, 0, s.seed)
         )
-        _tick_path(params, cfg.neighbour_gates(), sens)
+        _tick_path(params, Gates(), sens)  # (the gates' values are no type: none, no log)
     return _cache_files(os.environ.get("NUMBA_CACHE_DIR")), time.monotonic() - t0
 
 
