@@ -14,6 +14,8 @@ run, into one JSON object: a new suite is one line in ``SUITES``):
   figures (``paper5_command_wall_s``).
 - ``sim``: fts-sim with 48 vehicles at 50 Hz (``sim48_cpu_share``).
 - ``loop``: the service's sample-to-setpoint latency and CPU share (``loop_latency_us``, ``loop_cpu_share``).
+- ``service-start``: a fresh fts-guidance to its first setpoint, warm numba cache and read-only
+  install after ``--warm-cache`` (``service_cold_start_s``).
 
 The dispatcher lives here, above every package it times: the core (``guidance.bench``), the
 simulators (``sim_bridge``) and the service (``guidance.service.bench``) each hold their own suite
@@ -39,6 +41,7 @@ SUITES: dict[str, str] = {
     "scenario": "sim_bridge.bench:run_scenario_suite",
     "sim": "sim_bridge.mavsim.bench:run",
     "loop": "guidance.service.bench:run",
+    "service-start": "guidance.service.bench:run_start",
 }
 
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
+import time
 from collections import Counter, deque
 from collections.abc import Callable
 
@@ -20,6 +22,7 @@ from ..wire import KIND_VEHICLE, NeighbourState, state_key
 from .bus import Bus
 from .config import ServiceConfig
 from .controller import Controller, TickResult
+from .ingest import gate_vector, offer_batch
 from .link import Link, PositionSample
 from .neighbours import NeighbourTable, Snapshot, StaleRule
 from .records import RunRecord
@@ -27,6 +30,7 @@ from .streamer import Streamer
 
 log = logging.getLogger(__name__)
 
+_get_ident = threading.get_ident
 LATENCY_WINDOW = 5000  # loop latencies kept for the status percentiles
 
 
@@ -63,6 +67,11 @@ class TickLoop:
             else SensingError(sens.model, sens.pos_bound_m, sens.vel_bound_mps, 1, 0, sens.seed),
             cfg.neighbour_gates(),
         )
+        self._gate_vector = gate_vector(self.table)
+        self._tick_period_s = 1.0 / cfg.position_hz
+        self._first_tick_s: float | None = None
+        self._batch: list[tuple[str, bytes]] = []
+        self._batch_thread: int | None = None
         self.controller: Controller | None = None
         self.first_sample: PositionSample | None = None  # before the controller exists
         self.brake_requested = False
@@ -80,8 +89,36 @@ class TickLoop:
 
     def on_state(self, key: str, payload: bytes) -> None:
         """A neighbour's state from the bus: stored, latest wins (neighbours.py); its payload
-        id must be its key's (``fts/F/state/<id>``)."""
-        self.table.offer(payload, self.wall(), key.rpartition("/")[2])
+        id must be its key's (``fts/F/state/<id>``). Drained by the tick: batched (ingest.py)."""
+        if self._batch_thread == _get_ident():
+            self._batch.append((key, payload))  # (the key's id: ingest.offer_batch)
+        else:
+            self.table.offer(payload, self.wall(), key.rpartition("/")[2])
+
+    def _count_tick(self, now_s: float) -> None:
+        """``ticks`` and ``missed_ticks``: the control periods (1 / position_hz) since the first
+        tick in which no tick ran, by the monotonic clock: a late or silent autopilot /
+        simulator, dropped samples and a service that falls behind all count (docs/service.md,
+        "Missed ticks"; fts-swarm reports the share)."""
+        if self._first_tick_s is None:
+            self._first_tick_s = now_s
+        c = self.counters
+        c["ticks"] += 1
+        expected = int((now_s - self._first_tick_s) / self._tick_period_s) + 1
+        if expected - c["ticks"] > c["missed_ticks"]:
+            c["missed_ticks"] = expected - c["ticks"]
+
+    def _drain_bus(self, bus: Bus) -> None:
+        """The states waiting since the last tick, into the table as one batch (``offer``'s
+        semantics, compiled: ingest.py)."""
+        self._batch_thread = _get_ident()
+        try:
+            bus.poll()
+        finally:
+            self._batch_thread = None
+        items, self._batch = self._batch, []
+        if items:
+            offer_batch(self.table, items, self.wall(), self._gate_vector)
 
     def _neighbours_at(self, r_hat: tuple[float, float]) -> tuple[Neighbours, bool]:
         snap = self.table.snapshot(r_hat, self.wall())
@@ -108,8 +145,9 @@ class TickLoop:
         if ctl is None:
             self.first_sample = s
             return
+        self._count_tick(time.monotonic())
         if self.bus is not None:
-            self.bus.poll()  # neighbour states waiting since the last tick (bus.py)
+            self._drain_bus(self.bus)  # neighbour states waiting since the last tick (bus.py)
         self._geofence(ctl, s)
         res = ctl.tick(s, self._neighbours_at, active, self.brake_requested)
         if ctl.unreliable and "position_unreliable" not in self.flags:
