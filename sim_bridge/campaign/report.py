@@ -62,14 +62,20 @@ def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
     return hi
 
 
+def sci(x: float) -> str:
+    """3.0e-4, not Python's 3.0e-04."""
+    m, _, e = f"{x:.1e}".partition("e")
+    return f"{m}e{int(e)}"
+
+
 def rate_text(k: int, n: int) -> str:
     """'0/10000 (< 3.0e-4)' or '3/1000 = 3.0e-3 (95% upper bound 8.7e-3)'."""
     if n == 0:
         return "no scenarios"
     ub = clopper_pearson_upper(k, n)
     if k == 0:
-        return f"0/{n} (< {ub:.1e} at 95%)"
-    return f"{k}/{n} = {k / n:.1e} (95% upper bound {ub:.1e})"
+        return f"0/{n} (< {sci(ub)} at 95%)"
+    return f"{k}/{n} = {sci(k / n)} (95% upper bound {sci(ub)})"
 
 
 @dataclass
