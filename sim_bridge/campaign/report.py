@@ -304,12 +304,14 @@ def build_report(out_dir: Path, worst: int = 10, plots: bool = True) -> Path:
         doc.table(["index", "family", "seed", "error"],
                   [[r["idx"], r["family"], r["seed"], r["error"]] for r in exc[:50]])  # fmt: skip
     walls = [float(r["wall_time_s"]) for r in rows if r.get("wall_time_s") is not None]
+    cpus = [float(r["cpu_time_s"]) for r in rows if r.get("cpu_time_s") is not None]
     workers = len({r["worker"] for r in rows})
     if walls:
         doc.h("Cost")
         doc.p(f"{sum(walls):.0f} worker-seconds over {workers} worker processes; "
               f"{sum(walls) / len(walls):.2f} s per scenario on average, "
-              f"{max(walls):.1f} s at most.")  # fmt: skip
+              f"{max(walls):.1f} s at most; CPU {sum(cpus):.0f} s "
+              f"({sum(cpus) / max(len(cpus), 1):.2f} s per scenario).")  # fmt: skip
     md = rep / "report.md"
     md.write_text(doc.markdown(), encoding="utf-8")
     (rep / "report.html").write_text(doc.html(f"Campaign {c.spec.name}"), encoding="utf-8")

@@ -74,6 +74,7 @@ def run_index(c: Campaign, index: int) -> dict[str, Any]:
     from ..batch import result_metrics, run_scenario
 
     t0 = time.perf_counter()
+    cpu0 = time.process_time()
     row: dict[str, Any] = {"spec_hash": c.spec_hash, "idx": index, "worker": _worker_name()}
     g: Generated | None = None
     try:
@@ -108,6 +109,7 @@ def run_index(c: Campaign, index: int) -> dict[str, Any]:
             ),
         )
     row["wall_time_s"] = time.perf_counter() - t0
+    row["cpu_time_s"] = time.process_time() - cpu0
     return row
 
 

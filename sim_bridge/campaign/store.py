@@ -41,11 +41,14 @@ FIXED = (
     ("error", "TEXT"),
     ("scenario_file", "TEXT"),  # failures: the replayable scenario YAML, relative to DIR
     ("wall_time_s", "REAL"),  # the task's (generation + run), on its worker
+    ("cpu_time_s", "REAL"),  # ... and its CPU time (what a shared machine does not inflate)
     ("worker", "TEXT"),
     ("finished_unix_s", "REAL"),
 )
 # Columns that differ between two runs of the same campaign (everything else is bit-identical).
-NONDETERMINISTIC = frozenset({"wall_time_s", "worker", "finished_unix_s", "m_wall_time_s"})
+NONDETERMINISTIC = frozenset(
+    {"wall_time_s", "cpu_time_s", "worker", "finished_unix_s", "m_wall_time_s"}
+)
 _NAME = re.compile(r"[^A-Za-z0-9_]")
 
 
