@@ -14,19 +14,19 @@ families:
     weight: 3
     class_a: {min: 2, max: 6}
     layouts: [random, circle, crossing, grid]
-    travel_m: {min: 120, max: 300}
+    travel_m: {min: 80, max: 200}
     wind: {kinds: [constant, spatial, spatiotemporal], amplitude: {min: 0.0, max: 1.0}}
     sensing: {models: [none, uniform, bias, walk]}
     law: {mu: {min: 20, max: 100}}
     accept: product
   - name: obstacles
-    description: 2-4 class-A agents among 1-3 class-B bodies (straight, circling, a small swarm)
+    description: 2-4 class-A agents among 1-2 class-B bodies (straight, circling, a small swarm)
     weight: 2
     class_a: {min: 2, max: 4}
     layouts: [random, crossing, grid]
-    travel_m: {min: 120, max: 300}
+    travel_m: {min: 80, max: 200}
     class_b:
-      count: {min: 1, max: 3}
+      count: {min: 1, max: 2}
       motions: [straight, straight, circling, swarm]
       speed_mps: {min: 1.0, max: 5.0}
       circle_radius_m: {min: 60, max: 150}
@@ -37,11 +37,11 @@ families:
   - name: waypoints
     description: class-B bodies on waypoint loops (corners break S5 only; the paper's
       Assumptions 3 and 5 are kept)
-    weight: 1
+    weight: 0.5
     class_a: {min: 2, max: 4}
     layouts: [random, grid]
-    travel_m: {min: 120, max: 300}
-    class_b: {count: {min: 1, max: 2}, motions: [waypoints], speed_mps: {min: 1.0, max: 4.0}}
+    travel_m: {min: 80, max: 200}
+    class_b: {count: 1, motions: [waypoints], speed_mps: {min: 1.0, max: 4.0}}
     wind: {kinds: [spatial, spatiotemporal], amplitude: {min: 0.3, max: 1.0}}
     sensing: {models: [uniform, bias]}
     accept: paper

@@ -20,6 +20,7 @@ import json
 import logging
 import multiprocessing
 import os
+import signal
 import socket
 import sys
 import time
@@ -124,6 +125,9 @@ def _local(workers: int) -> Iterator[tuple[cf.Executor, int]]:
 
 
 def _init_local() -> None:
+    # Ctrl-C reaches the whole process group: the main process decides (it lets the running
+    # scenarios finish and stores them), the workers do not die half-way through one.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     warm()
 
 
@@ -231,6 +235,7 @@ def run_campaign(
                 pending: set[cf.Future[dict[str, Any]]] = set()
                 it = iter(todo)
                 in_flight = 2 * slots
+                interrupted = False
                 while True:
                     while len(pending) < in_flight:
                         i = next(it, None)
@@ -239,7 +244,18 @@ def run_campaign(
                         pending.add(ex.submit(run_index, c, i))
                     if not pending:
                         break
-                    finished, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+                    try:
+                        finished, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+                    except KeyboardInterrupt:
+                        running = [f for f in pending if not f.cancel()]
+                        log.warning(
+                            "interrupted: storing the %d scenarios already started first (kill "
+                            "the process to stop at once: they run again on the next start)",
+                            len(running),
+                        )
+                        finished, pending = set(running), set()
+                        cf.wait(finished)
+                        interrupted = True
                     for fut in finished:
                         row = fut.result()
                         _store_result(st, out, row)
@@ -250,6 +266,8 @@ def run_campaign(
                         if bar is not None:
                             bar.set_postfix(failed=fails, refresh=False)
                             bar.update(1)
+                    if interrupted:
+                        raise KeyboardInterrupt
         finally:
             if bar is not None:
                 bar.close()
