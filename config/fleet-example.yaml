@@ -29,10 +29,12 @@ rates:
   heartbeat_hz: 1.0
   position_hz: 0.0                 # LOCAL_POSITION_NED requested; 0: law.control_rate_hz
 
-timeouts:
-  heartbeat_s: 10.0
-  origin_s: 10.0
-  first_sample_s: 10.0
+timeouts:                          # boot waits fit a real autopilot (ArduCopter SITL: origin ~28 s)
+  heartbeat_s: 30.0
+  origin_s: 60.0                   # EKF origin (GPS_GLOBAL_ORIGIN requested)
+  first_sample_s: 90.0             # first LOCAL_POSITION_NED (ArduCopter SITL: ~45 s)
+  progress_s: 15.0                 # past a boot timeout: wait on while the autopilot progresses
+  boot_max_s: 300.0                # ... but never longer than this
   sample_s: 0.5                    # no position sample for this long: brake and report
   command_stale_s: 0.25            # streamer: command older than this -> zero-velocity setpoint
   engage_stream_s: 1.2             # stream before OFFBOARD (PX4 needs > 1 s)
@@ -59,7 +61,8 @@ records: {dir: runs/service, flush_hz: 1.0}
 
 link:
   type_mask: auto                  # auto: 1031 (vel + accel); ArduCopter < 4.1: 3527 (vel only)
-  ardupilot_hold_mode: brake       # brake | loiter, on shutdown
+  ardupilot_hold_mode: brake       # brake | loiter (loiter only with rc_present), on shutdown
+  rc_present: false                # an RC transmitter is bound (ArduCopter LOITER needs it)
 
 envelope:                          # last stage before the MAVLink write (docs/service.md)
   speed_mps: 0.0                   # horizontal speed bound; 0: law.velocity_max + |law.w_av|

@@ -91,6 +91,20 @@ class FleetConfig:
 
 
 @dataclass(frozen=True)
+class Heading:
+    """The heading sent in every setpoint (docs/service.md, "Heading"). ``hold`` (default): the
+    heading the vehicle has when the service engages it; ``fixed``: ``fixed_deg`` (from north,
+    clockwise); ``velocity``: face the commanded horizontal velocity when it is faster than
+    ``min_speed_mps`` (else keep the last heading). Every change of the heading sent is limited to
+    ``rate_dps``, from the heading at engage. ``none``: no yaw (the autopilot's own choice)."""
+
+    mode: Literal["hold", "fixed", "velocity", "none"] = "hold"
+    fixed_deg: float = 0.0
+    rate_dps: float = 30.0
+    min_speed_mps: float = 1.0
+
+
+@dataclass(frozen=True)
 class VehicleConfig:
     """One vehicle. ``origin_offset_m``: where its LOCAL_NED origin lies in the fleet frame
     (north, east, down); null: from its GPS_GLOBAL_ORIGIN / HOME_POSITION."""
@@ -101,6 +115,7 @@ class VehicleConfig:
     origin_offset_m: tuple[float, float, float] | None = None
     target_system: int = 0  # autopilot MAVLink sysid; 0: lock the first autopilot heard
     target_component: int = 0  # autopilot MAVLink compid; 0: the locked heartbeat's
+    heading: Heading = field(default_factory=Heading)
 
 
 @dataclass(frozen=True)
@@ -112,17 +127,25 @@ class Rates:
 
 @dataclass(frozen=True)
 class Timeouts:
-    """Every wait and staleness limit of the service [s], in one place (docs/service.md)."""
+    """Every wait and staleness limit of the service [s], in one place (docs/service.md).
 
-    heartbeat_s: float = 10.0  # wait for the autopilot's heartbeat
-    origin_s: float = 10.0  # wait for GPS_GLOBAL_ORIGIN / HOME_POSITION
+    The boot waits (origin, first sample, arm) fit a real autopilot's boot and GPS lock: real
+    ArduCopter SITL sets its EKF origin 20-28 s after boot and streams LOCAL_POSITION_NED from
+    41-45 s. Past its timeout a boot wait goes on while the autopilot makes progress (heartbeats,
+    and a change of SYS_STATUS / GPS / EKF state or a STATUSTEXT within ``progress_s``), never
+    longer than ``boot_max_s`` in all."""
+
+    heartbeat_s: float = 30.0  # wait for the autopilot's heartbeat
+    origin_s: float = 60.0  # wait for GPS_GLOBAL_ORIGIN / HOME_POSITION (requested)
     version_s: float = 1.5  # ArduPilot: wait for AUTOPILOT_VERSION (else velocity-only setpoints)
-    first_sample_s: float = 10.0  # wait for the first LOCAL_POSITION_NED
+    first_sample_s: float = 90.0  # wait for the first LOCAL_POSITION_NED
+    progress_s: float = 15.0  # a boot wait past its timeout goes on while progress is this recent
+    boot_max_s: float = 300.0  # a boot wait never lasts longer than this
     sample_s: float = 0.5  # no sample for this long: brake and report
     command_stale_s: float = 0.25  # streamer: command older than this -> brake setpoint
     engage_stream_s: float = 1.2  # stream this long before the mode switch (PX4 wants > 1 s)
     mode_ack_s: float = 3.0  # wait for the heartbeat to show the requested mode
-    arm_s: float = 15.0  # --arm-takeoff: keep sending ARM this long (an EKF may need a moment)
+    arm_s: float = 60.0  # --arm-takeoff: keep sending ARM this long (pre-arm checks, EKF)
     takeoff_s: float = 60.0  # --arm-takeoff: wait this long for the altitude band
     link_lost_s: float = 3.0  # no heartbeat for this long: report link lost
 
@@ -150,10 +173,14 @@ class Failsafe:
     """The autopilot's own action when our setpoints stop (docs/service.md, "Failsafe check").
     PX4: COM_OBL_RC_ACT read at setup; Return (3), Terminate (6) or Disarm (7) fly blind across
     the fleet: ``set_hold`` writes 5 (Hold), ``refuse`` ends the setup (exit 7), ``accept``
-    only warns. ArduPilot's GUID_TIMEOUT stops the vehicle (nothing to check)."""
+    only warns. ArduPilot: GUID_TIMEOUT stops the vehicle in GUIDED (read, for the margin);
+    FS_GCS_ENABLE's RTL / SmartRTL actions (1, 3, 4, 6) fly blind: ``set_hold`` writes 7
+    (Brake or Land). COM_OF_LOSS_T / GUID_TIMEOUT must leave ``min_margin_periods`` setpoint
+    periods of margin over the service's own brake path, else the setup warns."""
 
     offboard_loss: Literal["set_hold", "refuse", "accept"] = "set_hold"
     param_s: float = 3.0  # wait this long for a PARAM_VALUE
+    min_margin_periods: float = 3.0  # loss timeout - stale brake >= this many setpoint periods
 
 
 @dataclass(frozen=True)
@@ -205,8 +232,13 @@ class Records:
 
 @dataclass(frozen=True)
 class LinkOptions:
+    """``ardupilot_hold_mode: loiter`` only with ``rc_present: true``: ArduCopter's LOITER
+    takes its climb rate from the throttle stick, and with no RC (throttle at its minimum)
+    it descends to the ground. Without RC the hold is BRAKE (docs/service.md, "Hold modes")."""
+
     type_mask: Literal["auto", "vel_accel", "vel_only"] = "auto"
     ardupilot_hold_mode: Literal["brake", "loiter"] = "brake"
+    rc_present: bool = False  # an RC transmitter is bound and centred (LOITER allowed)
 
 
 @dataclass(frozen=True)
@@ -304,6 +336,9 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     "vehicles[].origin_offset_m[]": (-1e5, 1e5, False),
     "vehicles[].target_system": (0, 255, False),
     "vehicles[].target_component": (0, 255, False),
+    "vehicles[].heading.fixed_deg": (-360.0, 360.0, False),
+    "vehicles[].heading.rate_dps": (0.0, 360.0, True),
+    "vehicles[].heading.min_speed_mps": (0.0, 100.0, True),
     "rates.setpoint_hz": (0.0, 1000.0, True),
     "rates.heartbeat_hz": (0.0, 100.0, True),
     "rates.position_hz": (0.0, 1000.0, False),  # 0: law.control_rate_hz
@@ -311,6 +346,8 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     "timeouts.origin_s": (0.0, 3600.0, True),
     "timeouts.version_s": (0.0, 3600.0, True),
     "timeouts.first_sample_s": (0.0, 3600.0, True),
+    "timeouts.progress_s": (0.0, 3600.0, True),
+    "timeouts.boot_max_s": (0.0, 86400.0, True),
     "timeouts.sample_s": (0.0, 60.0, True),
     "timeouts.command_stale_s": (0.0, 60.0, True),
     "timeouts.engage_stream_s": (0.0, 60.0, True),
@@ -330,6 +367,7 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     "neighbours.max_speed_mps": (0.0, 1000.0, True),
     "neighbours.latency_s": (0.0, 10.0, True),
     "failsafe.param_s": (0.0, 60.0, True),
+    "failsafe.min_margin_periods": (0.0, 1000.0, False),
     "position_gate.speed_margin_mps": (0.0, 100.0, False),
     "position_gate.slack_m": (0.0, 1e4, False),
     "position_gate.unreliable_s": (0.0, 60.0, True),
@@ -487,6 +525,14 @@ def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
             marks.get("position_gate.unreliable_s", marks.get("timeouts.sample_s")),
         )
     _validate_zenoh(cfg, marks)
+    if cfg.link.ardupilot_hold_mode == "loiter" and not cfg.link.rc_present:
+        raise ConfigError(
+            "link.ardupilot_hold_mode",
+            "loiter",
+            "needs link.rc_present: true (ArduCopter LOITER without RC descends: its climb rate "
+            "is the throttle stick); use brake",
+            marks.get("link.ardupilot_hold_mode"),
+        )
     n = cfg.neighbours
     if not n.stale_s <= n.hold_s <= n.forget_s:
         raise ConfigError(

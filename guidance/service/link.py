@@ -10,8 +10,12 @@ the heartbeat and the control thread share one connection.
 Type masks (SET_POSITION_TARGET_LOCAL_NED): ``TYPE_MASK_VEL_ACCEL`` = 1031 (0x0407: ignore
 x, y, z position and yaw; use velocity, acceleration and yaw rate = 0) where the firmware takes
 it (PX4; ArduCopter >= 4.1); ``TYPE_MASK_VEL_ONLY`` = 3527 for ArduCopter < 4.1, which drops a
-velocity + acceleration setpoint silently. All three velocity axes are always present (PX4
-ignores a mask that leaves vy or vz out). Every MAVLink number here is pymavlink's name
+velocity + acceleration setpoint silently. With a heading (``with_yaw``, the streamer does it for
+every setpoint sent, docs/service.md "Heading") the yaw bit is cleared and the yaw-rate bit set:
+velocity + acceleration + yaw = 2055 (0x0807), velocity + yaw = 2503 (0x09C7). PX4's
+mavlink_receiver takes ``yaw`` unless YAW_IGNORE (0x400) and ``yaw_rate`` unless YAW_RATE_IGNORE
+(0x800); ArduCopter's GCS_Mavlink reads the same two bits (yaw absolute in MAV_FRAME_LOCAL_NED).
+All three velocity axes are always present (PX4 ignores a mask that leaves vy or vz out). Every MAVLink number here is pymavlink's name
 (``mavlink.MAV_CMD_...``, ``MAVLINK_MSG_ID_...``); the in-memory fake is ``guidance.testing``.
 """
 
@@ -56,6 +60,10 @@ TYPE_MASK_VEL_ONLY: int = (
     | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
     | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 )
+YAW_IGNORE: int = mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE  # 0x400
+YAW_RATE_IGNORE: int = mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE  # 0x800
+# velocity + acceleration + yaw (absolute), yaw rate ignored: 2055 (0x0807)
+TYPE_MASK_VEL_ACCEL_YAW: int = _IGNORE_POSITION | YAW_RATE_IGNORE
 
 
 class LinkError(GuidanceError, ConnectionError):
@@ -105,6 +113,23 @@ class Version:
 
 
 @dataclass(frozen=True)
+class Attitude:
+    """ATTITUDE: the vehicle's heading [rad, from north, clockwise: the LOCAL_NED yaw]."""
+
+    yaw_rad: float
+
+
+@dataclass(frozen=True)
+class Progress:
+    """The autopilot is still booting and getting on: one of SYS_STATUS's sensor health bits,
+    GPS_RAW_INT's fix type / satellite count, EKF_STATUS_REPORT's or ESTIMATOR_STATUS's flags, or
+    the HEARTBEAT's system status changed, or it said something (STATUSTEXT). ``what`` says
+    which, for the setup's wait log."""
+
+    what: str
+
+
+@dataclass(frozen=True)
 class CommandAck:
     command: int
     result: int
@@ -118,7 +143,9 @@ class ParamValue:
     value: float
 
 
-Event = PositionSample | Heartbeat | Origin | Version | CommandAck | ParamValue
+Event = (
+    PositionSample | Heartbeat | Origin | Version | CommandAck | ParamValue | Attitude | Progress
+)
 
 
 @dataclass(frozen=True)
@@ -128,9 +155,21 @@ class LocalSetpoint:
     vel_ned_mps: tuple[float, float, float]
     acc_ned_mps2: tuple[float, float, float]
     type_mask: int = TYPE_MASK_VEL_ACCEL
+    yaw_rad: float = 0.0  # heading [rad, LOCAL_NED]; used only without YAW_IGNORE in type_mask
 
     def finite(self) -> bool:
-        return all(math.isfinite(x) for x in (*self.vel_ned_mps, *self.acc_ned_mps2))
+        yaw = 0.0 if self.type_mask & YAW_IGNORE else self.yaw_rad
+        return all(math.isfinite(x) for x in (*self.vel_ned_mps, *self.acc_ned_mps2, yaw))
+
+
+def with_yaw(sp: LocalSetpoint, yaw_rad: float) -> LocalSetpoint:
+    """The same setpoint with an absolute heading: YAW_IGNORE cleared, YAW_RATE_IGNORE set
+    (1031 -> 2055, 3527 -> 2503). A non-finite yaw leaves the setpoint as it was."""
+    if not math.isfinite(yaw_rad):
+        return sp
+    yaw = math.remainder(yaw_rad, 2.0 * math.pi)
+    mask = (sp.type_mask & ~YAW_IGNORE) | YAW_RATE_IGNORE
+    return LocalSetpoint(sp.vel_ned_mps, sp.acc_ned_mps2, mask, yaw)
 
 
 # Zero velocity, velocity only: the firmware's own velocity loop stops the vehicle. (A zero
@@ -252,13 +291,16 @@ class MavlinkLink:
             "COMMAND_ACK": self._on_ack,
             "STATUSTEXT": self._on_statustext,
             "PARAM_VALUE": self._on_param_value,
+            "ATTITUDE": self._on_attitude,
+            "SYS_STATUS": self._on_sys_status,
+            "GPS_RAW_INT": self._on_gps_raw,
+            "EKF_STATUS_REPORT": self._on_ekf_status,
+            "ESTIMATOR_STATUS": self._on_estimator_status,
         }
+        self._progress: dict[str, tuple[int, ...]] = {}  # last value of each progress signal
         for ignored in (
-            "ATTITUDE",
             "ATTITUDE_QUATERNION",
-            "SYS_STATUS",
             "GLOBAL_POSITION_INT",
-            "GPS_RAW_INT",
             "VFR_HUD",
             "ALTITUDE",
             "EXTENDED_SYS_STATE",
@@ -493,6 +535,29 @@ class MavlinkLink:
                 self.url, src[0], src[1], int(msg.type), self.info.sysid, self.info.compid,
             )  # fmt: skip
 
+    def _changed(self, what: str, value: tuple[int, ...]) -> Event | None:
+        """A Progress event when a progress signal changed since its last message."""
+        old = self._progress.get(what)
+        self._progress[what] = value
+        return None if old == value else Progress(what)
+
+    def _on_attitude(self, msg: Any) -> Event | None:
+        return Attitude(float(msg.yaw))
+
+    def _on_sys_status(self, msg: Any) -> Event | None:
+        return self._changed("SYS_STATUS sensors", (int(msg.onboard_control_sensors_present),
+                             int(msg.onboard_control_sensors_enabled),
+                             int(msg.onboard_control_sensors_health)))  # fmt: skip
+
+    def _on_gps_raw(self, msg: Any) -> Event | None:
+        return self._changed("GPS fix", (int(msg.fix_type), int(msg.satellites_visible)))
+
+    def _on_ekf_status(self, msg: Any) -> Event | None:
+        return self._changed("EKF_STATUS_REPORT flags", (int(msg.flags),))
+
+    def _on_estimator_status(self, msg: Any) -> Event | None:
+        return self._changed("ESTIMATOR_STATUS flags", (int(msg.flags),))
+
     def _on_heartbeat(self, msg: Any) -> Event | None:
         return Heartbeat(
             autopilot_kind(msg.autopilot),
@@ -537,7 +602,7 @@ class MavlinkLink:
 
     def _on_statustext(self, msg: Any) -> Event | None:
         log.info("autopilot says: %s", msg.text)
-        return None
+        return Progress(f"STATUSTEXT {str(msg.text)[:60]!r}")
 
     # -- outbound -----------------------------------------------------------------------------
     def _send(self, fn: Callable[[Any], None]) -> None:
@@ -588,11 +653,12 @@ class MavlinkLink:
         t_ms = int((time.monotonic() - self._boot) * 1000.0) & 0xFFFFFFFF
         vn, ve, vd = sp.vel_ned_mps
         an, ae, ad = sp.acc_ned_mps2
+        yaw = 0.0 if sp.type_mask & YAW_IGNORE else sp.yaw_rad
 
         def send(mav: Any) -> None:
             msg = mav.set_position_target_local_ned_encode(
                 t_ms, ts, tc, mavlink.MAV_FRAME_LOCAL_NED, sp.type_mask,
-                0.0, 0.0, 0.0, vn, ve, vd, an, ae, ad, 0.0, 0.0,
+                0.0, 0.0, 0.0, vn, ve, vd, an, ae, ad, yaw, 0.0,
             )  # fmt: skip
             # the setpoint leaves our code here (pack + sendto follow, ~40 us): taken before the
             # write because sendto releases the GIL and re-taking it can wait for other threads

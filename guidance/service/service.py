@@ -33,6 +33,7 @@ from .config import ServiceConfig
 from .controller import Controller
 from .link import (
     BRAKE,
+    Attitude,
     CommandAck,
     Event,
     Heartbeat,
@@ -40,6 +41,7 @@ from .link import (
     Origin,
     ParamValue,
     PositionSample,
+    Progress,
     Version,
 )
 from .loop import TickLoop
@@ -172,6 +174,10 @@ class Service:
                 self.session.version = ev.triple
             elif isinstance(ev, ParamValue):
                 self.session.on_param(ev)
+            elif isinstance(ev, Attitude):
+                self.session.on_attitude(ev)
+            elif isinstance(ev, Progress):
+                self.session.on_progress(ev)
             elif isinstance(ev, CommandAck):
                 self.counters[f"ack:{ev.command}:{ev.result}"] += 1
         except (ValueError, ArithmeticError, GuidanceError) as exc:
@@ -306,11 +312,7 @@ class Service:
         self.streamer.start()
         mask = self.session.learn_vehicle()
         self.loop.first_sample = None
-        if not self.session.wait_retry(lambda: self.loop.first_sample is not None,
-                                       t.first_sample_s):  # fmt: skip
-            raise SetupError(
-                f"{self.link.url}: no LOCAL_POSITION_NED within {t.first_sample_s:g} s"
-            )
+        self.session.wait_first_sample(lambda: self.loop.first_sample is not None)
         self.loop.controller = Controller(
             self.law,
             self.goals.goal_m,

@@ -1,7 +1,10 @@
 """The autopilot session: what the service says to the autopilot and what it learns from it.
 
-Setup (heartbeat, streams, origin, version, type mask), engage (stream, then OFFBOARD / GUIDED),
-arm and take off, hold (a mode the firmware keeps without us), the pilot override, link health.
+Setup (heartbeat, streams, origin, version, type mask, failsafe parameters), engage (stream,
+then OFFBOARD / GUIDED), arm and take off, hold (a mode the firmware keeps without us), the
+pilot override, link health, the heading (``heading.HeadingKeeper``, sent in every setpoint).
+The boot waits (origin, first sample, armable) are ``wait_boot``: bounded, logged, and never
+given up while the autopilot is still making progress (docs/service.md, "Setup").
 It talks to the ``Link`` and drives the ``Streamer``; the control tick is elsewhere (``loop``).
 ``State`` is the service's state (docs/service.md, "States"); the ``flags`` of the status add
 what the state does not say (``waiting_for_arm``, ``engage_failed``, ``link_lost`` ...).
@@ -23,7 +26,17 @@ from pymavlink.dialects.v20 import common as mavlink
 from ..errors import GuidanceError
 from ..geo import origin_offset_ned
 from .config import ServiceConfig
-from .link import TYPE_MASK_VEL_ACCEL, TYPE_MASK_VEL_ONLY, Heartbeat, Link, Origin, ParamValue
+from .heading import HeadingKeeper
+from .link import (
+    TYPE_MASK_VEL_ACCEL,
+    TYPE_MASK_VEL_ONLY,
+    Attitude,
+    Heartbeat,
+    Link,
+    Origin,
+    ParamValue,
+    Progress,
+)
 from .modes import Autopilot, engage_mode, hold_mode, is_engaged, mode_name, same_mode
 from .streamer import Streamer
 
@@ -34,6 +47,13 @@ PARAM_RETRY_S = 0.5  # PARAM_REQUEST_READ re-sent this often until PARAM_VALUE c
 # PX4 COM_OBL_RC_ACT (offboard loss, no RC) values that fly blind across a fleet
 PX4_OBL_UNSAFE = {3: "Return", 6: "Terminate", 7: "Disarm"}
 PX4_OBL_HOLD = 5
+# ArduCopter FS_GCS_ENABLE (ground-station loss) values that fly blind: RTL, SmartRTL, DO_LAND_START
+APM_FS_GCS_UNSAFE = {1: "RTL", 2: "RTL or Continue", 3: "SmartRTL or RTL", 4: "SmartRTL or Land",
+                     6: "Auto DO_LAND_START or RTL"}  # fmt: skip
+APM_FS_GCS_BRAKE = 7  # Brake or Land
+BOOT_LOG_EVERY_S = 5.0  # a boot wait says what it waits for this often
+ATTITUDE_HZ = 10.0  # ATTITUDE requested at this rate (the heading at engage)
+AIRBORNE_M = 1.5  # armed and this high above the local origin: airborne, no take-off
 STALL_WITHIN_S = 5.0  # a stall that ended this recently explains a failsafe mode change
 MODE_TRIES = 3  # DO_SET_MODE sent this many times within timeouts.mode_ack_s
 
@@ -96,6 +116,12 @@ class AutopilotSession:
         self.origin: Origin | None = None
         self.offset_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.params: dict[str, float] = {}
+        self.heading = HeadingKeeper(self.vcfg.heading, clock)
+        streamer.heading = self.heading.yaw_for
+        self.last_progress_s = -math.inf  # the autopilot's latest sign of boot progress
+        self.progress_what = ""
+        self.system_status: int | None = None
+        self.loss_timeout_s: float | None = None  # COM_OF_LOSS_T / GUID_TIMEOUT, read at setup
 
     @property
     def active(self) -> bool:
@@ -109,6 +135,9 @@ class AutopilotSession:
         self.health.last_heartbeat_s = self.clock()
         self.flags.discard("link_lost")
         self.armed = hb.armed
+        if hb.system_status != self.system_status:
+            self.system_status = hb.system_status
+            self.on_progress(Progress(f"HEARTBEAT system_status {hb.system_status}"))
         old, self.mode = self.mode, hb.custom_mode
         if old != hb.custom_mode:
             log.info("%s mode %s%s", self.id, mode_name(self.autopilot, hb.custom_mode),
@@ -147,6 +176,13 @@ class AutopilotSession:
     def on_param(self, p: ParamValue) -> None:
         self.params[p.name] = p.value
 
+    def on_attitude(self, a: Attitude) -> None:
+        self.heading.on_attitude(a.yaw_rad)
+
+    def on_progress(self, p: Progress) -> None:
+        self.last_progress_s = self.clock()
+        self.progress_what = p.what
+
     def on_sample_seen(self) -> None:
         self.health.last_sample_s = self.clock()
         self.flags.discard("no_position")
@@ -181,6 +217,69 @@ class AutopilotSession:
                 self.request_streams()
         return cond()
 
+    def progressing(self) -> bool:
+        """The autopilot is alive (heartbeats) and got on with its boot within progress_s."""
+        now, t = self.clock(), self.cfg.timeouts
+        return (now - self.health.last_heartbeat_s <= t.link_lost_s
+                and now - self.last_progress_s <= t.progress_s)  # fmt: skip
+
+    def wait_boot(
+        self,
+        cond: Callable[[], bool],
+        what: str,
+        timeout_s: float,
+        retry: Callable[[], None] | None = None,
+    ) -> bool:
+        """Wait for cond, saying so, calling ``retry`` every RETRY_S (re-requests, ARM). Past
+        timeout_s the wait goes on while the autopilot makes progress (``progressing``), never
+        past ``timeouts.boot_max_s`` in all; False if it ended without cond."""
+        t = self.cfg.timeouts
+        start = self.clock()
+        deadline, hard = start + timeout_s, start + max(t.boot_max_s, timeout_s)
+        if cond():
+            return True
+        log.info("%s: waiting for %s (%g s, longer while the autopilot makes progress, at most "
+                 "%g s)", self.id, what, timeout_s, max(t.boot_max_s, timeout_s))  # fmt: skip
+        next_log = start + BOOT_LOG_EVERY_S
+        extended = False
+        while not cond() and not self.stop_event.is_set():
+            now = self.clock()
+            if now > deadline:
+                if now > hard or not self.progressing():
+                    break
+                if not extended:
+                    extended = True
+                    self.counters["boot_wait_extended"] += 1
+                    log.warning("%s: no %s after %g s, but the autopilot is still booting (%s): "
+                                "waiting on", self.id, what, timeout_s, self.progress_what)  # fmt: skip
+            if now >= next_log:
+                next_log = now + BOOT_LOG_EVERY_S
+                hb_age = now - self.health.last_heartbeat_s
+                log.info("%s: still waiting for %s: %.0f s; heartbeat %.1f s ago; last progress: "
+                         "%s %.0f s ago", self.id, what, now - start, hb_age,
+                         self.progress_what or "none", now - self.last_progress_s)  # fmt: skip
+            edge = deadline if now <= deadline else hard
+            self.wait(cond, min(RETRY_S, max(edge - now, 0.01)))
+            if retry is not None and not cond():
+                retry()
+        ok = cond()
+        if ok:
+            log.info("%s: %s after %.1f s", self.id, what, self.clock() - start)
+        return ok
+
+    def boot_failure(self, what: str, timeout_s: float) -> str:
+        """Why a boot wait gave up: '... within N s' and the autopilot's last progress."""
+        now = self.clock()
+        why = (f"the autopilot made no progress for {now - self.last_progress_s:.0f} s "
+               f"(last: {self.progress_what})" if self.progress_what else
+               "the autopilot reported no boot progress")  # fmt: skip
+        if now - self.health.last_heartbeat_s > self.cfg.timeouts.link_lost_s:
+            why = "its heartbeats stopped"
+        elif self.progressing():
+            why = (f"still booting at timeouts.boot_max_s = {self.cfg.timeouts.boot_max_s:g} s; "
+                   f"last progress: {self.progress_what}")  # fmt: skip
+        return f"{self.link.url}: no {what} within {timeout_s:g} s ({why})"
+
     def open(self) -> None:
         """Wait for the autopilot's heartbeat (LinkError naming the URL if none)."""
         info = self.link.open(self.cfg.timeouts.heartbeat_s, self.stop_event)
@@ -191,8 +290,10 @@ class AutopilotSession:
         self.link.set_message_interval(
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.cfg.position_hz
         )
+        self.link.set_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, ATTITUDE_HZ)
         self.link.request_message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
         if self.vcfg.origin_offset_m is None and self.origin is None:
+            # requested (MAV_CMD_REQUEST_MESSAGE 49): PX4 sends it only on request
             self.link.request_message(mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
             self.link.request_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION)
 
@@ -204,10 +305,12 @@ class AutopilotSession:
         if self.vcfg.origin_offset_m is not None:
             offset = self.vcfg.origin_offset_m
         else:
-            if not self.wait_retry(lambda: self.origin is not None, t.origin_s):
+            what = "GPS_GLOBAL_ORIGIN / HOME_POSITION"
+            if not self.wait_boot(lambda: self.origin is not None, f"the EKF origin ({what})",
+                                  t.origin_s, self.request_streams):  # fmt: skip
                 raise SetupError(
-                    f"{self.link.url}: no GPS_GLOBAL_ORIGIN / HOME_POSITION within {t.origin_s:g} s "
-                    f"(set vehicles[].origin_offset_m for {self.id} to fly without one)"
+                    f"{self.boot_failure(what, t.origin_s)}; set vehicles[].origin_offset_m for "
+                    f"{self.id} to fly without one"
                 )
             assert self.origin is not None
             offset = origin_offset_ned(self.origin.point, self.cfg.fleet.origin.point())
@@ -220,24 +323,91 @@ class AutopilotSession:
                  self.autopilot, self.version, *offset, mask)  # fmt: skip
         return mask
 
-    def read_param(self, name: str) -> float | None:
-        """PARAM_REQUEST_READ until PARAM_VALUE comes (``failsafe.param_s``); None if not."""
-        self.params.pop(name, None)
+    def wait_first_sample(self, cond: Callable[[], bool]) -> None:
+        """The first LOCAL_POSITION_NED (a booting ArduCopter streams it once its EKF has a
+        position: ~41-45 s on SITL); SetupError if it does not come."""
+        t = self.cfg.timeouts
+        if not self.wait_boot(cond, "the first LOCAL_POSITION_NED", t.first_sample_s,
+                              self.request_streams):  # fmt: skip
+            raise SetupError(self.boot_failure("LOCAL_POSITION_NED", t.first_sample_s))
+
+    def read_params(self, *names: str) -> dict[str, float]:
+        """PARAM_REQUEST_READ of each until its PARAM_VALUE comes, all within
+        ``failsafe.param_s``; the ones read."""
+        for name in names:
+            self.params.pop(name, None)
         deadline = self.clock() + self.cfg.failsafe.param_s
         while self.clock() < deadline and not self.stop_event.is_set():
-            self.link.request_param(name)
-            if self.wait(lambda: name in self.params, min(PARAM_RETRY_S, deadline - self.clock())):
+            missing = [n for n in names if n not in self.params]
+            if not missing:
                 break
-        return self.params.get(name)
+            for name in missing:
+                self.link.request_param(name)
+            self.wait(lambda: all(n in self.params for n in names),
+                      min(PARAM_RETRY_S, max(deadline - self.clock(), 0.0)))  # fmt: skip
+        return {n: self.params[n] for n in names if n in self.params}
+
+    def read_param(self, name: str) -> float | None:
+        return self.read_params(name).get(name)
+
+    def _set_blind_action(self, name: str, what: str, safe: int, safe_name: str) -> None:
+        """An action that flies blind across the fleet: set ``safe``, refuse or accept, per
+        ``failsafe.offboard_loss``."""
+        policy = self.cfg.failsafe.offboard_loss
+        if policy == "accept":
+            self.flags.add("failsafe_unsafe")
+            log.warning("%s: %s (failsafe.offboard_loss: accept)", self.id, what)
+            return
+        if policy == "refuse":
+            raise SetupError(f"{what}; set it to {safe} ({safe_name}) or "
+                             "failsafe.offboard_loss: set_hold")  # fmt: skip
+        self.params.pop(name, None)
+        self.link.set_param(name, safe, True)
+        if not self.wait(lambda: self.params.get(name) == safe, self.cfg.failsafe.param_s):
+            raise SetupError(f"{what}, and setting it to {safe} ({safe_name}) was not confirmed")
+        self.counters["failsafe_set_hold"] += 1
+        log.warning("%s: %s: set to %d (%s)", self.id, what, safe, safe_name)
+
+    def check_margin(self, name: str, loss_s: float) -> None:
+        """The autopilot's setpoint-loss timeout against the service's own brake path: a stalled
+        compute is braked after command_stale_s (+ one streamer period); the margin left before
+        the autopilot's own failsafe is logged, and warned about (flag ``failsafe_margin_small``)
+        when it is below ``failsafe.min_margin_periods`` setpoint periods."""
+        period = 1.0 / self.cfg.rates.setpoint_hz
+        own = self.cfg.timeouts.command_stale_s + period
+        margin = loss_s - own
+        self.loss_timeout_s = loss_s
+        periods = margin / period
+        if periods < self.cfg.failsafe.min_margin_periods:
+            self.flags.add("failsafe_margin_small")
+            log.warning("%s: %s = %g s leaves %.2f s (%.1f setpoint periods) after our own "
+                        "stale-command brake (%.2f s): a short stall hands the vehicle to the "
+                        "autopilot's failsafe; raise %s or rates.setpoint_hz", self.id, name,
+                        loss_s, margin, periods, own, name)  # fmt: skip
+        else:
+            log.info("%s: setpoint loss -> autopilot failsafe after %s = %g s; our stale-command "
+                     "brake after %.2f s: margin %.2f s (%.1f setpoint periods)", self.id, name,
+                     loss_s, own, margin, periods)  # fmt: skip
 
     def check_failsafe(self) -> None:
-        """PX4: what does the vehicle do when our setpoints stop? Return / Terminate / Disarm
-        fly blind across the fleet: set Hold, or refuse, per ``failsafe.offboard_loss``."""
-        policy = self.cfg.failsafe.offboard_loss
+        """What does the vehicle do when our setpoints stop? PX4: COM_OF_LOSS_T, then
+        COM_OBL_RC_ACT (no RC); Return / Terminate / Disarm fly blind across the fleet.
+        ArduPilot: GUID_TIMEOUT stops it in GUIDED; FS_GCS_ENABLE's RTL-like actions fly blind.
+        Set a safe action, or refuse, per ``failsafe.offboard_loss``; the loss timeout sizes the
+        margin (``check_margin``)."""
+        if self.autopilot == "ardupilot":
+            self.check_failsafe_ardupilot()
+            return
         if self.autopilot != "px4":
             return
         name = "COM_OBL_RC_ACT"
-        value = self.read_param(name)
+        got = self.read_params(name, "COM_OF_LOSS_T")
+        if "COM_OF_LOSS_T" in got:
+            self.check_margin("COM_OF_LOSS_T", got["COM_OF_LOSS_T"])
+        else:
+            log.warning("%s: COM_OF_LOSS_T not read within %g s: the offboard-loss timeout is "
+                        "unknown", self.id, self.cfg.failsafe.param_s)  # fmt: skip
+        value = got.get(name)
         if value is None:
             self.flags.add("failsafe_unknown")
             log.warning("%s: %s not read within %g s: the offboard-loss action is unknown",
@@ -249,19 +419,27 @@ class AutopilotSession:
             return
         what = (f"{name} = {act} ({PX4_OBL_UNSAFE[act]}): on offboard loss the vehicle would "
                 "fly blind across the fleet")  # fmt: skip
-        if policy == "accept":
-            self.flags.add("failsafe_unsafe")
-            log.warning("%s: %s (failsafe.offboard_loss: accept)", self.id, what)
+        self._set_blind_action(name, what, PX4_OBL_HOLD, "Hold")
+
+    def check_failsafe_ardupilot(self) -> None:
+        got = self.read_params("GUID_TIMEOUT", "FS_GCS_ENABLE")
+        if "GUID_TIMEOUT" in got:
+            self.check_margin("GUID_TIMEOUT", got["GUID_TIMEOUT"])
+        if "FS_GCS_ENABLE" not in got:
+            self.flags.add("failsafe_unknown")
+            log.warning("%s: %s not read within %g s: the guided-loss / GCS-loss actions are "
+                        "unknown", self.id, ", ".join(n for n in ("GUID_TIMEOUT", "FS_GCS_ENABLE")
+                                                      if n not in got),
+                        self.cfg.failsafe.param_s)  # fmt: skip
             return
-        if policy == "refuse":
-            raise SetupError(f"{what}; set it to {PX4_OBL_HOLD} (Hold) or "
-                             "failsafe.offboard_loss: set_hold")  # fmt: skip
-        self.params.pop(name, None)
-        self.link.set_param(name, PX4_OBL_HOLD, True)
-        if not self.wait(lambda: self.params.get(name) == PX4_OBL_HOLD, self.cfg.failsafe.param_s):
-            raise SetupError(f"{what}, and setting it to {PX4_OBL_HOLD} (Hold) was not confirmed")
-        self.counters["failsafe_set_hold"] += 1
-        log.warning("%s: %s: set to %d (Hold)", self.id, what, PX4_OBL_HOLD)
+        act = int(got["FS_GCS_ENABLE"])
+        if act not in APM_FS_GCS_UNSAFE:
+            log.info("%s: GCS loss -> FS_GCS_ENABLE = %d; guided loss: GUID_TIMEOUT stops the "
+                     "vehicle", self.id, act)  # fmt: skip
+            return
+        what = (f"FS_GCS_ENABLE = {act} ({APM_FS_GCS_UNSAFE[act]}): on ground-station loss the "
+                "vehicle would fly blind across the fleet")  # fmt: skip
+        self._set_blind_action("FS_GCS_ENABLE", what, APM_FS_GCS_BRAKE, "Brake or Land")
 
     def type_mask(self) -> int:
         choice = self.cfg.link.type_mask
@@ -304,6 +482,15 @@ class AutopilotSession:
             return False
         t = self.cfg.timeouts
         self.flags.discard("waiting_for_arm")
+        yaw = self.heading.engage()
+        if math.isfinite(yaw):
+            self.flags.discard("heading_unknown")
+            log.info("%s: heading %s: %.1f deg at engage", self.id, self.vcfg.heading.mode,
+                     math.degrees(yaw))  # fmt: skip
+        elif self.vcfg.heading.mode != "none":
+            self.flags.add("heading_unknown")
+            log.warning("%s: no ATTITUDE: setpoints without yaw (heading %s not applied)",
+                        self.id, self.vcfg.heading.mode)  # fmt: skip
         self.streamer.resume()
         self.wait(
             lambda: self.streamer.streamed_for_s() >= t.engage_stream_s,
@@ -326,12 +513,21 @@ class AutopilotSession:
         ``down_m()``: the latest measured down [m, fleet frame], None before the first tick."""
         t = self.cfg.timeouts
         alt_local = -(-self.vcfg.altitude_m - self.offset_ned_m[2])  # above the local origin
+        d = down_m()
+        height = math.nan if d is None else -(d - self.offset_ned_m[2])  # above the local origin
+        if self.armed and height > AIRBORNE_M:
+            # a restart in flight: PX4 refuses NAV_TAKEOFF ("Already higher than takeoff
+            # altitude"), ArduCopter refuses it airborne; engaging brings it to the band
+            self.counters["takeoff_skipped"] += 1
+            log.info("%s: already airborne (armed, %.1f m above the local origin): take-off "
+                     "skipped", self.id, height)  # fmt: skip
+            return True
         if self.autopilot == "ardupilot":
             self.request_mode(engage_mode("ardupilot"), "GUIDED")  # takeoff needs GUIDED
-        deadline = self.clock() + t.arm_s  # an EKF may need a moment before it is armable
-        while not self.armed and self.clock() < deadline and not self.stop_event.is_set():
-            self.link.arm()
-            self.wait(lambda: self.armed, RETRY_S)
+        # pre-arm checks (EKF, GPS) may need a while on a booting autopilot: a boot wait
+        self.link.arm()
+        self.wait_boot(lambda: self.armed, "the vehicle to arm (pre-arm checks)", t.arm_s,
+                       self.link.arm)  # fmt: skip
         if not self.armed:
             log.error("%s: the vehicle did not arm", self.id)
             self.flags.add("arm_failed")

@@ -11,6 +11,8 @@ goes on): that is how the service stops commanding.
 Every setpoint, the law's, a re-send or the brake, goes through ``envelope.clamp`` in ``_send``,
 just before the write: a clamp that acts is counted (``envelope_counters``, ``envelope.<name>`` in
 the status) and the latest send's clamps are ``last_clamps`` (status flag ``setpoint_clamped``).
+After the clamp, ``heading`` (the session's ``HeadingKeeper.yaw_for``) puts the vehicle's heading
+into every setpoint sent, the brake too (``link.with_yaw``; docs/service.md, "Heading").
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from collections import Counter
 from collections.abc import Callable
 
 from .envelope import Limits, clamp
-from .link import BRAKE, Link, LinkError, LocalSetpoint
+from .link import BRAKE, Link, LinkError, LocalSetpoint, with_yaw
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +64,8 @@ class Streamer:
         self.last_stall: tuple[float, float] = (0.0, 0.0)  # (start, end) of the last long pause
         self.on_fault = on_fault  # an unexpected exception in the thread (a bug) goes here
         self.streaming_since: float | None = None
+        # the heading for a setpoint [rad, NaN: none], set by the session (heading.HeadingKeeper)
+        self.heading: Callable[[LocalSetpoint], float] | None = None
 
     @property
     def streaming(self) -> bool:
@@ -126,6 +130,8 @@ class Streamer:
             self.envelope_counters[name] += 1
         if acted and self.envelope_counters[acted[0]] == 1:  # first time each: say so once
             log.warning("setpoint clamped by the envelope (%s): sent %s", ", ".join(acted), sp)
+        if self.heading is not None:
+            sp = with_yaw(sp, self.heading(sp))
         try:
             self.link.send_setpoint(sp)
         except (LinkError, ValueError) as exc:

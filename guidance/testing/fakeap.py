@@ -54,7 +54,9 @@ class MiniAutopilot:
             url, source_system=sysid, source_component=1, autoreconnect=False
         )
         self.mav = self.conn.mav
-        self.params: dict[str, int] = {"COM_OBL_RC_ACT": 5}  # Hold
+        self.params: dict[str, int] = {"COM_OBL_RC_ACT": 5, "FS_GCS_ENABLE": 0}  # Hold; none
+        # REAL32 parameters: the offboard / guided loss timeouts
+        self.float_params: dict[str, float] = {"COM_OF_LOSS_T": 1.0, "GUID_TIMEOUT": 3.0}
         self.autopilot = autopilot
         self.origin = origin
         self.pos = list(pos_ned_m)
@@ -139,6 +141,9 @@ class MiniAutopilot:
             if name in self.params:
                 wire = struct.unpack("<f", struct.pack("<i", self.params[name]))[0]
                 self.mav.param_value_send(name.encode(), wire, mavlink.MAV_PARAM_TYPE_INT32, 1, 0)
+            elif name in self.float_params:
+                self.mav.param_value_send(name.encode(), self.float_params[name],
+                                          mavlink.MAV_PARAM_TYPE_REAL32, 1, 0)  # fmt: skip
         elif t == "SET_POSITION_TARGET_LOCAL_NED":
             now = time.monotonic()
             self.sp, self.sp_t = msg, now

@@ -32,7 +32,9 @@ class FakeLink:
         self.tx_t = 0.0
         self._lock = threading.Lock()
         self.on_send: Callable[[str, Any], None] | None = None
-        self.params: dict[str, float] = {"COM_OBL_RC_ACT": 5.0}  # PX4 offboard loss: Hold
+        # offboard loss: PX4 Hold after 1 s; ArduPilot GUIDED stops after 3 s, no GCS failsafe
+        self.params: dict[str, float] = {"COM_OBL_RC_ACT": 5.0, "COM_OF_LOSS_T": 1.0,
+                                         "GUID_TIMEOUT": 3.0, "FS_GCS_ENABLE": 0.0}  # fmt: skip
 
     def open(self, timeout_s: float, cancel: threading.Event | None = None) -> AutopilotInfo:
         if self.no_heartbeat:
