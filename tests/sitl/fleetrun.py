@@ -36,6 +36,7 @@ from .harness import (
     ring,
     wait_until,
     write_figures,
+    yaw_at,
 )
 
 # PX4 arrivals judged by the SIH truth (test_px4.py, test_mixed.py; docs/sitl.md defect 5)
@@ -160,7 +161,10 @@ def fleet_run(
             if run.state["all_engaged"]:
                 t0 = min(svc.engaged_wall_s.values())
                 goals = {v.vid: v.goal_m for v in vehicles}
-                run.legs["crossing"] = fly_leg(fleet, svc, Leg("crossing", goals, t0), LAW, 150.0)
+                run.state["engage_yaw"] = {vid: yaw_at(fleet.vehicles[vid].t, t)
+                                           for vid, t in svc.engaged_wall_s.items()}  # fmt: skip
+                leg = Leg("crossing", goals, t0, ref_wall_s=dict(svc.engaged_wall_s))
+                run.legs["crossing"] = fly_leg(fleet, svc, leg, LAW, 150.0)
             yield run
         finally:
             try:
@@ -213,7 +217,8 @@ def kill_restart(run: Run, victim: str, failsafe_modes: set[int], after: str) ->
     """Goals rotated 60 deg about the fleet origin from where the vehicles are (not the victim's
     config goal, and not its home: its RTL does not park on a neighbour's goal), set with fts-goal; the
     victim's service is SIGKILLed while its vehicle flies > 2 m/s, the autopilot's own failsafe
-    takes over, and a new service (no --arm-takeoff: the vehicle is airborne) rejoins; the
+    takes over, and a new service rejoins, started with --arm-takeoff as after the first start
+    (airborne, it skips the take-off: issue 13 deliverable 6); the
     runtime goal is sent again (a restarted service starts from the config goal, issue 13)."""
     run.leg(after)
     goals = {vid: rotate(run.legs[after].goals[vid], 60.0) for vid in run.ids}
@@ -234,8 +239,10 @@ def kill_restart(run: Run, victim: str, failsafe_modes: set[int], after: str) ->
     # rejoin while the failsafe moves the vehicle (PX4 RTL flies home after its climb); an
     # ArduCopter GUID_TIMEOUT stops it, so this wait ends without motion there
     run.state["moving_at_restart"] = wait_until(lambda: truth.speed_mps(0.5) > 2.0, 25.0)
-    run.svc.spawn(victim, arm_takeoff=False)
+    run.svc.spawn(victim, arm_takeoff=True)  # airborne: the take-off is skipped (issue 13 6c)
     assert wait_until(lambda: bool(run.svc.status(victim).get("active")), 60.0), run.debug()
+    run.state.setdefault("engage_yaw", {})[victim] = yaw_at(truth, time.time())
+    run.state["takeoff_skipped"] = "take-off skipped" in run.svc.log_text(victim)
     st = run.svc.status(victim)
     run.state["restarted_goal"] = st.get("goal")
     run.state["runtime_goal"] = {"north_m": goals[victim][0], "east_m": goals[victim][1]}
@@ -262,16 +269,18 @@ def ctrl_c_hold(run: Run) -> dict[str, Any]:
     for vid in run.ids:
         v = run.v(vid)
         in_hold = wait_until(lambda v=v: (v.t.mode() or (0, False))[0] == v.hold_mode, 10.0)
-        drift, yaw = hold_drift(v.t, t0, 100)
+        yaw_ref = run.state.get("engage_yaw", {}).get(vid, math.nan)
+        drift, yaw, err = hold_drift(v.t, t0, 100, yaw_ref)
         out["vehicles"][vid] = {"hold_mode": in_hold, "mode": v.t.mode(),
-                                "drift_m": round(drift, 2), "heading_change_deg": round(yaw, 1)}  # fmt: skip
+                                "drift_m": round(drift, 2), "heading_change_deg": round(yaw, 1),
+                                "heading_error_deg": round(err, 1)}  # fmt: skip
     write_figures("ctrl_c_hold", out)
     run.state["hold"] = out
     return out
 
 
 def max_heading(leg: Leg) -> float:
-    return max(v["heading_drift_deg"] for v in leg.figures["vehicles"].values())
+    return float(max(v["heading_drift_deg"] for v in leg.figures["vehicles"].values()))
 
 
 def arrivals(leg: Leg) -> dict[str, float]:

@@ -362,10 +362,11 @@ class SitlFleet:
 
 # ------------------------------------------------------------------------------ services
 
-# Timeouts the services get on top of the config (docs/service.md `timeouts`): ArduCopter SITL
-# sets its EKF origin ~20-28 s after boot and streams LOCAL_POSITION_NED from ~41-45 s; the
-# defaults (10 s each) fit only fts-sim (issue 13, the boot-timeout defect).
-BOOT_TIMEOUTS = ("timeouts.origin_s=90", "timeouts.first_sample_s=90", "timeouts.heartbeat_s=30")
+# Timeouts the services get on top of the config (docs/service.md `timeouts`): none. ArduCopter
+# SITL sets its EKF origin ~20-28 s after boot and streams LOCAL_POSITION_NED from ~41-45 s; the
+# defaults (origin 60 s, first sample 90 s, longer while the autopilot makes progress) fit it
+# (issue 13 deliverable 2; they were 10 s each, which fit only fts-sim).
+BOOT_TIMEOUTS: tuple[str, ...] = ()
 
 
 def fleet_config(name: str, vehicles: Sequence[Vehicle], law: dict[str, Any]) -> dict[str, Any]:
@@ -491,6 +492,8 @@ class Leg:
     name: str
     goals: dict[str, tuple[float, float]]
     t0: float  # wall time: every service active (engaged) or the new goal set
+    # per vehicle: the wall time its service engaged, if after t0 (its heading is held from then)
+    ref_wall_s: dict[str, float] = field(default_factory=dict)
     t1: float = math.nan  # every vehicle settled at its goal (or the wait ended)
     settled: bool = False
     figures: dict[str, Any] = field(default_factory=dict)
@@ -552,7 +555,7 @@ def analyse(fleet: SitlFleet, leg: Leg, law: dict[str, Any]) -> dict[str, Any]:
             k = len(inside) - int(np.argmin(inside[::-1])) if not inside.all() else 0
             arrival = float(grid[k] - leg.t0)
         yaw = tr[:, 3]
-        k0 = int(np.searchsorted(tr[:, 0], leg.t0))
+        k0 = int(np.searchsorted(tr[:, 0], max(leg.t0, leg.ref_wall_s.get(vid, leg.t0))))
         yaw0 = float(yaw[min(k0, len(yaw) - 1)])
         per[vid] = {
             "goal_error_m": round(float(dist[-1]), 3),
@@ -634,15 +637,29 @@ def rejoin_step(rec_path: Path, truth: Truth, accel_max: float) -> dict[str, flo
     }
 
 
-def hold_drift(truth: Truth, t0: float, n_samples: int) -> tuple[float, float]:
+def hold_drift(
+    truth: Truth, t0: float, n_samples: int, yaw_ref: float = math.nan
+) -> tuple[float, float, float]:
     """Wait for n_samples truth samples after t0 (data, not a fixed sleep); (max distance from
-    the position at t0 [m], max heading change [deg])."""
+    the position at t0 [m], max heading change [deg], max heading error against ``yaw_ref``
+    (the heading at engage) [deg], NaN without one)."""
     wait_until(lambda: len(truth.track(t0)) >= n_samples, 3.0 * n_samples / 10.0, 0.2)
     tr = truth.track(t0)
     if len(tr) < 2:
-        return math.inf, math.inf
+        return math.inf, math.inf, math.inf
     d = float(np.max(np.hypot(*(tr[:, 1:3] - tr[0, 1:3]).T)))
-    return d, float(np.degrees(np.max(np.abs(wrap(tr[:, 3] - tr[0, 3])))))
+    err = math.nan
+    if math.isfinite(yaw_ref):
+        err = float(np.degrees(np.max(np.abs(wrap(tr[:, 3] - yaw_ref)))))
+    return d, float(np.degrees(np.max(np.abs(wrap(tr[:, 3] - tr[0, 3]))))), err
+
+
+def yaw_at(truth: Truth, t: float) -> float:
+    """The truth heading [rad] nearest wall time t (NaN if none within 0.5 s)."""
+    tr = truth.track(t - 0.5, t + 0.5)
+    if len(tr) == 0:
+        return math.nan
+    return float(tr[int(np.argmin(np.abs(tr[:, 0] - t))), 3])
 
 
 def ring(n: int, radius_m: float, phase_deg: float = 0.0) -> list[tuple[float, float]]:

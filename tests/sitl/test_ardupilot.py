@@ -39,10 +39,11 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Run]:
         yield r
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: with the default timeouts (10 s) a service "
-                   "exits 7 (SETUP_FAILED) on a booting ArduCopter (origin ~20-28 s, LOCAL_POSITION_NED ~41-45 s)")  # fmt: skip
 def test_ardupilot_cold_boot_with_default_timeouts(run: Run) -> None:
+    """With the default timeouts a service waits for a booting ArduCopter (origin ~20-28 s,
+    LOCAL_POSITION_NED ~41-45 s after boot) and never exits (it did: exit 7 twice, issue 13)."""
     assert run.state["default_timeout_exits"] == {}, run.state["default_timeout_exits"]
+    assert run.state["all_engaged"], run.debug()
 
 
 def test_ardupilot_crossing_from_cold_boot(run: Run) -> None:
@@ -74,9 +75,9 @@ def test_ardupilot_crossing_no_overshoot(run: Run) -> None:
     assert max(o.values()) <= 0.5, o
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: heading not held (yaw NaN + yaw rate 0 in "
-                   "every setpoint)")  # fmt: skip
 def test_ardupilot_heading_held_through_crossing(run: Run) -> None:
+    """heading: hold (the default): the heading at engage, in every setpoint (type_mask 2055);
+    by SIMSTATE yaw, from each vehicle's engage to its arrival."""
     assert max_heading(run.leg("crossing")) <= 5.0, run.leg("crossing").figures
 
 
@@ -107,6 +108,12 @@ def test_ardupilot_rejoin_without_setpoint_step(run: Run) -> None:
     assert rj["max_step_over_limit"] <= 1.1, rj
 
 
+def test_ardupilot_restart_with_arm_takeoff_while_airborne_skips_the_takeoff(run: Run) -> None:
+    if "takeoff_skipped" not in run.state:
+        pytest.skip("the kill/restart leg did not run")
+    assert run.state["takeoff_skipped"], run.debug()
+
+
 def test_ardupilot_ctrl_c_hands_over_to_brake(run: Run) -> None:
     run.leg("crossing")
     out = ctrl_c_hold(run)
@@ -114,3 +121,12 @@ def test_ardupilot_ctrl_c_hands_over_to_brake(run: Run) -> None:
     for vid, v in out["vehicles"].items():
         assert v["hold_mode"], (vid, v, run.debug())
         assert v["drift_m"] < 1.5, (vid, v)
+
+
+def test_ardupilot_heading_held_into_brake(run: Run) -> None:
+    """Into BRAKE (the hold without RC): the heading stays within 5 deg of the heading at
+    engage, by SIMSTATE yaw over ~5 s after the hand-over."""
+    if "hold" not in run.state:
+        pytest.skip("the hold test did not run")
+    errs = {vid: v["heading_error_deg"] for vid, v in run.state["hold"]["vehicles"].items()}
+    assert max(errs.values()) <= 5.0, errs

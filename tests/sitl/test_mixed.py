@@ -21,6 +21,7 @@ from .fleetrun import (
     ctrl_c_hold,
     figures,
     fleet_run,
+    max_heading,
 )
 from .harness import write_figures
 
@@ -50,6 +51,10 @@ def test_mixed_fleet_crossing_is_safe(run: Run) -> None:
 def test_mixed_fleet_arrivals_within_Delta_e(run: Run) -> None:
     errs = arrivals(run.leg("crossing"))
     assert max(errs.values()) <= LAW["Delta_e"], errs
+
+
+def test_mixed_fleet_heading_held_on_both_autopilots(run: Run) -> None:
+    assert max_heading(run.leg("crossing")) <= 5.0, run.leg("crossing").figures
 
 
 def test_mixed_fleet_ctrl_c_holds_each_in_its_mode(run: Run) -> None:

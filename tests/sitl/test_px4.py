@@ -59,9 +59,8 @@ def test_px4_crossing_no_overshoot(run: Run) -> None:
     assert max(o.values()) <= 0.5, o
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: heading not held (yaw NaN + yaw rate 0 in "
-                   "every setpoint)")  # fmt: skip
 def test_px4_heading_held_through_crossing(run: Run) -> None:
+    """heading: hold (the default), in every setpoint (type_mask 2055); by SIH truth."""
     assert max_heading(run.leg("crossing")) <= 5.0, run.leg("crossing").figures
 
 
@@ -112,6 +111,14 @@ def test_px4_restart_resumes_runtime_goal(run: Run) -> None:
     assert run.state["restarted_goal"] == run.state["runtime_goal"], run.state
 
 
+def test_px4_restart_with_arm_takeoff_while_airborne_skips_the_takeoff(run: Run) -> None:
+    """PX4 refuses NAV_TAKEOFF when higher ("Already higher than takeoff altitude"): the
+    restarted service skips it instead of waiting takeoff_s."""
+    if "takeoff_skipped" not in run.state:
+        pytest.skip("the kill/restart leg did not run")
+    assert run.state["takeoff_skipped"], run.debug()
+
+
 def test_px4_ctrl_c_hands_over_to_loiter(run: Run) -> None:
     run.leg("crossing")
     out = ctrl_c_hold(run)
@@ -122,9 +129,12 @@ def test_px4_ctrl_c_hands_over_to_loiter(run: Run) -> None:
 
 
 def test_px4_heading_held_into_loiter(run: Run) -> None:
-    """The issue saw PX4 re-yaw on entering AUTO.LOITER; measured here over ~4 s of truth
-    after the hand-over: 0.3-0.5 deg (with no yaw in the setpoints PX4 keeps the yaw it has)."""
+    """The issue saw PX4 re-yaw on entering AUTO.LOITER: over ~4 s of truth after the
+    hand-over the heading stays within 5 deg of the heading at engage (AUTO.LOITER keeps the
+    yaw it is entered with, and the setpoints held it)."""
     if "hold" not in run.state:
         pytest.skip("the hold test did not run")
     yaws = {vid: v["heading_change_deg"] for vid, v in run.state["hold"]["vehicles"].items()}
     assert max(yaws.values()) <= 5.0, yaws
+    errs = {vid: v["heading_error_deg"] for vid, v in run.state["hold"]["vehicles"].items()}
+    assert max(errs.values()) <= 5.0, errs
