@@ -53,6 +53,8 @@ APM_FS_GCS_UNSAFE = {1: "RTL", 2: "RTL or Continue", 3: "SmartRTL or RTL", 4: "S
 APM_FS_GCS_BRAKE = 7  # Brake or Land
 BOOT_LOG_EVERY_S = 5.0  # a boot wait says what it waits for this often
 ATTITUDE_HZ = 10.0  # ATTITUDE requested at this rate (the heading at engage)
+PROGRESS_HZ = 2.0  # EKF_STATUS_REPORT / ESTIMATOR_STATUS requested at this rate during setup
+EKF_STATUS_REPORT_ID = 193  # ardupilotmega dialect (not in common)
 AIRBORNE_M = 1.5  # armed and this high above the local origin: airborne, no take-off
 STALL_WITHIN_S = 5.0  # a stall that ended this recently explains a failsafe mode change
 MODE_TRIES = 3  # DO_SET_MODE sent this many times within timeouts.mode_ack_s
@@ -291,6 +293,10 @@ class AutopilotSession:
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.cfg.position_hz
         )
         self.link.set_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, ATTITUDE_HZ)
+        if self.state is State.SETUP:  # the estimator's flags: the boot waits' progress signal
+            ekf = (EKF_STATUS_REPORT_ID if self.autopilot == "ardupilot"
+                   else mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS)  # fmt: skip
+            self.link.set_message_interval(ekf, PROGRESS_HZ)
         self.link.request_message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
         if self.vcfg.origin_offset_m is None and self.origin is None:
             # requested (MAV_CMD_REQUEST_MESSAGE 49): PX4 sends it only on request
