@@ -519,6 +519,8 @@ class AutopilotSession:
         ``down_m()``: the latest measured down [m, fleet frame], None before the first tick."""
         t = self.cfg.timeouts
         alt_local = -(-self.vcfg.altitude_m - self.offset_ned_m[2])  # above the local origin
+        # the first control tick gives the measured height (right after setup there may be none)
+        self.wait(lambda: down_m() is not None, max(1.0, 4.0 * t.sample_s))
         d = down_m()
         height = math.nan if d is None else -(d - self.offset_ned_m[2])  # above the local origin
         if self.armed and height > AIRBORNE_M:

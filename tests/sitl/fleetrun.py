@@ -269,18 +269,19 @@ def ctrl_c_hold(run: Run) -> dict[str, Any]:
     for vid in run.ids:
         v = run.v(vid)
         in_hold = wait_until(lambda v=v: (v.t.mode() or (0, False))[0] == v.hold_mode, 10.0)
-        yaw_ref = run.state.get("engage_yaw", {}).get(vid, math.nan)
-        drift, yaw, err = hold_drift(v.t, t0, 100, yaw_ref)
+        yaw_ref = run.state.get("engage_yaw", {}).get(vid, (math.nan, math.nan))
         out["vehicles"][vid] = {"hold_mode": in_hold, "mode": v.t.mode(),
-                                "drift_m": round(drift, 2), "heading_change_deg": round(yaw, 1),
-                                "heading_error_deg": round(err, 1)}  # fmt: skip
+                                **hold_drift(v.t, t0, 100, yaw_ref)}  # fmt: skip
     write_figures("ctrl_c_hold", out)
     run.state["hold"] = out
     return out
 
 
 def max_heading(leg: Leg) -> float:
-    return float(max(v["heading_drift_deg"] for v in leg.figures["vehicles"].values()))
+    """The largest heading error of the leg by truth, less the autopilot's own yaw-estimate
+    error at that instant (``heading_control_error_deg``; the raw truth figure is
+    ``heading_drift_deg``, the estimator's ``ekf_yaw_error_deg``)."""
+    return float(max(v["heading_control_error_deg"] for v in leg.figures["vehicles"].values()))
 
 
 def arrivals(leg: Leg) -> dict[str, float]:

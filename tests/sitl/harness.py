@@ -9,7 +9,9 @@
 - ``Truth``: the autopilot's own state on a second link, never the service's estimate. PX4 SIH:
   HIL_STATE_QUATERNION (25 Hz, the simulator's ground truth) on its display link UDP 19410+i.
   ArduCopter: SIMSTATE (the SITL physics' position and attitude) on SERIAL1, TCP 5762+10i,
-  requested at 20 Hz. Both links also carry the autopilot's HEARTBEAT (mode, armed).
+  requested at 20 Hz. Both links also carry the autopilot's HEARTBEAT (mode, armed) and, on
+  request, ATTITUDE: the autopilot's own heading estimate, kept beside the truth so that a
+  heading figure can be split into the control error and the estimator's (EKF) yaw error.
 - ``Services``: a Zenoh router in this process (explicit loopback endpoint, multicast scouting
   off) and one real ``fts-guidance`` process per vehicle connected to it.
 - ``analyse``: separation, goal error, overshoot, heading and arrival time from the truth.
@@ -124,6 +126,7 @@ class Sample:
     lon_deg: float
     alt_m: float
     yaw_rad: float
+    est_yaw_rad: float = math.nan  # the autopilot's latest ATTITUDE.yaw (its own estimate)
 
 
 class Truth(threading.Thread):
@@ -139,6 +142,7 @@ class Truth(threading.Thread):
         self.lock = threading.Lock()
         self.halt = threading.Event()
         self.error: str | None = None
+        self.est_yaw_rad = math.nan
 
     @property
     def url(self) -> str:
@@ -175,14 +179,14 @@ class Truth(threading.Thread):
                 now = time.monotonic()
                 with self.lock:
                     last_sample = self.samples[-1].wall_s if self.samples else -math.inf
-                if (
-                    self.kind == "ardupilot"
-                    and now - last_req > 2.0
-                    and time.time() - last_sample > 2.0
+                if now - last_req > 2.0 and (
+                    time.time() - last_sample > 2.0 or not math.isfinite(self.est_yaw_rad)
                 ):
-                    # SIMSTATE (164) at 20 Hz; again while it does not stream (SITL booting,
-                    # or the link was re-established)
-                    conn.mav.command_long_send(self.sysid, 1, 511, 0, 164, 50000, 0, 0, 0, 0, 0)
+                    # SIMSTATE (164) at 20 Hz (ArduCopter) and ATTITUDE (30) at 25 Hz; again
+                    # while they do not stream (SITL booting, or the link was re-established)
+                    if self.kind == "ardupilot":
+                        conn.mav.command_long_send(self.sysid, 1, 511, 0, 164, 50000, 0, 0, 0, 0, 0)
+                    conn.mav.command_long_send(self.sysid, 1, 511, 0, 30, 40000, 0, 0, 0, 0, 0)
                     last_req = now
                 try:
                     m = conn.recv_match(blocking=True, timeout=0.2)
@@ -205,6 +209,9 @@ class Truth(threading.Thread):
             s = Sample(wall, m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3, yaw)
         elif t == "SIMSTATE":
             s = Sample(wall, m.lat * 1e-7, m.lng * 1e-7, math.nan, float(m.yaw))
+        elif t == "ATTITUDE":
+            self.est_yaw_rad = float(m.yaw)
+            return
         elif t == "HEARTBEAT":
             armed = bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
             with self.lock:
@@ -217,6 +224,7 @@ class Truth(threading.Thread):
             return
         else:
             return
+        s.est_yaw_rad = self.est_yaw_rad
         with self.lock:
             self.samples.append(s)
 
@@ -227,20 +235,21 @@ class Truth(threading.Thread):
     def save(self, path: Path) -> None:
         """The raw truth (wall_s, lat, lon, alt, yaw) and the mode changes, for a look later."""
         with self.lock:
-            raw = np.array([(s.wall_s, s.lat_deg, s.lon_deg, s.alt_m, s.yaw_rad)
-                            for s in self.samples]).reshape(-1, 5)  # fmt: skip
+            raw = np.array([(s.wall_s, s.lat_deg, s.lon_deg, s.alt_m, s.yaw_rad, s.est_yaw_rad)
+                            for s in self.samples]).reshape(-1, 6)  # fmt: skip
             modes = np.array(self.modes, dtype=float).reshape(-1, 3)
         np.savez_compressed(path, truth=raw, modes=modes)
 
     # --- queries ---
     def track(self, t0: float = -math.inf, t1: float = math.inf) -> np.ndarray:
-        """(N, 4) wall_s, north_m, east_m, yaw_rad in the fleet frame, between t0 and t1."""
+        """(N, 5) wall_s, north_m, east_m, yaw_rad (truth), est_yaw_rad (the autopilot's
+        estimate, NaN before its first ATTITUDE) in the fleet frame, between t0 and t1."""
         with self.lock:
             ss = [s for s in self.samples if t0 <= s.wall_s <= t1]
-        out = np.empty((len(ss), 4))
+        out = np.empty((len(ss), 5))
         for k, s in enumerate(ss):
             n, e, _ = geodetic_to_ned(GeoPoint(s.lat_deg, s.lon_deg, 0.0), FLEET_ORIGIN)
-            out[k] = (s.wall_s, n, e, s.yaw_rad)
+            out[k] = (s.wall_s, n, e, s.yaw_rad, s.est_yaw_rad)
         return out
 
     def latest(self, window_s: float = 1.0) -> np.ndarray:
@@ -554,14 +563,25 @@ def analyse(fleet: SitlFleet, leg: Leg, law: dict[str, Any]) -> dict[str, Any]:
         if inside[-1]:
             k = len(inside) - int(np.argmin(inside[::-1])) if not inside.all() else 0
             arrival = float(grid[k] - leg.t0)
-        yaw = tr[:, 3]
-        k0 = int(np.searchsorted(tr[:, 0], max(leg.t0, leg.ref_wall_s.get(vid, leg.t0))))
-        yaw0 = float(yaw[min(k0, len(yaw) - 1)])
+        yaw, est = tr[:, 3], tr[:, 4]
+        k0 = min(int(np.searchsorted(tr[:, 0], max(leg.t0, leg.ref_wall_s.get(vid, leg.t0)))),
+                 len(yaw) - 1)  # fmt: skip
+        yaw0 = float(yaw[k0])
+        # the autopilot's own yaw estimate: how far it held the heading it believes it has, and
+        # how far that belief is from the truth (what the service cannot see)
+        est_drift = np.abs(wrap(est[k0:] - est[k0]))
+        est_err = np.abs(wrap(yaw[k0:] - est[k0:]))
+        # heading error by truth against the commanded heading (the estimate at engage) minus
+        # the estimator's own yaw error at that instant: the control part of the error
+        ctl = np.abs(wrap(yaw[k0:] - est[k0])) - est_err
         per[vid] = {
             "goal_error_m": round(float(dist[-1]), 3),
             "overshoot_m": round(float(max(0.0, np.max((p - g) @ u))), 3),
             "arrival_s": None if arrival is None else round(arrival, 1),
             "heading_drift_deg": round(float(np.degrees(np.max(np.abs(wrap(yaw[k0:] - yaw0))))), 1),
+            "heading_est_drift_deg": _deg_max(est_drift),
+            "ekf_yaw_error_deg": _deg_max(est_err),
+            "heading_control_error_deg": _deg_max(ctl),
         }
     return {
         "min_separation_m": round(min_sep, 2),
@@ -570,6 +590,12 @@ def analyse(fleet: SitlFleet, leg: Leg, law: dict[str, Any]) -> dict[str, Any]:
         "settled": leg.settled,
         "vehicles": per,
     }
+
+
+def _deg_max(a: np.ndarray) -> float:
+    """max of a [rad] in degrees, NaN entries (no ATTITUDE yet) left out; NaN if none."""
+    a = a[np.isfinite(a)]
+    return round(float(np.degrees(np.max(a))), 1) if len(a) else math.nan
 
 
 def nav_error(rec_paths: Sequence[Path], truth: Truth, t: float) -> float:
@@ -638,28 +664,38 @@ def rejoin_step(rec_path: Path, truth: Truth, accel_max: float) -> dict[str, flo
 
 
 def hold_drift(
-    truth: Truth, t0: float, n_samples: int, yaw_ref: float = math.nan
-) -> tuple[float, float, float]:
-    """Wait for n_samples truth samples after t0 (data, not a fixed sleep); (max distance from
-    the position at t0 [m], max heading change [deg], max heading error against ``yaw_ref``
-    (the heading at engage) [deg], NaN without one)."""
+    truth: Truth, t0: float, n_samples: int, yaw_ref: tuple[float, float] = (math.nan, math.nan)
+) -> dict[str, float]:
+    """Wait for n_samples truth samples after t0 (data, not a fixed sleep): max distance from
+    the position at t0 [m], max heading change [deg]; against ``yaw_ref`` = (truth, estimate)
+    at engage: the truth heading error [deg] and its control part (the truth against the
+    commanded heading, the estimate at engage, less the estimator's own yaw error) [deg]."""
     wait_until(lambda: len(truth.track(t0)) >= n_samples, 3.0 * n_samples / 10.0, 0.2)
     tr = truth.track(t0)
     if len(tr) < 2:
-        return math.inf, math.inf, math.inf
+        return {"drift_m": math.inf, "heading_change_deg": math.inf}
     d = float(np.max(np.hypot(*(tr[:, 1:3] - tr[0, 1:3]).T)))
-    err = math.nan
-    if math.isfinite(yaw_ref):
-        err = float(np.degrees(np.max(np.abs(wrap(tr[:, 3] - yaw_ref)))))
-    return d, float(np.degrees(np.max(np.abs(wrap(tr[:, 3] - tr[0, 3]))))), err
+    truth_ref, est_ref = yaw_ref
+    err_est = np.abs(wrap(tr[:, 3] - tr[:, 4]))
+    return {
+        "drift_m": round(d, 2),
+        "heading_change_deg": round(
+            float(np.degrees(np.max(np.abs(wrap(tr[:, 3] - tr[0, 3]))))), 1
+        ),
+        "heading_error_truth_deg": _deg_max(np.abs(wrap(tr[:, 3] - truth_ref))),
+        "heading_error_deg": _deg_max(np.abs(wrap(tr[:, 3] - est_ref)) - err_est),
+        "ekf_yaw_error_deg": _deg_max(err_est),
+    }
 
 
-def yaw_at(truth: Truth, t: float) -> float:
-    """The truth heading [rad] nearest wall time t (NaN if none within 0.5 s)."""
+def yaw_at(truth: Truth, t: float) -> tuple[float, float]:
+    """(truth, the autopilot's estimate) heading [rad] nearest wall time t (NaN if none
+    within 0.5 s)."""
     tr = truth.track(t - 0.5, t + 0.5)
     if len(tr) == 0:
-        return math.nan
-    return float(tr[int(np.argmin(np.abs(tr[:, 0] - t))), 3])
+        return math.nan, math.nan
+    k = int(np.argmin(np.abs(tr[:, 0] - t)))
+    return float(tr[k, 3]), float(tr[k, 4])
 
 
 def ring(n: int, radius_m: float, phase_deg: float = 0.0) -> list[tuple[float, float]]:
