@@ -277,11 +277,22 @@ def ctrl_c_hold(run: Run) -> dict[str, Any]:
     return out
 
 
-def max_heading(leg: Leg) -> float:
+# PX4 SIH heading by truth (test_px4.py, test_mixed.py; docs/sitl.md defect 2)
+PX4_HEADING_REASON = (
+    "issue 13: PX4 SIH holds the commanded heading by its own estimate (ATTITUDE) within ~2.5 deg "
+    "except transients of 6-14 deg for < 1 s at the law's acceleration steps (yaw is "
+    "deprioritised while the tilt saturates), and its EKF yaw is itself up to 12.5 deg off the "
+    "truth after them: heading by truth 5.4-13.8 deg, control part 2.9-7.2 deg; intermittent"
+)
+
+
+def max_heading(leg: Leg, kind: str | None = None, kinds: dict[str, str] | None = None) -> float:
     """The largest heading error of the leg by truth, less the autopilot's own yaw-estimate
     error at that instant (``heading_control_error_deg``; the raw truth figure is
     ``heading_drift_deg``, the estimator's ``ekf_yaw_error_deg``)."""
-    return float(max(v["heading_control_error_deg"] for v in leg.figures["vehicles"].values()))
+    vs = leg.figures["vehicles"]
+    return float(max(v["heading_control_error_deg"] for vid, v in vs.items()
+                     if kind is None or kinds is None or kinds[vid] == kind))  # fmt: skip
 
 
 def arrivals(leg: Leg) -> dict[str, float]:

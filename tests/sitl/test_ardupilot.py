@@ -78,7 +78,10 @@ def test_ardupilot_crossing_no_overshoot(run: Run) -> None:
 def test_ardupilot_heading_held_through_crossing(run: Run) -> None:
     """heading: hold (the default): the heading at engage, in every setpoint (type_mask 2055);
     by SIMSTATE yaw, from each vehicle's engage to its arrival."""
-    assert max_heading(run.leg("crossing")) <= 5.0, run.leg("crossing").figures
+    leg = run.leg("crossing")
+    truth = max(v["heading_drift_deg"] for v in leg.figures["vehicles"].values())
+    assert truth <= 5.0, leg.figures  # by SIMSTATE alone
+    assert max_heading(leg) <= 5.0, leg.figures
 
 
 @pytest.mark.xfail(strict=True, reason="issue 13: observer bound broken on ArduCopter: the "
@@ -128,5 +131,5 @@ def test_ardupilot_heading_held_into_brake(run: Run) -> None:
     engage, by SIMSTATE yaw over ~5 s after the hand-over."""
     if "hold" not in run.state:
         pytest.skip("the hold test did not run")
-    errs = {vid: v["heading_error_deg"] for vid, v in run.state["hold"]["vehicles"].items()}
+    errs = {vid: v["heading_error_truth_deg"] for vid, v in run.state["hold"]["vehicles"].items()}
     assert max(errs.values()) <= 5.0, errs

@@ -14,6 +14,7 @@ import pytest
 from .conftest import LAW, require
 from .fleetrun import (
     ARRIVAL_REASON,
+    PX4_HEADING_REASON,
     Run,
     arrivals,
     crossing_vehicles,
@@ -59,6 +60,7 @@ def test_px4_crossing_no_overshoot(run: Run) -> None:
     assert max(o.values()) <= 0.5, o
 
 
+@pytest.mark.xfail(strict=False, reason=PX4_HEADING_REASON)
 def test_px4_heading_held_through_crossing(run: Run) -> None:
     """heading: hold (the default), in every setpoint (type_mask 2055); by SIH truth."""
     assert max_heading(run.leg("crossing")) <= 5.0, run.leg("crossing").figures
