@@ -281,8 +281,8 @@ def ctrl_c_hold(run: Run) -> dict[str, Any]:
 PX4_HEADING_REASON = (
     "issue 13: PX4 SIH holds the commanded heading by its own estimate (ATTITUDE) within ~2.5 deg "
     "except transients of 6-14 deg for < 1 s at the law's acceleration steps (yaw is "
-    "deprioritised while the tilt saturates), and its EKF yaw is itself up to 12.5 deg off the "
-    "truth after them: heading by truth 5.4-13.8 deg, control part 2.9-7.2 deg; intermittent"
+    "deprioritised while the tilt saturates), and its EKF yaw is itself up to 12.5 deg (after a 40 s "
+    "hover: 22 deg) off the truth: heading by truth 5.4-26 deg, control part 2.9-7.2 deg; intermittent"
 )
 
 
