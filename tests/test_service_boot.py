@@ -334,3 +334,35 @@ def test_ardupilot_without_gcs_failsafe_is_left_alone() -> None:
         stop.set()
         th.join()
     assert link.sent_of("set_param") == [] and not s.flags
+
+
+def test_the_link_reports_boot_progress_on_change_only() -> None:
+    """SYS_STATUS / GPS_RAW_INT / EKF_STATUS_REPORT become Progress events when their state
+    changes (not at every message), STATUSTEXT always, ATTITUDE an Attitude event."""
+    from pymavlink.dialects.v20 import ardupilotmega as apm
+
+    from guidance.service.link import Attitude, AutopilotInfo, MavlinkLink
+
+    link = MavlinkLink("udpin:127.0.0.1:9")
+    link.info = AutopilotInfo(1, 1, "ardupilot")
+    tx = apm.MAVLink(None, srcSystem=1, srcComponent=1)
+    rx = apm.MAVLink(None)
+
+    def through(msg: object) -> object:
+        parsed = rx.parse_buffer(msg.pack(tx))  # type: ignore[attr-defined]
+        assert parsed is not None
+        return link.dispatch(parsed[0])
+
+    def sys_status(health: int) -> object:
+        return apm.MAVLink_sys_status_message(7, 7, health, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+
+    assert through(sys_status(1)) == Progress("SYS_STATUS sensors")
+    assert through(sys_status(1)) is None
+    assert through(sys_status(3)) == Progress("SYS_STATUS sensors")
+    ekf = apm.MAVLink_ekf_status_report_message(0x01, 0, 0, 0, 0, 0)
+    assert through(ekf) == Progress("EKF_STATUS_REPORT flags")
+    assert through(ekf) is None
+    text = apm.MAVLink_statustext_message(6, b"EKF3 IMU0 origin set")
+    assert through(text) == Progress("STATUSTEXT 'EKF3 IMU0 origin set'")
+    att = apm.MAVLink_attitude_message(0, 0.0, 0.0, 1.25, 0.0, 0.0, 0.0)
+    assert through(att) == Attitude(1.25)
