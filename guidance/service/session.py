@@ -509,9 +509,10 @@ class AutopilotSession:
             log.info("%s: engaged in %s", self.id, mode_name(self.autopilot, mode))
             return True
         self.streamer.pause()
+        # logged before the flag is raised: whoever sees the flag finds the reason in the log
+        log.error("%s: the vehicle did not switch to %s", self.id, mode_name(self.autopilot, mode))
         self.state = State.WAITING_ENGAGE
         self.flags.add("engage_failed")
-        log.error("%s: the vehicle did not switch to %s", self.id, mode_name(self.autopilot, mode))
         return False
 
     def arm_takeoff(self, down_m: Callable[[], float | None]) -> bool:
