@@ -96,9 +96,10 @@ class TickLoop:
             self.table.offer(payload, self.wall(), key.rpartition("/")[2])
 
     def _count_tick(self, now_s: float) -> None:
-        """``ticks`` and ``missed_ticks``: the control periods (1 / position_hz) since the first
-        tick in which no tick ran, by the monotonic clock: a late or silent autopilot /
-        simulator, dropped samples and a service that falls behind all count (docs/service.md,
+        """``ticks`` (samples that produced a setpoint) and ``missed_ticks``: the control
+        periods (1 / position_hz) since the first tick in which none ran, by the monotonic
+        clock: a late or silent autopilot / simulator, dropped or rejected samples and a service
+        that falls behind all count (docs/service.md,
         "Missed ticks"; fts-swarm reports the share)."""
         if self._first_tick_s is None:
             self._first_tick_s = now_s
@@ -145,7 +146,7 @@ class TickLoop:
         if ctl is None:
             self.first_sample = s
             return
-        self._count_tick(time.monotonic())
+        t_tick = time.monotonic()
         if self.bus is not None:
             self._drain_bus(self.bus)  # neighbour states waiting since the last tick (bus.py)
         self._geofence(ctl, s)
@@ -162,6 +163,7 @@ class TickLoop:
             self.flags.discard("position_unreliable")
         if res is None:
             return
+        self._count_tick(t_tick)  # a tick ran: a setpoint computed
         if self.streamer.streaming and self.streamer.submit(res.setpoint) and s.rx_t > 0.0:
             # sample's bytes arrived -> setpoint handed to the write (link.tx_t): the loop latency
             self.latency_us.append((max(self.link.tx_t, s.rx_t) - s.rx_t) * 1e6)
