@@ -376,6 +376,11 @@ def _pct(lat: list[float]) -> dict[str, float]:
             "p99": round(float(np.percentile(a, 99)), 1)}  # fmt: skip
 
 
+def _inside(st: dict[str, Any]) -> dict[str, Any]:
+    """The service's own latency percentiles: p50, p99, max [us] and n (samples)."""
+    return {k: st[k] for k in ("p50", "p99", "max", "n") if k in st}
+
+
 def run(quick: bool = False) -> dict[str, Any]:
     """{"loop_latency_us": {"0": {"p50", "p99"}, "10": ..., "50": ...}, "loop_cpu_share": x,
     "loop_latency_us_fleet_tls": {"50": ...}, "loop_fleet_tls_p99_ratio": r}.
@@ -399,16 +404,16 @@ def run(quick: bool = False) -> dict[str, Any]:
         lat, _cpu, inside = _cases(k, n, (False,))[0]
         if not lat or not inside:
             raise RuntimeError(f"no setpoint came back with {k} neighbours")
-        out["loop_latency_us"][str(k)] = {"p50": inside["p50"], "p99": inside["p99"]}
+        out["loop_latency_us"][str(k)] = _inside(inside)
         out["loop_roundtrip_us"][str(k)] = _pct(lat)
     (lat, cpu, inside), (_lat_s, cpu_s, secure) = _cases(50, n, (False, True))
     if not lat or not inside or not secure:
         raise RuntimeError("no setpoint came back with 50 neighbours")
-    out["loop_latency_us"]["50"] = {"p50": inside["p50"], "p99": inside["p99"]}
+    out["loop_latency_us"]["50"] = _inside(inside)
     out["loop_roundtrip_us"]["50"] = _pct(lat)
     out["loop_cpu_share"] = round(cpu, 4)
     out["loop_cpu_share_fleet_tls"] = round(cpu_s, 4)
-    out["loop_latency_us_fleet_tls"] = {"50": {"p50": secure["p50"], "p99": secure["p99"]}}
+    out["loop_latency_us_fleet_tls"] = {"50": _inside(secure)}
     out["loop_fleet_tls_p99_ratio"] = round(secure["p99"] / inside["p99"], 3)
     return out
 
