@@ -272,8 +272,9 @@ def _case(
     return lat, cpu if measure_cpu else None, inside
 
 
-def _first_setpoint_s(cmd: list[str], env: dict[str, str], cwd: str) -> float:
-    """Spawn ``cmd`` (an fts-guidance), return seconds from the spawn to its first setpoint."""
+def _first_setpoint_s(cmd: list[str], env: dict[str, str], cwd: str) -> tuple[float, float]:
+    """Spawn ``cmd`` (an fts-guidance): (seconds from the spawn to its first setpoint, CPU
+    seconds the process had used by then)."""
     udp = free_port(socket.SOCK_DGRAM)
     port = free_port(socket.SOCK_STREAM)
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -310,7 +311,7 @@ def _first_setpoint_s(cmd: list[str], env: dict[str, str], cwd: str) -> float:
         )  # fmt: skip
         if not first.wait(120.0):
             raise RuntimeError("fts-guidance sent no setpoint within 120 s")
-        return t_first[0] - t0
+        return t_first[0] - t0, _cpu_s(proc.pid)
     finally:
         if proc is not None:
             proc.terminate()
@@ -328,11 +329,14 @@ def _tree_state(root: Path) -> set[tuple[str, int]]:
 
 
 def run_start(quick: bool = False) -> dict[str, Any]:
-    """{"service_cold_start_s": {"warm_cache": s, "read_only_after_warmup": s}} (medians)."""
+    """{"service_cold_start_s": {"warm_cache": s, "read_only_after_warmup": s}} (medians), and
+    ``service_cold_start_cpu_s``: the CPU seconds (all threads) used by then (less sensitive to
+    a loaded machine than the wall time)."""
     n = 3 if quick else 5
     py = sys.executable
     src = Path(__file__).resolve().parents[2]  # the directory holding the guidance package
     out: dict[str, float] = {}
+    cpu: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         cfg = tmp / "bench.yaml"
@@ -344,7 +348,8 @@ def run_start(quick: bool = False) -> dict[str, Any]:
         subprocess.run([py, "-m", "guidance.service.cli", "--warm-cache"], env=env, cwd=d,
                        check=True, capture_output=True)  # fmt: skip
         starts = [_first_setpoint_s([py, *svc], env, d) for _ in range(n)]
-        out["warm_cache"] = round(float(np.median(starts)), 3)
+        out["warm_cache"] = round(float(np.median([w for w, _ in starts])), 3)
+        cpu["warm_cache"] = round(float(np.median([c for _, c in starts])), 3)
         # read-only install: a byte-compiled copy, write bits off, the documented warm-up
         inst = tmp / "install"
         shutil.copytree(src / "guidance", inst / "guidance",
@@ -363,11 +368,12 @@ def run_start(quick: bool = False) -> dict[str, Any]:
             raise RuntimeError("a start wrote into the read-only install directory")
         if not any((tmp / "xdg" / "fts-guidance" / "numba").rglob("*.nbi")):
             raise RuntimeError("--warm-cache left no kernels under $XDG_CACHE_HOME")
-        out["read_only_after_warmup"] = round(float(np.median(starts)), 3)
+        out["read_only_after_warmup"] = round(float(np.median([w for w, _ in starts])), 3)
+        cpu["read_only_after_warmup"] = round(float(np.median([c for _, c in starts])), 3)
         for p in inst.rglob("*"):  # let the temporary directory go
             p.chmod(p.stat().st_mode | 0o200)
         inst.chmod(0o755)
-    return {"service_cold_start_s": out}
+    return {"service_cold_start_s": out, "service_cold_start_cpu_s": cpu}
 
 
 def _pct(lat: list[float]) -> dict[str, float]:
