@@ -74,9 +74,10 @@ def sim_config(overrides: Sequence[str], dialect: str | None, plant: str | None)
         sim["dialect"] = dialect
     if plant is not None:
         sim["plant"] = plant
-    faults = sim.get("faults")
-    if isinstance(faults, dict):
-        sim["faults"] = {str(k): v for k, v in faults.items()}
+    for key in ("faults", "vehicles"):
+        per = sim.get(key)
+        if isinstance(per, dict):
+            sim[key] = {str(k): v for k, v in per.items()}
     return build(SimConfig, sim, "sim", marks)
 
 

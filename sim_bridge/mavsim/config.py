@@ -16,6 +16,52 @@ from guidance.errors import ConfigError
 
 Dialect = Literal["px4", "ardupilot"]
 OffboardLossAction = Literal["rtl", "hold", "land"]
+Boot = Literal["fast", "real"]
+Dynamics = Literal["ideal", "firmware"]
+OriginStream = Literal["firmware", "stream"]
+
+# Boot timing of the real firmware (measured on the SITL builds in ../shared/sitl, docs/mavsim.md):
+# (first HEARTBEAT, EKF origin set: GPS_GLOBAL_ORIGIN / HOME_POSITION, position valid:
+# LOCAL_POSITION_NED streamed, position modes and arming allowed), seconds after process start.
+BOOT_REAL_S: dict[str, tuple[float, float, float]] = {
+    "px4": (1.4, 1.4, 4.4),  # PX4 SIH main: heartbeat + origin 1.4 s, prearm healthy 4.4 s
+    "ardupilot": (1.0, 24.0, 43.0),  # ArduCopter 4.7-dev: origin ~20-28 s, position ~41-45 s
+}
+
+
+@dataclass(frozen=True)
+class VehicleOptions:
+    """Per-vehicle firmware options (``sim.vehicles.<index>.<key>``, ``sim.vehicles.all.<key>``).
+
+    ``dialect``: this vehicle's firmware ("" = ``sim.dialect``): a mixed fleet in one process,
+    each vehicle on its own dialect's port convention (PX4 UDP 14540+i, ArduPilot TCP 5760+10i,
+    i = the vehicle's index in the scenario).
+    ``boot``: ``fast`` (everything after ``sim.ekf_delay_s``, the default: tests stay fast) or
+    ``real`` (the firmware's measured boot timing, ``BOOT_REAL_S``).
+    ``dynamics``: ``ideal`` (the plant follows the setpoint exactly, eq. 1) or ``firmware`` (the
+    autopilot's velocity loop: PI with integrator, tilt / lean limit, response lag, drag;
+    ``sim_bridge.mavsim.dynamics``).
+    ``rc``: an RC transmitter with centred sticks is connected (ArduCopter LOITER / POSHOLD /
+    ALT_HOLD hold only then; without RC the throttle reads 1000 and the vehicle descends).
+    ``origin``: PX4 GPS_GLOBAL_ORIGIN ``firmware`` (sent once when the EKF origin is set, then
+    only on request, as PX4 does) or ``stream`` (the old 1 Hz / 0.1 Hz stream of fts-sim).
+    """
+
+    dialect: str = ""
+    boot: Boot = "fast"
+    dynamics: Dynamics = "ideal"
+    rc: bool = False
+    origin: OriginStream = "firmware"
+
+    def __post_init__(self) -> None:
+        if self.dialect not in ("", "px4", "ardupilot"):
+            raise ConfigError("dialect", self.dialect, "must be px4 or ardupilot")
+        if self.boot not in ("fast", "real"):
+            raise ConfigError("boot", self.boot, "must be fast or real")
+        if self.dynamics not in ("ideal", "firmware"):
+            raise ConfigError("dynamics", self.dynamics, "must be ideal or firmware")
+        if self.origin not in ("firmware", "stream"):
+            raise ConfigError("origin", self.origin, "must be firmware or stream")
 
 
 @dataclass(frozen=True)
@@ -108,7 +154,7 @@ class SimConfig:
     px4_offboard_loss_s: float = 1.0  # COM_OF_LOSS_T
     px4_offboard_loss_action: OffboardLossAction = "rtl"  # no RC: COM_OBL_RC_ACT -> RTL
     px4_offboard_min_rate_hz: float = 2.0  # setpoints must stream faster than this over 1 s
-    px4_rtl_return_alt_m: float = 60.0  # RTL_RETURN_ALT
+    px4_rtl_return_alt_m: float = 30.0  # RTL_RETURN_ALT (measured on PX4 SITL: climbs to 30 m)
     px4_takeoff_alt_m: float = 2.5  # MIS_TAKEOFF_ALT
     guid_timeout_s: float = 3.0  # GUID_TIMEOUT
     ap_brake_decel_mps2: float = 2.5  # deceleration after GUID_TIMEOUT (WPNAV_ACCEL 250 cm/s^2)
@@ -143,6 +189,17 @@ class SimConfig:
     signing_key: str = ""
     # Faults: vehicle index -> VehicleFaults (YAML mapping {0: {...}}); "all" faults every vehicle.
     faults: dict[str, VehicleFaults] = field(default_factory=dict)
+    # Per-vehicle firmware options: vehicle index -> VehicleOptions; "all" for every vehicle.
+    vehicles: dict[str, VehicleOptions] = field(default_factory=dict)
+    # Heading drift while the heading is rate-controlled (yaw unset, yaw rate set, e.g. 1031 with
+    # yaw rate 0): the firmware does not hold a heading then; a bounded random walk of the rate
+    # (Ornstein-Uhlenbeck, this standard deviation and time constant), scaled by the horizontal
+    # acceleration (airframe torque disturbances grow with the tilt). 0 disables.
+    yaw_drift_rate_deg_s: float = 2.0
+    yaw_drift_tau_s: float = 10.0
+    # ArduCopter without RC in LOITER / POSHOLD / ALT_HOLD: throttle 1000 -> descends (measured
+    # 20 m in 10 s on SITL), lands, disarms.
+    ap_no_rc_descent_mps: float = 2.0
 
     def __post_init__(self) -> None:
         if self.dialect not in ("px4", "ardupilot"):
@@ -183,6 +240,15 @@ class SimConfig:
         for key in self.faults:
             if key != "all" and not key.isdigit():
                 raise ConfigError(f"sim.faults.{key}", key, "must be a vehicle index or 'all'")
+        for key in self.vehicles:
+            if key != "all" and not key.isdigit():
+                raise ConfigError(f"sim.vehicles.{key}", key, "must be a vehicle index or 'all'")
+        for name in ("yaw_drift_rate_deg_s", "ap_no_rc_descent_mps"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ConfigError(f"sim.{name}", v, "must be finite and >= 0")
+        if not (math.isfinite(self.yaw_drift_tau_s) and self.yaw_drift_tau_s > 0.0):
+            raise ConfigError("sim.yaw_drift_tau_s", self.yaw_drift_tau_s, "must be > 0")
         stream_rates(self.streams)
         self.signing_secret()
 
@@ -199,6 +265,19 @@ class SimConfig:
 
     def faults_for(self, index: int) -> VehicleFaults:
         return self.faults.get(str(index), self.faults.get("all", VehicleFaults()))
+
+    def options_for(self, index: int) -> VehicleOptions:
+        return self.vehicles.get(str(index), self.vehicles.get("all", VehicleOptions()))
+
+    def dialect_for(self, index: int) -> Dialect:
+        d = self.options_for(index).dialect
+        return self.dialect if not d else d  # type: ignore[return-value]
+
+    def boot_times_s(self, index: int) -> tuple[float, float, float]:
+        """(heartbeat, origin, position) times of vehicle ``index`` (boot ``fast`` or ``real``)."""
+        if self.options_for(index).boot == "real":
+            return BOOT_REAL_S[self.dialect_for(index)]
+        return (0.0, self.ekf_delay_s, self.ekf_delay_s)
 
 
 def parse_version(text: str, key: str = "version") -> tuple[int, int, int]:

@@ -61,6 +61,8 @@ _BY_NUMBER = {v: k for k, v in MODES.items()}
 _NEEDS_POSITION = ("AUTO", "GUIDED", "LOITER", "RTL", "CIRCLE", "POSHOLD", "BRAKE")
 _NOT_ARMABLE = ("RTL", "LAND", "CIRCLE", "BRAKE", "AUTO")
 _HOLD_LIKE = ("STABILIZE", "ACRO", "ALT_HOLD", "LOITER", "POSHOLD", "CIRCLE")
+# Modes whose climb rate is the pilot's throttle stick (no RC: throttle 1000, minimum).
+_PILOT_THROTTLE = ("STABILIZE", "ACRO", "ALT_HOLD", "LOITER", "POSHOLD")
 # SRn_* defaults on Copter: 0. HEARTBEAT is not a stream: always 1 Hz.
 STREAMS_DEFAULT = {"HEARTBEAT": 1.0}
 RTL_ALT_M = 15.0  # RTL_ALT 1500 cm
@@ -74,6 +76,7 @@ DATA_STREAMS: dict[int, tuple[str, ...]] = {
 
 class ArduCopterVehicle(VehicleBase):
     autopilot = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    dialect = "ardupilot"
     boot_mode = "STABILIZE"
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
@@ -81,6 +84,7 @@ class ArduCopterVehicle(VehicleBase):
         self.version = parse_version(self.cfg.ardupilot_version)
         self.velaccel_target = False  # the current GUIDED target times out (velocity / accel)
         self._origin_announced = False
+        self.no_rc_descent = False
         self._handlers["REQUEST_DATA_STREAM"] = self._on_request_data_stream
 
     def _on_request_data_stream(self, msg: Any, link: Any, t_s: float) -> None:
@@ -126,7 +130,13 @@ class ArduCopterVehicle(VehicleBase):
         self.sp = None
         self.velaccel_target = False
         self.enter_hold(t_s)
-        if mode == "BRAKE" and not self.landed:
+        if mode in _PILOT_THROTTLE and not self.options.rc and not self.landed:
+            # No RC: the throttle channel reads 1000 (measured on SITL: LOITER without RC
+            # descends 20 m in 10 s, lands, disarms). sim.vehicles.<i>.rc=true: sticks centred.
+            self.stats["no_rc_descent"] += 1
+            self.behaviour = LAND
+            self.no_rc_descent = True
+        elif mode == "BRAKE" and not self.landed:
             self.enter_brake(t_s)
         elif mode == "LAND":
             self.behaviour = GROUND if self.landed else LAND
@@ -175,7 +185,7 @@ class ArduCopterVehicle(VehicleBase):
         return math.atan2(ve, vn)
 
     def failsafes(self, t_s: float) -> None:
-        if not self._origin_announced and self.ekf_ready(t_s):
+        if not self._origin_announced and self.origin_ready(t_s) and self.booted(t_s):
             # GCS_Common: GPS_GLOBAL_ORIGIN and HOME_POSITION are sent once set, on every link.
             self._origin_announced = True
             for link in self.links:
@@ -287,7 +297,13 @@ class ArduCopterVehicle(VehicleBase):
         if not self.landed and self.behaviour not in (BRAKE,):
             self.enter_hold(t_s)
 
+    def descent_rate_mps(self) -> float:
+        if self.behaviour == LAND and self.no_rc_descent:
+            return self.cfg.ap_no_rc_descent_mps
+        return self.cfg.descent_rate_mps
+
     def on_touchdown(self, t_s: float) -> None:
         self.behaviour = GROUND
+        self.no_rc_descent = False
         if self.mode in ("LAND", "RTL"):
             self.landed_since_s = t_s - self.cfg.disarm_land_s  # LAND disarms at touchdown

@@ -133,6 +133,7 @@ def _param_int(value: float) -> int:
 
 class Px4Vehicle(VehicleBase):
     autopilot = mavlink.MAV_AUTOPILOT_PX4
+    dialect = "px4"
     boot_mode = "LOITER"
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
@@ -147,6 +148,7 @@ class Px4Vehicle(VehicleBase):
         }
         self._handlers["PARAM_REQUEST_READ"] = self._on_param_request_read
         self._handlers["PARAM_SET"] = self._on_param_set
+        self._origin_announced = False
 
     def _param_value(self, name: str, link: Any, t_s: float) -> None:
         value, ptype = self.params[name]
@@ -194,7 +196,12 @@ class Px4Vehicle(VehicleBase):
         return sw_version(*parse_version(self.cfg.px4_version))
 
     def default_streams(self, link_kind: str) -> dict[str, float]:
-        return dict(STREAMS_ONBOARD if link_kind == "offboard" else STREAMS_NORMAL)
+        rates = dict(STREAMS_ONBOARD if link_kind == "offboard" else STREAMS_NORMAL)
+        if self.options.origin == "firmware":
+            # PX4's GPS_GLOBAL_ORIGIN stream sends only when the EKF origin changes: once at
+            # boot (heard only by a client already listening), then on request (measured).
+            rates.pop("GPS_GLOBAL_ORIGIN")
+        return rates
 
     def custom_from_command(self, cmd: Command) -> int:
         return (int(cmd.params[1]) << 16) | (int(cmd.params[2]) << 24)
@@ -238,6 +245,8 @@ class Px4Vehicle(VehicleBase):
             if self.sp is not None and self.armed:
                 self.behaviour = TRACK
             return ACCEPTED
+        if mode == "LOITER" and self.mode != "OFFBOARD":
+            self.nav_yaw_rad = self.heading_rad
         self.mode = mode
         if mode in _HOLD_LIKE:
             self.enter_hold(t_s)
@@ -254,6 +263,7 @@ class Px4Vehicle(VehicleBase):
         return ACCEPTED
 
     def _start_takeoff(self, t_s: float) -> None:
+        self.nav_yaw_rad = self.heading_rad  # Navigator's take-off yaw: the heading now
         self.enter_hold(t_s)
         if self.armed:
             self.behaviour = TAKEOFF
@@ -265,6 +275,16 @@ class Px4Vehicle(VehicleBase):
         rel = self.cfg.px4_takeoff_alt_m
         if math.isfinite(alt_amsl):
             rel = max(1.0, alt_amsl - self.home.alt_m)  # param7 is AMSL on PX4
+        if not self.landed:
+            # Airborne (measured on PX4 SITL): Commander accepts and switches to AUTO.TAKEOFF
+            # (out of OFFBOARD), Navigator will not go down: "Already higher than takeoff
+            # altitude"; the vehicle stays at its altitude and ends in LOITER. No climb comes.
+            self.stats["takeoff_airborne"] += 1
+            if -self.z_m >= rel:
+                self.statustext("Already higher than takeoff altitude", t_s)
+            self.mode = "LOITER"
+            self.enter_hold(t_s)
+            return ACCEPTED
         self.takeoff_z_m = -rel
         self.mode = "TAKEOFF"
         self._start_takeoff(t_s)
@@ -285,7 +305,29 @@ class Px4Vehicle(VehicleBase):
     def airborne_allowed(self) -> bool:
         return self.armed
 
+    def rtl_cruise_mps(self) -> float:
+        return 5.0  # MPC_XY_CRUISE (measured on SITL: ~4-5 m/s home)
+
+    def yaw_free(self) -> float | None:
+        # Navigator's modes command a yaw (measured: PX4 re-yaws on entering LOITER after
+        # OFFBOARD, RTL yaws towards home): LOITER / TAKEOFF hold the navigator's yaw (the
+        # heading at take-off or at the last LOITER entry not from OFFBOARD), RTL's return leg
+        # faces home. OFFBOARD with neither yaw nor yaw rate keeps the heading.
+        if self.mode in ("LOITER", "TAKEOFF") and self.behaviour in (HOLD, TAKEOFF):
+            return self.nav_yaw_rad
+        if self.mode == "RTL" and self.behaviour == RTL and self.rtl_phase == 1:
+            px, py = self.pos_ne
+            if math.hypot(px, py) > 2.0:
+                return math.atan2(-py, -px)
+        return None
+
     def failsafes(self, t_s: float) -> None:
+        if not self._origin_announced and self.origin_ready(t_s) and self.booted(t_s):
+            self._origin_announced = True
+            if self.options.origin == "firmware":
+                m = self._gps_global_origin(t_s)  # once, when the EKF origin is set
+                for link in self.links:
+                    link.send_msg(m, t_s)
         if self.mode == "TAKEOFF" and self.armed and self.behaviour == GROUND:
             self.behaviour = TAKEOFF
         if self.mode == "OFFBOARD" and self.armed and self.behaviour in (GROUND, HOLD, TRACK):

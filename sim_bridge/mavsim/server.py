@@ -38,6 +38,7 @@ from sim_bridge.trajectory import Trajectory, min_separation
 from .config import SimConfig, stream_rates
 from .dialect_ardupilot import ArduCopterVehicle
 from .dialect_px4 import Px4Vehicle
+from .dynamics import FirmwareLoop, params_for
 from .link import LinkBase, MemoryLink, StreamSchedule, TcpServerLink, UdpLink
 from .vehicle import VehicleBase
 
@@ -123,6 +124,8 @@ class SimServer:
         self._w_av = np.asarray(world.law.w_av, dtype=np.float64)
         self._wall0 = 0.0
         self._opened = False
+        # Vehicles with dynamics "firmware": index -> their velocity loop (sim_bridge.mavsim.dynamics)
+        self._fw: dict[int, FirmwareLoop] = {}
 
     # ------------------------------------------------------------------ lifetime
     def __enter__(self) -> SimServer:
@@ -134,17 +137,19 @@ class SimServer:
 
     def open(self) -> None:
         cfg = self.cfg
-        cls = Px4Vehicle if cfg.dialect == "px4" else ArduCopterVehicle
         if self.transport == "socket":
             self._sel = selectors.DefaultSelector()
         try:
             for i, a in enumerate(self.world.agents):
                 home = ned_to_geodetic(a.start[0], a.start[1], 0.0, self.origin)
                 off = origin_offset_ned(home, self.origin)
+                cls = Px4Vehicle if cfg.dialect_for(i) == "px4" else ArduCopterVehicle
                 v = cls(i, a.id, cfg, home, (off[0], off[1]), cfg.faults_for(i))
                 # Heading 0, state at home: local position ~ (0, 0).
                 v.pos_ne = (a.start[0] - off[0], a.start[1] - off[1])
                 self.vehicles.append(v)
+                if v.options.dynamics == "firmware":
+                    self._fw[i] = FirmwareLoop(params_for(v.dialect))
                 for kind in ("offboard", "gcs"):
                     link = self._make_link(v, kind)
                     v.links.append(link)
@@ -170,7 +175,7 @@ class SimServer:
         key = cfg.signing_secret()
         if self.transport == "memory":
             link = MemoryLink(name, kind, v.sysid, streams, faults, rng, signing_key=key)
-        elif cfg.dialect == "px4":
+        elif v.dialect == "px4":
             if kind == "offboard":
                 lp = cfg.px4_offboard_local_base + i if cfg.px4_offboard_local_base else 0
                 rp = cfg.px4_offboard_remote_base + i
@@ -267,7 +272,7 @@ class SimServer:
         """Per vehicle: id, sysid and the client connection strings (pymavlink / MAVSDK)."""
         out = []
         for v in self.vehicles:
-            e: dict[str, Any] = {"id": v.id, "sysid": v.sysid, "dialect": self.cfg.dialect}
+            e: dict[str, Any] = {"id": v.id, "sysid": v.sysid, "dialect": v.dialect}
             for link in v.links:
                 if isinstance(link, UdpLink):
                     host, port = link.remote
@@ -323,6 +328,26 @@ class SimServer:
             if grounded.any():
                 gv[grounded] = 0.0
             pos = self.plant.pos_m
+            for i, loop in self._fw.items():
+                # The firmware's own velocity loop, tilt limit, lag and drag replace eq. (1).
+                if grounded[i]:
+                    loop.u = (0.0, 0.0)
+                    loop.reset((0.0, 0.0))
+                    pos[i] = prev[i]
+                    gv[i] = 0.0
+                    self.plant.vel_mps[i] = 0.0
+                    continue
+                w = (float(wind[i, 0]), float(wind[i, 1]))
+                g = loop.step(
+                    (float(vcmd[i, 0]), float(vcmd[i, 1])),
+                    (float(acmd[i, 0]), float(acmd[i, 1])),
+                    w,
+                    dt,
+                )
+                pos[i, 0] = prev[i, 0] + g[0] * dt
+                pos[i, 1] = prev[i, 1] + g[1] * dt
+                gv[i] = g
+                self.plant.vel_mps[i] = loop.u
             for i, v in enumerate(vs):
                 hn, he = v.home_ne_m
                 v.pos_ne = (float(pos[i, 0]) - hn, float(pos[i, 1]) - he)
@@ -457,7 +482,9 @@ class SimServer:
         metrics = trajectory_metrics(
             self.world, traj, time.perf_counter() - self._wall0, extra={"source": "fts-sim"}
         )
-        metrics["dialect"] = self.cfg.dialect
+        dialects = sorted({v.dialect for v in self.vehicles})
+        metrics["dialect"] = dialects[0] if len(dialects) == 1 else "mixed"
+        metrics["dialects"] = [v.dialect for v in self.vehicles]
         metrics["plant"] = self.plant_kind
         write_json_atomic(d / "metrics.json", metrics)
         counters = {v.id: dict(v.stats) for v in self.vehicles}

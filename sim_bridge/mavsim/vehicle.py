@@ -137,6 +137,7 @@ class VehicleBase:
     """Firmware state machine of one vehicle (dialect specifics in the subclasses)."""
 
     autopilot: int = mavlink.MAV_AUTOPILOT_GENERIC
+    dialect: str = "generic"
     boot_mode: str = "HOLD"
 
     def __init__(
@@ -156,6 +157,11 @@ class VehicleBase:
         self.home_ne_m = home_ne_m
         self.faults = faults
         self.rng = random.Random(cfg.seed * 1000 + index)
+        self.options = cfg.options_for(index)
+        # (first HEARTBEAT, EKF origin, position valid) [s]: sim.vehicles.<i>.boot fast | real
+        self.boot_heartbeat_s, self.boot_origin_s, self.boot_position_s = cfg.boot_times_s(index)
+        self.yaw_drift_rad_s = 0.0  # heading drift rate while rate-controlled (OU process)
+        self.nav_yaw_rad = 0.0  # the heading the firmware's own modes hold (takeoff, hold)
         self.links: list[LinkBase] = []
         self.stats: Counter[str] = Counter()
         # Firmware state.
@@ -272,6 +278,14 @@ class VehicleBase:
     def on_landed_disarm(self, t_s: float) -> None:
         pass
 
+    def rtl_cruise_mps(self) -> float:
+        """RTL return speed (PX4 MPC_XY_CRUISE 5 m/s, measured; ArduCopter WPNAV_SPEED 10 m/s)."""
+        return 10.0
+
+    def descent_rate_mps(self) -> float:
+        """Descent rate of the LAND behaviour."""
+        return self.cfg.descent_rate_mps
+
     def yaw_free(self) -> float | None:
         """Heading to turn to when no yaw or yaw rate is commanded (None: keep)."""
         return None
@@ -284,7 +298,16 @@ class VehicleBase:
 
     # ------------------------------------------------------------------ state helpers
     def ekf_ready(self, t_s: float) -> bool:
-        return t_s >= self.cfg.ekf_delay_s
+        """The EKF has a position: LOCAL_POSITION_NED, position modes, arming."""
+        return t_s >= self.boot_position_s
+
+    def origin_ready(self, t_s: float) -> bool:
+        """The EKF origin is set: GPS_GLOBAL_ORIGIN / HOME_POSITION can be sent."""
+        return t_s >= self.boot_origin_s
+
+    def booted(self, t_s: float) -> bool:
+        """The firmware runs its MAVLink module: nothing in or out before this."""
+        return t_s >= self.boot_heartbeat_s
 
     def armable(self, t_s: float) -> bool:
         return not self.armed and self.arm_refusal(t_s) is None
@@ -311,6 +334,9 @@ class VehicleBase:
     def handle(self, msg: Any, link: LinkBase, t_s: float) -> None:
         """Dispatch one inbound message: filter by target first, one try per handler."""
         name = msg.get_type()
+        if not self.booted(t_s):
+            self.stats["in_booting"] += 1
+            return
         tsys = getattr(msg, "target_system", 0)
         tcomp = getattr(msg, "target_component", 0)
         if (tsys not in (0, self.sysid)) or (
@@ -501,7 +527,7 @@ class VehicleBase:
                 self.on_takeoff_done(t_s)
         elif b == LAND:
             v = (k * (self.hold_ne[0] - px), k * (self.hold_ne[1] - py))
-            vz_cmd = c.descent_rate_mps
+            vz_cmd = self.descent_rate_mps()
         elif b == BRAKE:
             bn, be = self.brake_vel_ne
             s = math.hypot(bn, be)
@@ -579,7 +605,7 @@ class VehicleBase:
             if d < 1.0:
                 self.rtl_phase = 2
                 self.hold_ne = (0.0, 0.0)
-            cruise = min(10.0, c.speed_max_mps)
+            cruise = min(self.rtl_cruise_mps(), c.speed_max_mps)
             sc = min(cruise, k * d) / max(d, 1e-9)
             return (-px * sc, -py * sc), c.z_gain_per_s * (self.hold_z_m - self.z_m) * 0.0
         return (k * (0.0 - px), k * (0.0 - py)), c.descent_rate_mps
@@ -633,6 +659,10 @@ class VehicleBase:
             r = max(
                 -self.cfg.yaw_rate_max_rad_s, min(self.cfg.yaw_rate_max_rad_s, sp.yaw_rate_rad_s)
             )
+            # Rate control only (yaw unset): no heading is held, the airframe's yaw torque
+            # disturbances integrate (measured on both firmwares: 50-185 deg per crossing).
+            if not self.landed:
+                r += self._yaw_drift(dt_s)
             self.heading_rad = wrap_pi(self.heading_rad + r * dt_s)
             return
         elif not self.landed:
@@ -640,6 +670,21 @@ class VehicleBase:
         if target is not None:
             err = wrap_pi(target - self.heading_rad)
             self.heading_rad = wrap_pi(self.heading_rad + max(-step, min(step, err)))
+
+    def _yaw_drift(self, dt_s: float) -> float:
+        """The drift rate [rad/s]: an Ornstein-Uhlenbeck process (std ``sim.yaw_drift_rate_deg_s``,
+        time constant ``sim.yaw_drift_tau_s``), scaled by the horizontal acceleration commanded
+        (tilt) and the speed, so a vehicle hovering still drifts little."""
+        c = self.cfg
+        sigma = math.radians(c.yaw_drift_rate_deg_s)
+        if sigma <= 0.0:
+            return 0.0
+        a = math.exp(-dt_s / c.yaw_drift_tau_s)
+        self.yaw_drift_rad_s = a * self.yaw_drift_rad_s + sigma * math.sqrt(
+            1.0 - a * a
+        ) * self.rng.gauss(0.0, 1.0)
+        load = min(1.0, 0.1 + math.hypot(*self.vel_ne) / 20.0 + math.hypot(*self.cmd_acc_ne) / 4.0)
+        return self.yaw_drift_rad_s * load
 
     # ------------------------------------------------------------------ outbound
     def clock_ns(self, t_s: float) -> int:
@@ -649,6 +694,8 @@ class VehicleBase:
         return int(t_s * 1000.0) & 0xFFFFFFFF
 
     def emit_streams(self, t_s: float) -> None:
+        if not self.booted(t_s):
+            return
         cache = self._tick_cache
         for link in self.links:
             for name in link.streams.due(t_s):
@@ -762,7 +809,7 @@ class VehicleBase:
         )
 
     def _gps_global_origin(self, t_s: float) -> Any:
-        if not self.ekf_ready(t_s):
+        if not self.origin_ready(t_s):
             return None
         h = self.home
         return mavlink.MAVLink_gps_global_origin_message(
@@ -773,7 +820,7 @@ class VehicleBase:
         )
 
     def _home_position(self, t_s: float) -> Any:
-        if not self.ekf_ready(t_s):
+        if not self.origin_ready(t_s):
             return None
         h = self.home
         return mavlink.MAVLink_home_position_message(
