@@ -25,13 +25,15 @@ VEL_XY_ALT = 3555  # vx, vy and z position (altitude), no yaw, no yaw rate
 
 
 def sim_config(dialect: str, n: int, **kw: Any) -> SimConfig:
-    if dialect == "px4":
+    """Free ports for every dialect (a mixed fleet has both: ``vehicles={i: VehicleOptions}``)."""
+    mixed = any(o.dialect for o in kw.get("vehicles", {}).values())
+    if dialect == "px4" or mixed:
         base = free_udp_base(n + 1)
         kw.setdefault("px4_offboard_remote_base", base)
         kw.setdefault("px4_gcs_remote_port", base + n)
         kw.setdefault("px4_offboard_local_base", 0)
         kw.setdefault("px4_gcs_local_base", 0)
-    else:
+    if dialect == "ardupilot" or mixed:
         kw.setdefault("ap_tcp_base", 0)
     return SimConfig(dialect=dialect, **kw)  # type: ignore[arg-type]
 
@@ -63,7 +65,7 @@ def client(url: str) -> Iterator[Any]:
 
 
 def wait_msg(
-    conn: Any, mtype: str, timeout_s: float = 5.0, cond: Callable[[Any], bool] | None = None
+    conn: Any, mtype: str | list[str], timeout_s: float = 5.0, cond: Callable[[Any], bool] | None = None
 ) -> Any:
     """The next ``mtype`` message on ``conn`` (that satisfies ``cond``), within ``timeout_s``."""
 

@@ -22,6 +22,8 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common as mavlink
 
+from guidance.geo import GeoPoint, geodetic_to_ned, ned_to_geodetic
+
 from .config import parse_version
 from .vehicle import (
     ACCEPTED,
@@ -74,6 +76,26 @@ DATA_STREAMS: dict[int, tuple[str, ...]] = {
 }
 
 
+# ArduPilot's Location (libraries/AP_Common/Location.cpp): a spherical earth, R = 6378137 m;
+# LOCATION_SCALING_FACTOR = 0.011131884502145034 m per 1e-7 deg, longitude scaled by
+# cos(latitude) at the midpoint of the offset (offset_latlng).
+AP_RADIUS_M = 6378137.0
+
+
+def ap_offset(home: GeoPoint, n: float, e: float) -> tuple[float, float]:
+    """ArduPilot's Location::offset: (lat, lon) [deg] of home + (n, e) m."""
+    dlat = math.degrees(n / AP_RADIUS_M)
+    scale = max(0.01, math.cos(math.radians(home.lat_deg + dlat / 2.0)))
+    return home.lat_deg + dlat, home.lon_deg + math.degrees(e / (AP_RADIUS_M * scale))
+
+
+def ap_ne(home: GeoPoint, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+    """ArduPilot's Location::get_distance_NE (inverse of ``ap_offset``)."""
+    n = math.radians(lat_deg - home.lat_deg) * AP_RADIUS_M
+    scale = max(0.01, math.cos(math.radians((lat_deg + home.lat_deg) / 2.0)))
+    return n, math.radians(lon_deg - home.lon_deg) * AP_RADIUS_M * scale
+
+
 class ArduCopterVehicle(VehicleBase):
     autopilot = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
     dialect = "ardupilot"
@@ -117,6 +139,16 @@ class ArduCopterVehicle(VehicleBase):
         if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return None
         return _BY_NUMBER.get(custom_mode)
+
+    def to_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
+        # The truth (WGS-84 tangent plane at home) as ArduPilot's EKF reports it: spherical.
+        g = ned_to_geodetic(n, e, 0.0, self.home)
+        return ap_ne(self.home, g.lat_deg, g.lon_deg)
+
+    def from_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
+        lat, lon = ap_offset(self.home, n, e)
+        gn, ge, _ = geodetic_to_ned(GeoPoint(lat, lon, self.home.alt_m), self.home)
+        return gn, ge
 
     def rtl_alt_m(self) -> float:
         return RTL_ALT_M
@@ -250,6 +282,9 @@ class ArduCopterVehicle(VehicleBase):
             return
         if pos is not None and offset:
             pos = (pos[0] + self.pos_ne[0], pos[1] + self.pos_ne[1], pos[2] + self.z_m)
+        elif pos is not None:
+            pn, pe = self.from_firmware_frame(pos[0], pos[1])  # LOCAL_NED: ArduPilot's frame
+            pos = (pn, pe, pos[2])
         new41 = self.version >= (4, 1, 0)
         if new41:
             ok = (

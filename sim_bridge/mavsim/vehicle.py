@@ -707,9 +707,18 @@ class VehicleBase:
                     cache[name] = msg
                 link.send_msg(msg, t_s)
 
+    def to_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
+        """The simulator's local (north, east) (WGS-84 tangent plane at home) as the firmware's
+        LOCAL_NED reports it (identity; ArduPilot: its spherical earth)."""
+        return n, e
+
+    def from_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
+        """Inverse of ``to_firmware_frame`` (position setpoints)."""
+        return n, e
+
     def reported_position(self, t_s: float) -> tuple[float, float, float]:
         """(north, east, down) the EKF reports: truth + glitch + bounded noise (local NED)."""
-        n, e = self.pos_ne
+        n, e = self.to_firmware_frame(*self.pos_ne)
         f = self.faults
         if f.glitches:
             gn, ge = f.glitch_m(t_s)
@@ -775,6 +784,7 @@ class VehicleBase:
         if not self.ekf_ready(t_s):
             return None
         n, e, d = self.reported_position(t_s)
+        n, e = self.from_firmware_frame(n, e)
         g = ned_to_geodetic(n, e, d, self.home)
         vn, ve = self.vel_ne
         hdg = round(math.degrees(self.heading_rad) % 360.0 * 100.0) % 36000
@@ -792,6 +802,7 @@ class VehicleBase:
 
     def _gps_raw_int(self, t_s: float) -> Any:
         n, e, d = self.reported_position(t_s)
+        n, e = self.from_firmware_frame(n, e)
         g = ned_to_geodetic(n, e, d, self.home)
         vn, ve = self.vel_ne
         cog = round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100.0) % 36000
