@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from guidance.geo import ned_to_geodetic
 from sim_bridge.mavsim.config import VehicleOptions
 from sim_bridge.mavsim.dialect_ardupilot import ap_offset
+from sim_bridge.mavsim.dialect_px4 import px4_reproject
 
 from .helpers import wait_for
 from .mavsim_helpers import (
@@ -235,7 +236,7 @@ def test_heading_drifts_with_yaw_rate_zero_held_with_yaw_and_px4_reyaws_in_loite
                 x.__exit__(None, None, None)
 
 
-def test_ardupilot_lean_limit_and_px4_tilt_limit_with_firmware_dynamics() -> None:
+def test_ardupilot_lean_limit_with_firmware_dynamics() -> None:
     opts = {"0": VehicleOptions(dynamics="firmware"), "1": VehicleOptions(dynamics="ideal")}
     with running_sim("ardupilot", 2, vehicles=opts, plant="autopilot") as sim:
         for i in (0, 1):
@@ -339,30 +340,47 @@ def test_px4_firmware_dynamics_integrator_windup_matches_sitl() -> None:
         ideal.close()
 
 
-def test_ardupilot_local_frame_is_spherical() -> None:
-    m = MemSim(dialect="ardupilot", plant="autopilot", speed_max_mps=50.0, hold_gain_per_s=2.0)
+@pytest.mark.parametrize("dialect", ["ardupilot", "px4"])
+def test_local_frame_is_the_firmware_projection(dialect: str) -> None:
+    """ArduPilot: spherical earth R = 6378137 m (Location::offset); PX4: azimuthal equidistant
+    map projection R = 6371000 m (MapProjection). 700 m from home they differ from the WGS-84
+    tangent plane (guidance.geo) by > 0.5 m."""
+    m = MemSim(dialect=dialect, plant="autopilot", speed_max_mps=50.0, hold_gain_per_s=2.0)
+    pos_only = 0b0000_1101_1111_1000
+
+    def target() -> None:
+        m.sp(0, pos_only, pos=(500.0, 500.0, -5.0))
+
     try:
-        assert m.cmd(0, SET_MODE, CUSTOM, 4.0) == 0 and m.cmd(0, ARM, 1) == 0
-        assert m.cmd(0, TAKEOFF, 0, 0, 0, 0, 0, 0, 5.0) == 0
-        m.run(8.0)
+        if dialect == "ardupilot":
+            assert m.cmd(0, SET_MODE, CUSTOM, 4.0) == 0 and m.cmd(0, ARM, 1) == 0
+            assert m.cmd(0, TAKEOFF, 0, 0, 0, 0, 0, 0, 5.0) == 0
+            m.run(8.0)
+            target()
+            m.run(40.0)
+        else:
+            m.run(0.5, 0.05, target)
+            assert m.cmd(0, SET_MODE, 1, 6, 0) == 0 and m.cmd(0, ARM, 1) == 0
+            m.run(40.0, 0.05, target)
         lpn = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
         gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
-        m.sp(0, 0b0000_1101_1111_1000, pos=(500.0, 500.0, -5.0))  # ArduPilot LOCAL_NED
-        m.run(40.0)
         assert m.cmd(0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, 1e5) == 0
         assert m.cmd(0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, gpi, 1e5) == 0
-        m.run(0.5)
+        if dialect == "px4":
+            m.run(0.5, 0.05, target)  # PX4 needs the stream to stay in OFFBOARD
+        else:
+            m.run(0.5)
         out = m.out()
         lp = [x for x in out if x.get_type() == "LOCAL_POSITION_NED"][-1]
         gp = [x for x in out if x.get_type() == "GLOBAL_POSITION_INT"][-1]
         assert (lp.x, lp.y) == pytest.approx((500.0, 500.0), abs=0.05)
         home = m.v().home
-        lat, lon = ap_offset(home, lp.x, lp.y)  # ArduPilot's Location::offset
-        assert gp.lat == pytest.approx(lat * 1e7, abs=1.5) and gp.lon == pytest.approx(
-            lon * 1e7, abs=1.5
-        )
+        # the firmware's own conversion of its LOCAL_NED to lat/lon
+        lat, lon = (ap_offset if dialect == "ardupilot" else px4_reproject)(home, lp.x, lp.y)
+        assert gp.lat == pytest.approx(lat * 1e7, abs=1.5)
+        assert gp.lon == pytest.approx(lon * 1e7, abs=1.5)
         wgs = ned_to_geodetic(lp.x, lp.y, 0.0, home)  # what a WGS-84 client would compute
         err_m = math.hypot((wgs.lat_deg - lat) * 111_000.0, (wgs.lon_deg - lon) * 75_000.0)
-        assert err_m > 0.5  # 0.17 % at 700 m: the difference is real
+        assert err_m > 0.5  # 0.17 % (ArduPilot) / 0.3 % (PX4) at 700 m: the difference is real
     finally:
         m.close()

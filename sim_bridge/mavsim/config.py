@@ -19,6 +19,7 @@ OffboardLossAction = Literal["rtl", "hold", "land"]
 Boot = Literal["fast", "real"]
 Dynamics = Literal["ideal", "firmware"]
 OriginStream = Literal["firmware", "stream"]
+Frame = Literal["firmware", "wgs84"]
 
 # Boot timing of the real firmware (measured on the SITL builds in ../shared/sitl, docs/mavsim.md):
 # (first HEARTBEAT, EKF origin set: GPS_GLOBAL_ORIGIN / HOME_POSITION, position valid:
@@ -45,6 +46,9 @@ class VehicleOptions:
     ALT_HOLD hold only then; without RC the throttle reads 1000 and the vehicle descends).
     ``origin``: PX4 GPS_GLOBAL_ORIGIN ``firmware`` (sent once when the EKF origin is set, then
     only on request, as PX4 does) or ``stream`` (the old 1 Hz / 0.1 Hz stream of fts-sim).
+    ``frame``: LOCAL_NED as the firmware computes it (``firmware``: PX4's azimuthal equidistant
+    map projection on R = 6371000 m, ArduPilot's spherical ``Location`` on R = 6378137 m) or
+    ``wgs84`` (the WGS-84 tangent plane at home, ``guidance.geo``: fts-sim before issue 13).
     """
 
     dialect: str = ""
@@ -52,6 +56,7 @@ class VehicleOptions:
     dynamics: Dynamics = "ideal"
     rc: bool = False
     origin: OriginStream = "firmware"
+    frame: Frame = "firmware"
 
     def __post_init__(self) -> None:
         if self.dialect not in ("", "px4", "ardupilot"):
@@ -62,6 +67,8 @@ class VehicleOptions:
             raise ConfigError("dynamics", self.dynamics, "must be ideal or firmware")
         if self.origin not in ("firmware", "stream"):
             raise ConfigError("origin", self.origin, "must be firmware or stream")
+        if self.frame not in ("firmware", "wgs84"):
+            raise ConfigError("frame", self.frame, "must be firmware or wgs84")
 
 
 @dataclass(frozen=True)

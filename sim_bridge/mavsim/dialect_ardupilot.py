@@ -142,10 +142,14 @@ class ArduCopterVehicle(VehicleBase):
 
     def to_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
         # The truth (WGS-84 tangent plane at home) as ArduPilot's EKF reports it: spherical.
+        if self.options.frame == "wgs84":
+            return n, e
         g = ned_to_geodetic(n, e, 0.0, self.home)
         return ap_ne(self.home, g.lat_deg, g.lon_deg)
 
     def from_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
+        if self.options.frame == "wgs84":
+            return n, e
         lat, lon = ap_offset(self.home, n, e)
         gn, ge, _ = geodetic_to_ned(GeoPoint(lat, lon, self.home.alt_m), self.home)
         return gn, ge

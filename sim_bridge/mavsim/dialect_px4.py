@@ -22,6 +22,8 @@ from typing import Any
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from guidance.geo import GeoPoint, geodetic_to_ned, ned_to_geodetic
+
 from .config import parse_version
 from .vehicle import (
     ACCEPTED,
@@ -131,6 +133,37 @@ def _param_int(value: float) -> int:
     return int(struct.unpack("<i", struct.pack("<f", value))[0])
 
 
+# PX4's MapProjection (src/lib/geo/geo.cpp project / reproject): azimuthal equidistant on a
+# sphere of CONSTANTS_RADIUS_OF_EARTH = 6371000 m, referenced at the EKF origin.
+PX4_RADIUS_M = 6371000.0
+
+
+def px4_project(ref: GeoPoint, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+    """MapProjection::project: (lat, lon) -> (x north, y east) [m]."""
+    rlat, rlon = math.radians(ref.lat_deg), math.radians(ref.lon_deg)
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    cos_d_lon = math.cos(lon - rlon)
+    arg = math.sin(rlat) * math.sin(lat) + math.cos(rlat) * math.cos(lat) * cos_d_lon
+    c = math.acos(max(-1.0, min(1.0, arg)))
+    k = c / math.sin(c) if abs(c) > 0.0 else 1.0
+    x = k * (math.cos(rlat) * math.sin(lat) - math.sin(rlat) * math.cos(lat) * cos_d_lon)
+    y = k * math.cos(lat) * math.sin(lon - rlon)
+    return x * PX4_RADIUS_M, y * PX4_RADIUS_M
+
+
+def px4_reproject(ref: GeoPoint, x_m: float, y_m: float) -> tuple[float, float]:
+    """MapProjection::reproject: (x north, y east) [m] -> (lat, lon) [deg]."""
+    rlat, rlon = math.radians(ref.lat_deg), math.radians(ref.lon_deg)
+    xr, yr = x_m / PX4_RADIUS_M, y_m / PX4_RADIUS_M
+    c = math.hypot(xr, yr)
+    if c == 0.0:
+        return ref.lat_deg, ref.lon_deg
+    sc, cc = math.sin(c), math.cos(c)
+    lat = math.asin(cc * math.sin(rlat) + xr * sc * math.cos(rlat) / c)
+    lon = rlon + math.atan2(yr * sc, c * math.cos(rlat) * cc - xr * math.sin(rlat) * sc)
+    return math.degrees(lat), math.degrees(lon)
+
+
 class Px4Vehicle(VehicleBase):
     autopilot = mavlink.MAV_AUTOPILOT_PX4
     dialect = "px4"
@@ -181,6 +214,20 @@ class Px4Vehicle(VehicleBase):
         self.params[name] = (value, ptype)
         self.stats["param_set"] += 1
         self._param_value(name, link, t_s)
+
+    def to_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
+        # The truth (WGS-84 tangent plane at home) as PX4's EKF reports it: its map projection.
+        if self.options.frame == "wgs84":
+            return n, e
+        g = ned_to_geodetic(n, e, 0.0, self.home)
+        return px4_project(self.home, g.lat_deg, g.lon_deg)
+
+    def from_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
+        if self.options.frame == "wgs84":
+            return n, e
+        lat, lon = px4_reproject(self.home, n, e)
+        gn, ge, _ = geodetic_to_ned(GeoPoint(lat, lon, self.home.alt_m), self.home)
+        return gn, ge
 
     def custom_mode(self) -> int:
         return encode_custom_mode(self.mode)
@@ -354,6 +401,8 @@ class Px4Vehicle(VehicleBase):
         ax = val(TM_AX, msg.afx)
         ay = val(TM_AY, msg.afy)
         az = val(TM_AZ, msg.afz)
+        if frame == mavlink.MAV_FRAME_LOCAL_NED and px is not None and py is not None:
+            px, py = self.from_firmware_frame(px, py)  # LOCAL_NED: PX4's map projection
         if frame == mavlink.MAV_FRAME_BODY_NED:
             # Body frame: velocity and acceleration rotated by the heading; no position.
             px = py = pz = None
