@@ -26,7 +26,7 @@ Frame = Literal["firmware", "wgs84"]
 # LOCAL_POSITION_NED streamed, position modes and arming allowed), seconds after process start.
 BOOT_REAL_S: dict[str, tuple[float, float, float]] = {
     "px4": (1.4, 1.4, 4.4),  # PX4 SIH main: heartbeat + origin 1.4 s, prearm healthy 4.4 s
-    "ardupilot": (1.0, 24.0, 43.0),  # ArduCopter 4.7-dev: origin ~20-28 s, position ~41-45 s
+    "ardupilot": (1.1, 20.2, 41.9),  # ArduCopter 4.7-dev (issue: origin 20-28 s, position 41-45)
 }
 
 
@@ -204,9 +204,9 @@ class SimConfig:
     # acceleration (airframe torque disturbances grow with the tilt). 0 disables.
     yaw_drift_rate_deg_s: float = 2.0
     yaw_drift_tau_s: float = 10.0
-    # ArduCopter without RC in LOITER / POSHOLD / ALT_HOLD: throttle 1000 -> descends (measured
-    # 20 m in 10 s on SITL), lands, disarms.
-    ap_no_rc_descent_mps: float = 2.0
+    # ArduCopter without RC in LOITER / POSHOLD / ALT_HOLD: throttle 1000 -> descends at
+    # PILOT_SPEED_DN (0: PILOT_SPEED_UP 250 cm/s; measured 2.5 m/s, 20 m in 8 s), lands, disarms.
+    ap_no_rc_descent_mps: float = 2.5
 
     def __post_init__(self) -> None:
         if self.dialect not in ("px4", "ardupilot"):

@@ -40,6 +40,7 @@ class LoopParams:
     accel_shape_mps2: float  # input shaping of the target (0: none)
     shape_gain_per_s: float  # shaping's velocity gain
     speed_max_mps: float  # velocity setpoint limit (0: none)
+    jerk_max_mps3: float = 0.0  # jerk limit of the shaped acceleration (0: none)
 
 
 # PX4 main, SIH airframe: MPC_XY_VEL_P_ACC 1.8, MPC_XY_VEL_I_ACC 0.4, MPC_TILTMAX_AIR 45 deg,
@@ -47,10 +48,22 @@ class LoopParams:
 # "integrator holds ~5 m/s^2 against drag" at ~5 m/s).
 PX4_SIH = LoopParams(1.8, 0.4, 9.0, 45.0, 0.2, 1.0, 0.0, 0.0, 0.0, 12.0)
 # ArduCopter 4.x: PSC_VELXY_P 2.0, PSC_VELXY_I 1.0, PSC_VELXY_IMAX 1000 cm/s^2, ANGLE_MAX
-# 30 deg, GUIDED shapes the velocity target at WPNAV_ACCEL 250 cm/s^2; quadratic drag fitted so
-# that 30 deg of lean balances drag at the measured top speed 10.6 m/s: c2 = g tan 30 / 10.6^2.
+# 30 deg; GUIDED shapes the velocity target (input_vel_accel_xy) at WPNAV_ACCEL 250 cm/s^2 with
+# PSC_JERK_XY 5 m/s^3 (shaping gain 3 /s fitted) and limits it to the guided speed (measured
+# plateau 10.24 m/s with 19 m/s commanded; the run: at most 10.6 m/s); quadratic drag
+# such that 30 deg of lean balances it at 10.6 m/s: c2 = g tan 30 / 10.6^2.
 AP_COPTER = LoopParams(
-    2.0, 1.0, 10.0, 30.0, 0.15, 0.0, G_MPS2 * math.tan(math.radians(30.0)) / 10.6**2, 2.5, 2.0, 0.0
+    kp_per_s=2.0,
+    ki_per_s2=1.0,
+    i_max_mps2=10.0,
+    tilt_max_deg=30.0,
+    lag_s=0.15,
+    drag_lin_per_s=0.0,
+    drag_quad_per_m=G_MPS2 * math.tan(math.radians(30.0)) / 10.6**2,
+    accel_shape_mps2=2.5,
+    shape_gain_per_s=3.0,
+    speed_max_mps=10.24,
+    jerk_max_mps3=5.0,
 )
 
 
@@ -74,12 +87,14 @@ class FirmwareLoop:
         self.integ = (0.0, 0.0)
         self.a_th = (0.0, 0.0)
         self.v_t = (0.0, 0.0)  # shaped target (ArduCopter)
+        self.a_t = (0.0, 0.0)  # shaped acceleration (ArduCopter)
         self.saturated = False
 
     def reset(self, v_ground: tuple[float, float]) -> None:
         self.integ = (0.0, 0.0)
         self.a_th = (0.0, 0.0)
         self.v_t = v_ground
+        self.a_t = (0.0, 0.0)
 
     def step(
         self,
@@ -99,6 +114,10 @@ class FirmwareLoop:
                 a_ff[1] + p.shape_gain_per_s * (v_sp[1] - self.v_t[1]),
             )
             at = _clip(at[0], at[1], p.accel_shape_mps2)
+            if p.jerk_max_mps3 > 0.0:
+                dj = _clip(at[0] - self.a_t[0], at[1] - self.a_t[1], p.jerk_max_mps3 * dt)
+                at = (self.a_t[0] + dj[0], self.a_t[1] + dj[1])
+            self.a_t = at
             self.v_t = (self.v_t[0] + at[0] * dt, self.v_t[1] + at[1] * dt)
             vt = self.v_t
         else:

@@ -683,7 +683,8 @@ class VehicleBase:
         self.yaw_drift_rad_s = a * self.yaw_drift_rad_s + sigma * math.sqrt(
             1.0 - a * a
         ) * self.rng.gauss(0.0, 1.0)
-        load = min(1.0, 0.1 + math.hypot(*self.vel_ne) / 20.0 + math.hypot(*self.cmd_acc_ne) / 4.0)
+        speed = math.hypot(*self.vel_ne)
+        load = min(1.0, 0.05 + speed / 80.0 + math.hypot(*self.cmd_acc_ne) / 4.0)
         return self.yaw_drift_rad_s * load
 
     # ------------------------------------------------------------------ outbound
