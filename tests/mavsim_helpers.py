@@ -65,7 +65,10 @@ def client(url: str) -> Iterator[Any]:
 
 
 def wait_msg(
-    conn: Any, mtype: str | list[str], timeout_s: float = 5.0, cond: Callable[[Any], bool] | None = None
+    conn: Any,
+    mtype: str | list[str],
+    timeout_s: float = 5.0,
+    cond: Callable[[Any], bool] | None = None,
 ) -> Any:
     """The next ``mtype`` message on ``conn`` (that satisfies ``cond``), within ``timeout_s``."""
 

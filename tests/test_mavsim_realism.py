@@ -7,19 +7,25 @@ manual clock, so they cost no wall time."""
 from __future__ import annotations
 
 import math
+import socket
 import time
 from collections.abc import Callable
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from guidance.errors import ConfigError
 from guidance.geo import ned_to_geodetic
+from guidance.ports import free_port, free_udp_base
+from sim_bridge.mavsim.cli import sim_config as cli_sim_config
 from sim_bridge.mavsim.config import VehicleOptions
 from sim_bridge.mavsim.dialect_ardupilot import ap_offset
 from sim_bridge.mavsim.dialect_px4 import px4_reproject
+from sim_bridge.mavsim.server import SimServer, builtin_world
 
 from .helpers import wait_for
 from .mavsim_helpers import (
@@ -111,21 +117,56 @@ def test_mixed_fleet_in_one_process_each_on_its_port_convention() -> None:
         assert sim.vehicles[0].mode == "LOITER" and sim.vehicles[3].mode == "GUIDED"
 
 
-def test_px4_ardupilot_port_convention_in_a_mixed_fleet() -> None:
-    # PX4 UDP 14540+i, ArduPilot TCP 5760+10i (+2 for SERIAL1), i = the index in the scenario.
-    from sim_bridge.mavsim.cli import sim_config
-    from sim_bridge.mavsim.server import SimServer, builtin_world
+def _tcp_base_free(offsets: list[int]) -> int:
+    """A port base whose base + offset are all bindable on loopback (TCP)."""
+    for _ in range(50):
+        base = free_port() - 40
+        socks = []
+        try:
+            for off in offsets:
+                sk = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                socks.append(sk)
+                sk.bind(("127.0.0.1", base + off))
+            return base
+        except OSError:
+            continue
+        finally:
+            for sk in socks:
+                sk.close()
+    raise AssertionError("no free TCP port base")
 
-    cfg = sim_config(["sim.vehicles.1.dialect=ardupilot"], "px4", None)
-    assert cfg.dialect_for(0) == "px4" and cfg.dialect_for(1) == "ardupilot"
-    s = SimServer(builtin_world(2), cfg, transport="memory")
-    s.open()
-    try:
-        assert [type(v).__name__ for v in s.vehicles] == ["Px4Vehicle", "ArduCopterVehicle"]
-    finally:
-        s.close()
-    bind = cfg.ap_tcp_base + cfg.ap_instance_stride * 1
-    assert (cfg.px4_offboard_remote_base + 0, bind) == (14540, 5770)
+
+def test_mixed_fleet_from_a_sim_config_file_on_each_port_convention(tmp_path: Path) -> None:
+    """``fts-sim --sim-config FILE``: per-vehicle dialects in a file; PX4 vehicle i on UDP
+    base+i, ArduPilot vehicle i on TCP base+10i (SERIAL1 +2), i = the index in the scenario."""
+    f = tmp_path / "sim.yaml"
+    f.write_text("sim:\n  vehicles:\n    2: {dialect: ardupilot}\n    3: {dialect: ardupilot}\n")
+    udp = free_udp_base(5)
+    tcp = _tcp_base_free([20, 22, 30, 32])
+    sets = [f"sim.px4_offboard_remote_base={udp}", f"sim.px4_gcs_remote_port={udp + 4}",
+            "sim.px4_offboard_local_base=0", "sim.px4_gcs_local_base=0",
+            f"sim.ap_tcp_base={tcp}", "sim.vehicles.3.rc=true"]  # fmt: skip
+    cfg = cli_sim_config(sets, None, None, str(f))
+    assert [cfg.dialect_for(i) for i in range(4)] == ["px4", "px4", "ardupilot", "ardupilot"]
+    assert cfg.options_for(3).rc  # --set on top of the file, the file's dialect kept
+    with SimServer(builtin_world(4, calm=True), cfg) as s:
+        eps = s.endpoints()
+        assert [e["offboard"] for e in eps] == [
+            f"udpin:127.0.0.1:{udp}",
+            f"udpin:127.0.0.1:{udp + 1}",
+            f"tcp:127.0.0.1:{tcp + 20}",
+            f"tcp:127.0.0.1:{tcp + 30}",
+        ]
+        assert [e["gcs"] for e in eps[2:]] == [
+            f"tcp:127.0.0.1:{tcp + 22}",
+            f"tcp:127.0.0.1:{tcp + 32}",
+        ]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("sim: {}\nlaw: {mu: 1}\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml"):
+        cli_sim_config([], None, None, str(bad))
+    with pytest.raises(ConfigError, match="must be px4 or ardupilot"):
+        cli_sim_config(["sim.vehicles.0.dialect=betaflight"], None, None)
 
 
 def test_px4_gps_global_origin_once_at_boot_then_only_on_request() -> None:

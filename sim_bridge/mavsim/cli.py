@@ -3,6 +3,7 @@
     fts-sim --scenario FILE [--dialect px4|ardupilot] [--plant paper|autopilot]
             [--record DIR] [--set key=value ...] [--duration S]
     fts-sim --vehicles N ...     (built-in crossing on a 100 m circle, no scenario file)
+    fts-sim ... --sim-config FILE  (a YAML ``sim:`` mapping: per-vehicle dialect, boot, dynamics)
 
 ``--set sim.<key>=<value>`` sets the simulator (``sim_bridge.mavsim.config.SimConfig``: ports,
 firmware parameters, faults, Zenoh); any other ``--set`` goes to the scenario (``law.mu=50``).
@@ -27,7 +28,7 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
-from guidance.config import apply_overrides, build
+from guidance.config import apply_overrides, build, load_yaml
 from guidance.errors import ConfigError
 from guidance.exitcodes import ExitCode
 from guidance.zenoh_session import BusError
@@ -57,15 +58,39 @@ def _parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override: sim.<key> for the simulator, anything else for the scenario",
     )
+    p.add_argument(
+        "--sim-config",
+        metavar="FILE",
+        help="YAML with a sim: mapping (e.g. per-vehicle dialects: sim.vehicles.<i>.dialect); "
+        "--set sim.* applies on top",
+    )
     p.add_argument("--duration", type=float, help="stop after this many simulated seconds")
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     return p
 
 
-def sim_config(overrides: Sequence[str], dialect: str | None, plant: str | None) -> SimConfig:
-    """SimConfig from ``sim.*`` overrides (strict: unknown keys are a ConfigError)."""
+def sim_config(
+    overrides: Sequence[str],
+    dialect: str | None,
+    plant: str | None,
+    sim_file: str | None = None,
+) -> SimConfig:
+    """SimConfig from a ``--sim-config`` YAML file (its ``sim:`` mapping) and ``sim.*``
+    overrides on top (strict: unknown keys are a ConfigError naming the key and the file)."""
     data: dict[str, Any] = {}
     marks: dict[str, str] = {}
+    if sim_file is not None:
+        loaded, marks = load_yaml(sim_file)
+        unknown = sorted(set(loaded) - {"sim"})
+        if unknown:
+            raise ConfigError(unknown[0], sim_file, "a --sim-config file has one key: sim")
+        data = {"sim": loaded.get("sim") or {}}
+        if not isinstance(data["sim"], dict):
+            raise ConfigError("sim", sim_file, "must be a mapping of simulator settings")
+        for key in ("faults", "vehicles"):  # YAML's int keys as --set's string keys
+            per = data["sim"].get(key)
+            if isinstance(per, dict):
+                data["sim"][key] = {str(k): v for k, v in per.items()}
     apply_overrides(data, list(overrides), marks)
     sim = data.get("sim", {})
     if not isinstance(sim, dict):
@@ -103,7 +128,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     sim_overrides = [o for o in args.overrides if o.strip().startswith("sim.")]
     scen_overrides = [o for o in args.overrides if not o.strip().startswith("sim.")]
     try:
-        cfg = sim_config(sim_overrides, args.dialect, args.plant)
+        cfg = sim_config(sim_overrides, args.dialect, args.plant, args.sim_config)
         if args.scenario is not None:
             from sim_bridge.scenario import load_scenario
 
