@@ -710,7 +710,8 @@ class VehicleBase:
 
     def to_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
         """The simulator's local (north, east) (WGS-84 tangent plane at home) as the firmware's
-        LOCAL_NED reports it (identity; ArduPilot: its spherical earth)."""
+        LOCAL_NED reports it (identity here; PX4: its map projection, ArduPilot: its spherical
+        earth; ``sim.vehicles.<i>.frame=wgs84``: identity)."""
         return n, e
 
     def from_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
