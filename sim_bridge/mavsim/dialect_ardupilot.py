@@ -22,6 +22,8 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common as mavlink
 
+from guidance.geo import GeoPoint, geodetic_to_ned, ned_to_geodetic
+
 from .config import parse_version
 from .vehicle import (
     ACCEPTED,
@@ -61,6 +63,8 @@ _BY_NUMBER = {v: k for k, v in MODES.items()}
 _NEEDS_POSITION = ("AUTO", "GUIDED", "LOITER", "RTL", "CIRCLE", "POSHOLD", "BRAKE")
 _NOT_ARMABLE = ("RTL", "LAND", "CIRCLE", "BRAKE", "AUTO")
 _HOLD_LIKE = ("STABILIZE", "ACRO", "ALT_HOLD", "LOITER", "POSHOLD", "CIRCLE")
+# Modes whose climb rate is the pilot's throttle stick (no RC: throttle 1000, minimum).
+_PILOT_THROTTLE = ("STABILIZE", "ACRO", "ALT_HOLD", "LOITER", "POSHOLD")
 # SRn_* defaults on Copter: 0. HEARTBEAT is not a stream: always 1 Hz.
 STREAMS_DEFAULT = {"HEARTBEAT": 1.0}
 RTL_ALT_M = 15.0  # RTL_ALT 1500 cm
@@ -72,8 +76,29 @@ DATA_STREAMS: dict[int, tuple[str, ...]] = {
 }
 
 
+# ArduPilot's Location (libraries/AP_Common/Location.cpp): a spherical earth, R = 6378137 m;
+# LOCATION_SCALING_FACTOR = 0.011131884502145034 m per 1e-7 deg, longitude scaled by
+# cos(latitude) at the midpoint of the offset (offset_latlng).
+AP_RADIUS_M = 6378137.0
+
+
+def ap_offset(home: GeoPoint, n: float, e: float) -> tuple[float, float]:
+    """ArduPilot's Location::offset: (lat, lon) [deg] of home + (n, e) m."""
+    dlat = math.degrees(n / AP_RADIUS_M)
+    scale = max(0.01, math.cos(math.radians(home.lat_deg + dlat / 2.0)))
+    return home.lat_deg + dlat, home.lon_deg + math.degrees(e / (AP_RADIUS_M * scale))
+
+
+def ap_ne(home: GeoPoint, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+    """ArduPilot's Location::get_distance_NE (inverse of ``ap_offset``)."""
+    n = math.radians(lat_deg - home.lat_deg) * AP_RADIUS_M
+    scale = max(0.01, math.cos(math.radians((lat_deg + home.lat_deg) / 2.0)))
+    return n, math.radians(lon_deg - home.lon_deg) * AP_RADIUS_M * scale
+
+
 class ArduCopterVehicle(VehicleBase):
     autopilot = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    dialect = "ardupilot"
     boot_mode = "STABILIZE"
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
@@ -81,6 +106,7 @@ class ArduCopterVehicle(VehicleBase):
         self.version = parse_version(self.cfg.ardupilot_version)
         self.velaccel_target = False  # the current GUIDED target times out (velocity / accel)
         self._origin_announced = False
+        self.no_rc_descent = False
         self._handlers["REQUEST_DATA_STREAM"] = self._on_request_data_stream
 
     def _on_request_data_stream(self, msg: Any, link: Any, t_s: float) -> None:
@@ -114,6 +140,20 @@ class ArduCopterVehicle(VehicleBase):
             return None
         return _BY_NUMBER.get(custom_mode)
 
+    def to_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
+        # The truth (WGS-84 tangent plane at home) as ArduPilot's EKF reports it: spherical.
+        if self.options.frame == "wgs84":
+            return n, e
+        g = ned_to_geodetic(n, e, 0.0, self.home)
+        return ap_ne(self.home, g.lat_deg, g.lon_deg)
+
+    def from_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
+        if self.options.frame == "wgs84":
+            return n, e
+        lat, lon = ap_offset(self.home, n, e)
+        gn, ge, _ = geodetic_to_ned(GeoPoint(lat, lon, self.home.alt_m), self.home)
+        return gn, ge
+
     def rtl_alt_m(self) -> float:
         return RTL_ALT_M
 
@@ -126,7 +166,13 @@ class ArduCopterVehicle(VehicleBase):
         self.sp = None
         self.velaccel_target = False
         self.enter_hold(t_s)
-        if mode == "BRAKE" and not self.landed:
+        if mode in _PILOT_THROTTLE and not self.options.rc and not self.landed:
+            # No RC: the throttle channel reads 1000 (measured on SITL: LOITER without RC
+            # descends 20 m in 10 s, lands, disarms). sim.vehicles.<i>.rc=true: sticks centred.
+            self.stats["no_rc_descent"] += 1
+            self.behaviour = LAND
+            self.no_rc_descent = True
+        elif mode == "BRAKE" and not self.landed:
             self.enter_brake(t_s)
         elif mode == "LAND":
             self.behaviour = GROUND if self.landed else LAND
@@ -175,7 +221,7 @@ class ArduCopterVehicle(VehicleBase):
         return math.atan2(ve, vn)
 
     def failsafes(self, t_s: float) -> None:
-        if not self._origin_announced and self.ekf_ready(t_s):
+        if not self._origin_announced and self.origin_ready(t_s) and self.booted(t_s):
             # GCS_Common: GPS_GLOBAL_ORIGIN and HOME_POSITION are sent once set, on every link.
             self._origin_announced = True
             for link in self.links:
@@ -240,6 +286,9 @@ class ArduCopterVehicle(VehicleBase):
             return
         if pos is not None and offset:
             pos = (pos[0] + self.pos_ne[0], pos[1] + self.pos_ne[1], pos[2] + self.z_m)
+        elif pos is not None:
+            pn, pe = self.from_firmware_frame(pos[0], pos[1])  # LOCAL_NED: ArduPilot's frame
+            pos = (pn, pe, pos[2])
         new41 = self.version >= (4, 1, 0)
         if new41:
             ok = (
@@ -287,7 +336,13 @@ class ArduCopterVehicle(VehicleBase):
         if not self.landed and self.behaviour not in (BRAKE,):
             self.enter_hold(t_s)
 
+    def descent_rate_mps(self) -> float:
+        if self.behaviour == LAND and self.no_rc_descent:
+            return self.cfg.ap_no_rc_descent_mps
+        return self.cfg.descent_rate_mps
+
     def on_touchdown(self, t_s: float) -> None:
         self.behaviour = GROUND
+        self.no_rc_descent = False
         if self.mode in ("LAND", "RTL"):
             self.landed_since_s = t_s - self.cfg.disarm_land_s  # LAND disarms at touchdown

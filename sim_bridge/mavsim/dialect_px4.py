@@ -22,6 +22,8 @@ from typing import Any
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from guidance.geo import GeoPoint, geodetic_to_ned, ned_to_geodetic
+
 from .config import parse_version
 from .vehicle import (
     ACCEPTED,
@@ -131,8 +133,40 @@ def _param_int(value: float) -> int:
     return int(struct.unpack("<i", struct.pack("<f", value))[0])
 
 
+# PX4's MapProjection (src/lib/geo/geo.cpp project / reproject): azimuthal equidistant on a
+# sphere of CONSTANTS_RADIUS_OF_EARTH = 6371000 m, referenced at the EKF origin.
+PX4_RADIUS_M = 6371000.0
+
+
+def px4_project(ref: GeoPoint, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+    """MapProjection::project: (lat, lon) -> (x north, y east) [m]."""
+    rlat, rlon = math.radians(ref.lat_deg), math.radians(ref.lon_deg)
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    cos_d_lon = math.cos(lon - rlon)
+    arg = math.sin(rlat) * math.sin(lat) + math.cos(rlat) * math.cos(lat) * cos_d_lon
+    c = math.acos(max(-1.0, min(1.0, arg)))
+    k = c / math.sin(c) if abs(c) > 0.0 else 1.0
+    x = k * (math.cos(rlat) * math.sin(lat) - math.sin(rlat) * math.cos(lat) * cos_d_lon)
+    y = k * math.cos(lat) * math.sin(lon - rlon)
+    return x * PX4_RADIUS_M, y * PX4_RADIUS_M
+
+
+def px4_reproject(ref: GeoPoint, x_m: float, y_m: float) -> tuple[float, float]:
+    """MapProjection::reproject: (x north, y east) [m] -> (lat, lon) [deg]."""
+    rlat, rlon = math.radians(ref.lat_deg), math.radians(ref.lon_deg)
+    xr, yr = x_m / PX4_RADIUS_M, y_m / PX4_RADIUS_M
+    c = math.hypot(xr, yr)
+    if c == 0.0:
+        return ref.lat_deg, ref.lon_deg
+    sc, cc = math.sin(c), math.cos(c)
+    lat = math.asin(cc * math.sin(rlat) + xr * sc * math.cos(rlat) / c)
+    lon = rlon + math.atan2(yr * sc, c * math.cos(rlat) * cc - xr * math.sin(rlat) * sc)
+    return math.degrees(lat), math.degrees(lon)
+
+
 class Px4Vehicle(VehicleBase):
     autopilot = mavlink.MAV_AUTOPILOT_PX4
+    dialect = "px4"
     boot_mode = "LOITER"
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
@@ -147,6 +181,7 @@ class Px4Vehicle(VehicleBase):
         }
         self._handlers["PARAM_REQUEST_READ"] = self._on_param_request_read
         self._handlers["PARAM_SET"] = self._on_param_set
+        self._origin_announced = False
 
     def _param_value(self, name: str, link: Any, t_s: float) -> None:
         value, ptype = self.params[name]
@@ -180,6 +215,20 @@ class Px4Vehicle(VehicleBase):
         self.stats["param_set"] += 1
         self._param_value(name, link, t_s)
 
+    def to_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
+        # The truth (WGS-84 tangent plane at home) as PX4's EKF reports it: its map projection.
+        if self.options.frame == "wgs84":
+            return n, e
+        g = ned_to_geodetic(n, e, 0.0, self.home)
+        return px4_project(self.home, g.lat_deg, g.lon_deg)
+
+    def from_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
+        if self.options.frame == "wgs84":
+            return n, e
+        lat, lon = px4_reproject(self.home, n, e)
+        gn, ge, _ = geodetic_to_ned(GeoPoint(lat, lon, self.home.alt_m), self.home)
+        return gn, ge
+
     def custom_mode(self) -> int:
         return encode_custom_mode(self.mode)
 
@@ -194,7 +243,12 @@ class Px4Vehicle(VehicleBase):
         return sw_version(*parse_version(self.cfg.px4_version))
 
     def default_streams(self, link_kind: str) -> dict[str, float]:
-        return dict(STREAMS_ONBOARD if link_kind == "offboard" else STREAMS_NORMAL)
+        rates = dict(STREAMS_ONBOARD if link_kind == "offboard" else STREAMS_NORMAL)
+        if self.options.origin == "firmware":
+            # PX4's GPS_GLOBAL_ORIGIN stream sends only when the EKF origin changes: once at
+            # boot (heard only by a client already listening), then on request (measured).
+            rates.pop("GPS_GLOBAL_ORIGIN")
+        return rates
 
     def custom_from_command(self, cmd: Command) -> int:
         return (int(cmd.params[1]) << 16) | (int(cmd.params[2]) << 24)
@@ -238,6 +292,8 @@ class Px4Vehicle(VehicleBase):
             if self.sp is not None and self.armed:
                 self.behaviour = TRACK
             return ACCEPTED
+        if mode == "LOITER" and self.mode != "OFFBOARD":
+            self.nav_yaw_rad = self.heading_rad
         self.mode = mode
         if mode in _HOLD_LIKE:
             self.enter_hold(t_s)
@@ -254,6 +310,7 @@ class Px4Vehicle(VehicleBase):
         return ACCEPTED
 
     def _start_takeoff(self, t_s: float) -> None:
+        self.nav_yaw_rad = self.heading_rad  # Navigator's take-off yaw: the heading now
         self.enter_hold(t_s)
         if self.armed:
             self.behaviour = TAKEOFF
@@ -265,6 +322,16 @@ class Px4Vehicle(VehicleBase):
         rel = self.cfg.px4_takeoff_alt_m
         if math.isfinite(alt_amsl):
             rel = max(1.0, alt_amsl - self.home.alt_m)  # param7 is AMSL on PX4
+        if not self.landed:
+            # Airborne (measured on PX4 SITL): Commander accepts and switches to AUTO.TAKEOFF
+            # (out of OFFBOARD), Navigator will not go down: "Already higher than takeoff
+            # altitude"; the vehicle stays at its altitude and ends in LOITER. No climb comes.
+            self.stats["takeoff_airborne"] += 1
+            if -self.z_m >= rel:
+                self.statustext("Already higher than takeoff altitude", t_s)
+            self.mode = "LOITER"
+            self.enter_hold(t_s)
+            return ACCEPTED
         self.takeoff_z_m = -rel
         self.mode = "TAKEOFF"
         self._start_takeoff(t_s)
@@ -285,7 +352,29 @@ class Px4Vehicle(VehicleBase):
     def airborne_allowed(self) -> bool:
         return self.armed
 
+    def rtl_cruise_mps(self) -> float:
+        return 5.0  # MPC_XY_CRUISE (measured on SITL: ~4-5 m/s home)
+
+    def yaw_free(self) -> float | None:
+        # Navigator's modes command a yaw (measured: PX4 re-yaws on entering LOITER after
+        # OFFBOARD, RTL yaws towards home): LOITER / TAKEOFF hold the navigator's yaw (the
+        # heading at take-off or at the last LOITER entry not from OFFBOARD), RTL's return leg
+        # faces home. OFFBOARD with neither yaw nor yaw rate keeps the heading.
+        if self.mode in ("LOITER", "TAKEOFF") and self.behaviour in (HOLD, TAKEOFF):
+            return self.nav_yaw_rad
+        if self.mode == "RTL" and self.behaviour == RTL and self.rtl_phase == 1:
+            px, py = self.pos_ne
+            if math.hypot(px, py) > 2.0:
+                return math.atan2(-py, -px)
+        return None
+
     def failsafes(self, t_s: float) -> None:
+        if not self._origin_announced and self.origin_ready(t_s) and self.booted(t_s):
+            self._origin_announced = True
+            if self.options.origin == "firmware":
+                m = self._gps_global_origin(t_s)  # once, when the EKF origin is set
+                for link in self.links:
+                    link.send_msg(m, t_s)
         if self.mode == "TAKEOFF" and self.armed and self.behaviour == GROUND:
             self.behaviour = TAKEOFF
         if self.mode == "OFFBOARD" and self.armed and self.behaviour in (GROUND, HOLD, TRACK):
@@ -312,6 +401,8 @@ class Px4Vehicle(VehicleBase):
         ax = val(TM_AX, msg.afx)
         ay = val(TM_AY, msg.afy)
         az = val(TM_AZ, msg.afz)
+        if frame == mavlink.MAV_FRAME_LOCAL_NED and px is not None and py is not None:
+            px, py = self.from_firmware_frame(px, py)  # LOCAL_NED: PX4's map projection
         if frame == mavlink.MAV_FRAME_BODY_NED:
             # Body frame: velocity and acceleration rotated by the heading; no position.
             px = py = pz = None
