@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from ..geo import LocalFrame
 from ..law import FLAG_BRAKE, ControlMemory, Law, Neighbours
 from ..mapping import setpoint_from_state
 from ..observer import ObserverState
@@ -88,10 +89,12 @@ class Controller:
         gap_s: float = 0.5,
         type_mask: int = TYPE_MASK_VEL_ACCEL,
         gate: PositionGate | None = None,
+        frame: LocalFrame | None = None,
     ) -> None:
         self.law = law
         self.goal_m = goal_m
         self.offset_ned_m = offset_ned_m
+        self.frame = frame  # the autopilot's projection (geo.LocalFrame); None: local + offset
         self.down_target_fleet_m = down_target_fleet_m
         self.alt_gain_per_s = alt_gain_per_s
         self.alt_max_mps = alt_max_mps
@@ -107,6 +110,8 @@ class Controller:
         self.unreliable = False  # rejections persisted longer than gate.unreliable_s
 
     def to_fleet(self, s: PositionSample) -> tuple[float, float, float]:
+        if self.frame is not None:
+            return self.frame.to_fleet(s.north_m, s.east_m, s.down_m)
         on, oe, od = self.offset_ned_m
         return s.north_m + on, s.east_m + oe, s.down_m + od
 

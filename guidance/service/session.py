@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink
 
 from ..errors import GuidanceError
-from ..geo import origin_offset_ned
+from ..geo import LocalFrame, projection_for
 from .config import ServiceConfig
 from .link import TYPE_MASK_VEL_ACCEL, TYPE_MASK_VEL_ONLY, Heartbeat, Link, Origin, ParamValue
 from .modes import Autopilot, engage_mode, hold_mode, is_engaged, mode_name, same_mode
@@ -95,6 +95,7 @@ class AutopilotSession:
         self.version: tuple[int, int, int] | None = None
         self.origin: Origin | None = None
         self.offset_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.frame: LocalFrame | None = None  # LOCAL_NED <-> fleet frame (geo.LocalFrame)
         self.params: dict[str, float] = {}
 
     @property
@@ -201,8 +202,10 @@ class AutopilotSession:
         returns the setpoint type mask. SetupError if no origin comes."""
         t = self.cfg.timeouts
         self.request_streams()
+        fleet_origin = self.cfg.fleet.origin.point()
         if self.vcfg.origin_offset_m is not None:
             offset = self.vcfg.origin_offset_m
+            self.frame = LocalFrame.translation(offset, fleet_origin)
         else:
             if not self.wait_retry(lambda: self.origin is not None, t.origin_s):
                 raise SetupError(
@@ -210,14 +213,17 @@ class AutopilotSession:
                     f"(set vehicles[].origin_offset_m for {self.id} to fly without one)"
                 )
             assert self.origin is not None
-            offset = origin_offset_ned(self.origin.point, self.cfg.fleet.origin.point())
+            # the autopilot's own projection about its EKF origin (docs/service.md, "Frames")
+            self.frame = LocalFrame(self.origin.point, fleet_origin, projection_for(self.autopilot))
+            offset = self.frame.offset_m
         if self.autopilot == "ardupilot":
             self.wait(lambda: self.version is not None, t.version_s)
         self.offset_ned_m = offset
         self.check_failsafe()
         mask = self.type_mask()
-        log.info("%s: %s %s, origin offset (%.2f, %.2f, %.2f) m, type_mask %d", self.id,
-                 self.autopilot, self.version, *offset, mask)  # fmt: skip
+        log.info("%s: %s %s, origin offset (%.2f, %.2f, %.2f) m, %s projection, type_mask %d",
+                 self.id, self.autopilot, self.version, *offset, self.frame.projection if
+                 self.frame else "?", mask)  # fmt: skip
         return mask
 
     def read_param(self, name: str) -> float | None:

@@ -26,7 +26,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from guidance.geo import GeoPoint, ned_to_geodetic, origin_offset_ned
+from guidance.geo import GeoPoint, LocalFrame, ned_to_geodetic, projection_for
 from guidance.params import LawParams
 from guidance.wire import KIND_OBSTACLE, NeighbourState, state_key
 from guidance.zenoh_session import SIM_IDENTITY, ZenohConfig, open_session
@@ -140,10 +140,14 @@ class SimServer:
         try:
             for i, a in enumerate(self.world.agents):
                 home = ned_to_geodetic(a.start[0], a.start[1], 0.0, self.origin)
-                off = origin_offset_ned(home, self.origin)
+                # LOCAL_NED: the firmware's own projection about its home (its EKF origin)
+                kind = "px4" if issubclass(cls, Px4Vehicle) else "ardupilot"
+                frame = LocalFrame(home, self.origin, projection_for(kind))
+                off = frame.offset_m
                 v = cls(i, a.id, cfg, home, (off[0], off[1]), cfg.faults_for(i))
+                v.frame = frame
                 # Heading 0, state at home: local position ~ (0, 0).
-                v.pos_ne = (a.start[0] - off[0], a.start[1] - off[1])
+                v.pos_ne = frame.from_fleet(a.start[0], a.start[1], 0.0)[:2]
                 self.vehicles.append(v)
                 for kind in ("offboard", "gcs"):
                     link = self._make_link(v, kind)
@@ -324,8 +328,7 @@ class SimServer:
                 gv[grounded] = 0.0
             pos = self.plant.pos_m
             for i, v in enumerate(vs):
-                hn, he = v.home_ne_m
-                v.pos_ne = (float(pos[i, 0]) - hn, float(pos[i, 1]) - he)
+                v.pos_ne = v.frame.from_fleet(float(pos[i, 0]), float(pos[i, 1]), 0.0)[:2]
                 v.vel_ne = (float(gv[i, 0]), float(gv[i, 1]))
             self._gv = gv
         if self.obstacles.count:

@@ -7,7 +7,9 @@ encoding, which setpoints are accepted and the failsafes.
 
 Frames: the vehicle's LOCAL_NED has its origin at the vehicle's own home (its EKF origin, like
 each SITL instance); the server keeps the true horizontal state in the fleet frame and converts
-with ``home_ne_m`` (fleet = local + home_ne_m, guidance.geo.origin_offset_ned). Horizontal commands
+with ``frame`` (guidance.geo.LocalFrame: the firmware's own projection about its home, so
+LOCAL_POSITION_NED and GLOBAL_POSITION_INT relate as on PX4 / ArduPilot; ``home_ne_m`` is the
+home's fleet position). Horizontal commands
 go to ``sim_bridge.plant.Plant`` through a velocity setpoint and an acceleration (the fields
 SET_POSITION_TARGET_LOCAL_NED carries); altitude is a first-order loop kept here.
 """
@@ -24,7 +26,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from guidance.geo import GeoPoint, ned_to_geodetic
+from guidance.geo import GeoPoint, LocalFrame
 
 from .config import SimConfig, VehicleFaults
 from .link import LinkBase
@@ -154,6 +156,7 @@ class VehicleBase:
         self.cfg = cfg
         self.home = home
         self.home_ne_m = home_ne_m
+        self.frame = LocalFrame(home, home, "tangent")  # the server sets the firmware's
         self.faults = faults
         self.rng = random.Random(cfg.seed * 1000 + index)
         self.links: list[LinkBase] = []
@@ -728,7 +731,7 @@ class VehicleBase:
         if not self.ekf_ready(t_s):
             return None
         n, e, d = self.reported_position(t_s)
-        g = ned_to_geodetic(n, e, d, self.home)
+        g = self.frame.to_geodetic(n, e, d)
         vn, ve = self.vel_ne
         hdg = round(math.degrees(self.heading_rad) % 360.0 * 100.0) % 36000
         return mavlink.MAVLink_global_position_int_message(
@@ -745,7 +748,7 @@ class VehicleBase:
 
     def _gps_raw_int(self, t_s: float) -> Any:
         n, e, d = self.reported_position(t_s)
-        g = ned_to_geodetic(n, e, d, self.home)
+        g = self.frame.to_geodetic(n, e, d)
         vn, ve = self.vel_ne
         cog = round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100.0) % 36000
         return mavlink.MAVLink_gps_raw_int_message(
