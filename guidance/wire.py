@@ -11,7 +11,7 @@ Key space, per fleet name F (a single Zenoh key chunk, no '/', '*', '$', '?', '#
 
 NeighbourState payload, little-endian, version 1 (``STATE_STRUCT`` then the id bytes):
 
-    u8  version (= 1)      u8  kind (0 vehicle, 1 obstacle)     u16 id length L (1..64)
+    u8  version (= 1)      u8  kind (0 vehicle, 1 obstacle, 2 held)  u16 id length L (1..64)
     u32 seq                f64 stamp_s (UNIX time of the position sample)
     f64 north_m  f64 east_m  f32 down_m   (fleet frame)
     f32 vn_mps   f32 ve_mps               (velocity estimate, fleet frame)
@@ -19,6 +19,13 @@ NeighbourState payload, little-endian, version 1 (``STATE_STRUCT`` then the id b
 
 Decoding checks length, version, kind, id, and that every number is finite, and raises
 ``WireError`` naming the field; a receiver counts and drops such a payload.
+
+Kind 2, ``KIND_HELD`` (leaving the fleet, docs/service.md): a vehicle whose service handed it to
+the autopilot's hold mode and saw it stop. It is a stationary body at this position (velocity
+0) until a newer state of the same id comes; it may fall silent (its service stopped) and is
+then neither lost nor forgotten: neighbours keep avoiding it without braking. A receiver built
+before kind 2 rejects it as malformed and falls back to its silence rule (the brake), the safe
+side.
 """
 
 from __future__ import annotations
@@ -32,6 +39,8 @@ from .errors import GuidanceError
 SCHEMA_VERSION = 1
 KIND_VEHICLE = 0
 KIND_OBSTACLE = 1
+KIND_HELD = 2  # a vehicle in its autopilot's hold, stationary here; silence is not loss
+KINDS = (KIND_VEHICLE, KIND_OBSTACLE, KIND_HELD)
 STATE_STRUCT = struct.Struct("<BBHIdddfff")
 MAX_ID_BYTES = 64
 _FORBIDDEN = set("/*$?#")
@@ -132,8 +141,8 @@ class NeighbourState:
         version, kind, id_len, seq, stamp, pn, pe, pd, vn, ve = STATE_STRUCT.unpack_from(payload)
         if version != SCHEMA_VERSION:
             raise WireError("version", f"{version}, this build reads {SCHEMA_VERSION}")
-        if kind not in (KIND_VEHICLE, KIND_OBSTACLE):
-            raise WireError("kind", f"{kind} is neither 0 (vehicle) nor 1 (obstacle)")
+        if kind not in KINDS:
+            raise WireError("kind", f"{kind} is none of 0 (vehicle), 1 (obstacle), 2 (held)")
         if not 1 <= id_len <= MAX_ID_BYTES or len(payload) != n + id_len:
             raise WireError("id", f"length {id_len} does not match a {len(payload)}-byte payload")
         try:

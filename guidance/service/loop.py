@@ -16,7 +16,7 @@ from collections.abc import Callable
 from ..errors import GuidanceError
 from ..law import Neighbours
 from ..sensing import SensingError
-from ..wire import KIND_VEHICLE, NeighbourState, state_key
+from ..wire import KIND_HELD, KIND_VEHICLE, NeighbourState, state_key
 from .bus import Bus
 from .config import ServiceConfig
 from .controller import Controller, TickResult
@@ -28,6 +28,7 @@ from .streamer import Streamer
 log = logging.getLogger(__name__)
 
 LATENCY_WINDOW = 5000  # loop latencies kept for the status percentiles
+HELD_SPEED_MPS = 0.5  # handed to the hold mode and slower than this: published as held
 
 
 class TickLoop:
@@ -77,6 +78,10 @@ class TickLoop:
         self.goal_m: tuple[float, float] | None = None  # the accepted goal (api.Goals')
         self.fence_breach = False
         self.hold_request: str | None = None  # for the main thread: hand over to hold, why
+        # leaving the fleet (docs/service.md): True while the autopilot's hold mode has the
+        # vehicle (the service's to say); once slow, our states go out as KIND_HELD
+        self.parked: Callable[[], bool] = lambda: False
+        self.held_published = 0  # KIND_HELD states published since the last normal one
 
     def on_state(self, key: str, payload: bytes) -> None:
         """A neighbour's state from the bus: stored, latest wins (neighbours.py); its payload
@@ -207,9 +212,14 @@ class TickLoop:
         if self.bus is None:
             return
         self._seq += 1
+        kind, (vn, ve) = KIND_VEHICLE, r.velocity_estimate_mps
+        if self.parked() and math.hypot(vn, ve) <= HELD_SPEED_MPS:
+            kind, vn, ve = KIND_HELD, 0.0, 0.0  # stationary in the hold: silence explained
+            self.held_published += 1
+        else:
+            self.held_published = 0
         st = NeighbourState(
-            self.id, KIND_VEHICLE, self._seq, self.wall(), r.y_m[0], r.y_m[1], r.down_m,
-            r.velocity_estimate_mps[0], r.velocity_estimate_mps[1],
+            self.id, kind, self._seq, self.wall(), r.y_m[0], r.y_m[1], r.down_m, vn, ve
         )  # fmt: skip
         try:
             self.bus.publish(state_key(self.cfg.fleet.name, self.id), st.encode())

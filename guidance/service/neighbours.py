@@ -23,6 +23,11 @@ evicted, counted, flagged). A rejected state never removes a body: the held stat
 through the staleness rule, so a body that sends only bad data becomes stale, then lost, and
 the vehicle brakes if it could be near (the worst case the bounds allow).
 
+Held bodies (``wire.KIND_HELD``, "Leaving the fleet"): a vehicle its service handed to the
+autopilot's hold says so with its last position; it is kept as a stationary body (velocity 0,
+never extrapolated, never inflated, never lost, never forgotten) until a newer state of that id
+comes. Only an unexplained silence ages through the rule above.
+
 Then: its own id is dropped, bodies beyond R_c are gated out, injected bounded error
 (``guidance.sensing.SensingError``, <= eps_s) is added, and the arrays for ``guidance.law``
 come back.
@@ -41,7 +46,7 @@ from numpy.typing import NDArray
 
 from ..law import Neighbours
 from ..sensing import SensingError
-from ..wire import KIND_VEHICLE, NeighbourState, WireError
+from ..wire import KIND_HELD, KIND_OBSTACLE, NeighbourState, WireError
 
 log = logging.getLogger(__name__)
 F64 = NDArray[np.float64]
@@ -100,10 +105,11 @@ class NeighbourTable:
         self.rule = rule
         self.sensing = sensing
         self._lock = threading.Lock()
-        # latest value per id, one row each: north, east, vn, ve, stamp_s, received_at, seq
+        # latest value per id, one row each: north, east, vn, ve, stamp_s, received_at, seq,
+        # held (1.0: KIND_HELD, a stationary body that may be silent)
         self._rows: dict[str, int] = {}
         self._ids: list[str] = []
-        self._data = np.zeros((16, 7), dtype=np.float64)
+        self._data = np.zeros((16, 8), dtype=np.float64)
         self._target_index: dict[str, int] = {}
         self.counters: Counter[str] = Counter()
 
@@ -157,16 +163,20 @@ class NeighbourTable:
                     self._data = np.concatenate([self._data, np.zeros_like(self._data)])
                 self._rows[st.id] = row
                 self._ids.append(st.id)
+            held = st.kind == KIND_HELD
             self._data[row] = (
                 st.north_m,
                 st.east_m,
-                st.vn_mps,
-                st.ve_mps,
+                0.0 if held else st.vn_mps,
+                0.0 if held else st.ve_mps,
                 st.stamp_s,
                 now_s,
                 st.seq,
+                1.0 if held else 0.0,
             )
         self.counters["accepted"] += 1
+        if held:
+            self.counters["held"] += 1
 
     def _gate_alone(self, st: NeighbourState, now_s: float) -> str | None:
         """The gates that need no history: stamp, speed, position."""
@@ -175,7 +185,7 @@ class NeighbourTable:
             return "future"
         if st.stamp_s < now_s - g.clock_skew_s:
             return "past"
-        bound = g.vehicle_speed_mps if st.kind == KIND_VEHICLE else g.obstacle_speed_mps
+        bound = g.obstacle_speed_mps if st.kind == KIND_OBSTACLE else g.vehicle_speed_mps
         if math.hypot(st.vn_mps, st.ve_mps) > bound:
             return "speed"
         n0, n1, e0, e1 = g.fence_m
@@ -189,7 +199,7 @@ class NeighbourTable:
         dt = st.stamp_s - float(held[4])
         if dt < 1.0 / g.max_rate_hz:
             return "rate"
-        bound = g.vehicle_speed_mps if st.kind == KIND_VEHICLE else g.obstacle_speed_mps
+        bound = g.obstacle_speed_mps if st.kind == KIND_OBSTACLE else g.vehicle_speed_mps
         pn = float(held[0]) + float(held[2]) * dt
         pe = float(held[1]) + float(held[3]) * dt
         if math.hypot(st.north_m - pn, st.east_m - pe) > bound * dt + g.jump_slack_m:
@@ -236,6 +246,7 @@ class NeighbourTable:
             return Snapshot(Neighbours.empty(1), (), 0, 0, (), None, math.inf, 0.0)
         sx, sy = self_pos_m
         age = np.maximum(np.maximum(now_s - raw[:, 4], now_s - raw[:, 5]), 0.0)
+        age[raw[:, 7] > 0.0] = 0.0  # held: stationary where it said, its silence explained
         max_age = float(age.max())
         live = age <= rule.hold_s
         # lost: quiet beyond hold_s; brake if it could now be within R_c

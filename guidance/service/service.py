@@ -53,6 +53,8 @@ __all__ = ["Service", "SetupError", "State"]
 log = logging.getLogger(__name__)
 
 JOIN_S = 2.0  # wait for a thread to end at shutdown
+LEAVE_S = 10.0  # shutdown: wait this long for the vehicle to stop in the hold (leaving)
+LEAVE_STATES = 5  # ... and for this many held states published (docs/service.md)
 IDLE_POLL_S = 0.2  # no position sample for this long: the main thread drains the bus
 
 
@@ -114,6 +116,36 @@ class Service:
         # braked and handed to hold and the process exits ExitCode.INTERNAL (docs/service.md).
         self.fault: str | None = None
         self.hold_confirmed: bool | None = None
+        self._held_mode: int | None = None  # the hold mode the heartbeat confirmed
+        self.loop.parked = self._parked
+
+    def _hold(self) -> bool:
+        """Hand the vehicle to the hold mode; remember the mode the heartbeat confirmed."""
+        ok = self.session.hold()
+        self._held_mode = self.session.mode if ok else None
+        return ok
+
+    def _parked(self) -> bool:
+        """Held, and the autopilot still in the hold mode we handed it to (a pilot who took it
+        from there flies it: no longer stationary)."""
+        s = self.session
+        return s.state is State.HELD and self._held_mode is not None and s.mode == self._held_mode
+
+    def _leave(self) -> None:
+        """Shutdown in the hold: wait (bounded) until the vehicle stopped and a few held states
+        went out, so neighbours keep avoiding it without braking (docs/service.md)."""
+        if self.bus is None or not self._parked():
+            return
+        ok = self.session.wait(lambda: self.loop.held_published >= LEAVE_STATES, LEAVE_S,
+                               abortable=False)  # fmt: skip
+        last = self.loop.last
+        if ok and last is not None:
+            self.counters["left_held"] += 1
+            log.info("%s: left the fleet held at (%.1f, %.1f): neighbours avoid it as a "
+                     "stationary body", self.id, *last.y_m)  # fmt: skip
+        else:
+            log.warning("%s: the vehicle did not settle in the hold within %g s: neighbours "
+                        "will treat our silence by their brake rule", self.id, LEAVE_S)  # fmt: skip
 
     @property
     def state(self) -> State:
@@ -321,6 +353,7 @@ class Service:
             t.sample_s,
             mask,
             self.cfg.position_gate_bounds(),
+            frame=self.session.frame,
         )
         self.loop.goal_m = self.goals.goal_m
         if self.bus is not None:
@@ -342,7 +375,7 @@ class Service:
             self.loop.brake_requested = False
             self.session.engage()
         elif cmd == "hold":
-            self.session.hold()
+            self._hold()
         elif cmd == "arm_takeoff":
             if self._arm_takeoff():
                 self.session.engage()
@@ -381,7 +414,7 @@ class Service:
                 if why is not None:
                     self.loop.hold_request = None
                     log.error("%s: %s: handing the vehicle to hold", self.id, why)
-                    s.hold()
+                    self._hold()
                 if self.bus is not None and self.clock() - s.health.last_sample_s > IDLE_POLL_S:
                     self.bus.poll()  # no ticks polling: keep the neighbour table current
                 s.check_health()
@@ -399,7 +432,8 @@ class Service:
     def shutdown(self) -> None:
         try:
             if self.streamer.streaming:
-                self.hold_confirmed = self.session.hold()
+                self.hold_confirmed = self._hold()
+            self._leave()
         finally:
             self.streamer.pause()
             self.streamer.stop()
