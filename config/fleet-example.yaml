@@ -57,6 +57,10 @@ sensing: {model: uniform, pos_bound_m: 2.0, vel_bound_mps: 2.0, seed: 0}
 
 records: {dir: runs/service, flush_hz: 1.0}
 
+# the latest accepted goal, kept across a restart (docs/service.md, "Goals across a restart");
+# "" keeps nothing. Give each fleet its own directory (e.g. runs/state).
+state: {dir: ""}
+
 link:
   type_mask: auto                  # auto: 1031 (vel + accel); ArduCopter < 4.1: 3527 (vel only)
   ardupilot_hold_mode: brake       # brake | loiter, on shutdown

@@ -270,6 +270,7 @@ class Swarm:
 
     def _fleet_config(self, router: str, sysids: dict[str, int]) -> dict[str, Any]:
         cfg = fleet_config(self.sc, self.name, router, sysids)
+        cfg["state"] = {"dir": str(self.out / "state")}  # goals kept across a service restart
         if self.secure is not None:
             cfg["zenoh"].update(self.secure.zenoh_section())
         return cfg

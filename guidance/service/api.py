@@ -186,6 +186,7 @@ def status_document(
     flags: list[str],
     latency_us: list[float],
     counters: dict[str, int],
+    goal_source: str = "config",
 ) -> dict[str, Any]:
     """The status JSON object (docs/service.md); every value JSON-serialisable."""
     goal = goal_m
@@ -209,6 +210,7 @@ def status_document(
         if last is None
         else {"north": last.velocity_estimate_mps[0], "east": last.velocity_estimate_mps[1]},
         "goal": {"north_m": goal[0], "east_m": goal[1]},
+        "goal_source": goal_source,  # config | resumed (state.dir, after a restart) | request
         "distance_to_goal_m": dist,
         "nearest_neighbour": nearest,
         "neighbours_in_range": 0 if snapshot is None else len(snapshot.ids),

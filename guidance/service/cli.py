@@ -66,6 +66,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--arm-takeoff", action="store_true", help="arm and take off to the band")
     p.add_argument("--no-engage", action="store_true", help="wait for an engage command")
     p.add_argument("--record", default=None, help="per-run CSV path (default: records.dir)")
+    p.add_argument(
+        "--state-dir",
+        default=None,
+        help="keep the latest accepted goal here across restarts (overrides state.dir)",
+    )
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -107,6 +112,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return ExitCode.BAD_INPUT
     for w in warnings:
         log.warning("config: %s", w)
+    if args.state_dir is not None:
+        cfg = dataclasses.replace(cfg, state=dataclasses.replace(cfg.state, dir=args.state_dir))
     record: Path | None
     if args.record:
         record = Path(args.record)

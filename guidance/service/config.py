@@ -8,7 +8,8 @@ reads the same file and picks its vehicle with ``--vehicle ID``. Sections:
 - ``vehicles``: id, altitude band, optional local-NED origin offset, initial goal.
 - ``zenoh``: endpoints (connect / listen), multicast scouting (off by default).
 - ``rates``, ``timeouts``, ``altitude``, ``neighbours`` (staleness rule), ``sensing``
-  (injected bounded error), ``records``, ``law`` (``guidance.params.LawParams``).
+  (injected bounded error), ``records``, ``state`` (the goal kept across a restart), ``law``
+  (``guidance.params.LawParams``).
 
 Ranges are checked here (``validate_service``) and name the dotted key and its file:line.
 """
@@ -204,6 +205,14 @@ class Records:
 
 
 @dataclass(frozen=True)
+class StateOptions:
+    """What a service keeps across a restart (``goalstore``): with ``dir``, the latest accepted
+    goal is written there atomically and resumed at start; "" (default): nothing is kept."""
+
+    dir: str = ""
+
+
+@dataclass(frozen=True)
 class LinkOptions:
     type_mask: Literal["auto", "vel_accel", "vel_only"] = "auto"
     ardupilot_hold_mode: Literal["brake", "loiter"] = "brake"
@@ -230,6 +239,7 @@ class ServiceConfig:
     neighbours: NeighbourRule = field(default_factory=NeighbourRule)
     sensing: Sensing = field(default_factory=Sensing)
     records: Records = field(default_factory=Records)
+    state: StateOptions = field(default_factory=StateOptions)
     link: LinkOptions = field(default_factory=LinkOptions)
     envelope: Envelope = field(default_factory=Envelope)
     mavlink: MavlinkOptions = field(default_factory=MavlinkOptions)

@@ -31,6 +31,7 @@ from . import api
 from .bus import Bus
 from .config import ServiceConfig
 from .controller import Controller
+from .goalstore import GoalStore, GoalStoreError
 from .link import (
     BRAKE,
     CommandAck,
@@ -109,6 +110,11 @@ class Service:
         if record_error is not None:
             self.loop.record_failed(record_error, record_path)
         self.goals = api.Goals(cfg, vehicle_id)
+        # the latest accepted goal survives a restart (state.dir, goalstore)
+        self.goal_source = "config"  # config | resumed | request
+        self.goal_store = GoalStore(cfg.state.dir, cfg.fleet.name, vehicle_id) if (
+            cfg.state.dir) else None  # fmt: skip
+        self._resume_goal()
         self._cmds: queue.Queue[str] = queue.Queue()
         self._rx_thread: threading.Thread | None = None
         self._rx_stop = threading.Event()
@@ -221,8 +227,55 @@ class Service:
         return ok, reason
 
     def _goal_changed(self) -> None:
+        self.goal_source = "request"
         self.loop.set_goal(self.goals.goal_m)
+        self._save_goal()
         self._announce_goal()
+
+    def _state_failed(self, exc: GoalStoreError) -> None:
+        self.counters["state_error"] += 1
+        if "state_failed" not in self.loop.flags:
+            log.error("%s: %s: the goal is not kept across a restart", self.id, exc)
+        self.loop.flags.add("state_failed")
+
+    def _save_goal(self) -> None:
+        """Before the reply says accepted: the goal is on disk (atomic) or the failure flagged."""
+        if self.goal_store is None:
+            return
+        try:
+            self.goal_store.save(self.goals.goal_m, self.vcfg.goal_m, self.wall())
+            self.loop.flags.discard("state_failed")
+        except GoalStoreError as exc:
+            self._state_failed(exc)
+
+    def _resume_goal(self) -> None:
+        """At start: the goal accepted before a restart, if the config's goal is still the one it
+        was accepted against and the goal rules still accept it."""
+        if self.goal_store is None:
+            return
+        try:
+            saved = self.goal_store.load()
+        except GoalStoreError as exc:
+            self._state_failed(exc)
+            return
+        if saved is None:
+            return
+        when = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(saved.accepted_at_s))
+        n, e = saved.goal_m
+        if saved.config_goal_m != tuple(self.vcfg.goal_m):
+            log.info("%s: not resuming goal (%g, %g) of %s: the config goal changed since "
+                     "(%s -> %s)", self.id, n, e, when, saved.config_goal_m, self.vcfg.goal_m)  # fmt: skip
+            return
+        ok, reason = self.goals.validate_goal(n, e)
+        if not ok:
+            self.counters["goal_resume_refused"] += 1
+            log.warning("%s: not resuming goal (%g, %g) of %s: %s", self.id, n, e, when, reason)
+            return
+        self.goals.goal_m = (n, e)
+        self.goal_source = "resumed"
+        self.counters["goal_resumed"] += 1
+        log.info("%s: resumed goal (%g, %g) accepted %s (%s)", self.id, n, e, when,
+                 self.goal_store.path)  # fmt: skip
 
     def _announce_goal(self) -> None:
         if self.bus is None:
@@ -313,6 +366,7 @@ class Service:
             ),
             latency_us=list(lp.latency_us),
             counters=dict(counters),
+            goal_source=self.goal_source,
         )
 
     def _own_flags(self) -> set[str]:
@@ -321,6 +375,8 @@ class Service:
             out.add("setpoint_clamped")  # the latest setpoint sent was clamped by the envelope
         if self.fault is not None:
             out.add("internal_error")
+        if self.goal_source == "resumed":
+            out.add("goal_resumed")
         out |= set(getattr(self.link, "flags", ()))  # link alarms: second_autopilot
         out |= {f"neighbour_{f}" for f in self.loop.table.flags}  # neighbour_table_full
         return out
