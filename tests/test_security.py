@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 from cryptography import x509
 from cryptography.x509.oid import NameOID
 
@@ -487,3 +488,89 @@ def test_requests_beyond_the_rate_cap_are_refused_with_reason() -> None:
     assert svc.status()["counters"]["request_rate_refused"] == 5
     now[0] += 1.0  # ten more tokens
     assert json.loads(svc._serve_cmd(key, b'{"cmd": "reset_stats"}'))["accepted"]
+
+
+# ----------------------------------------------------- router-side denial counters (fts-router)
+
+
+def test_router_counts_denials_per_identity(tmp_path: Path) -> None:
+    """fts-router --count-denials (a subprocess with the generated ACL): vehicle a1 putting a0's
+    state and querying a0's goal is denied at the router and counted under a1's certificate
+    name, in its log and in --denials-file; a1's own state is not counted."""
+    import json
+    import subprocess
+    import sys
+
+    keys = tmp_path / "keys"
+    make_keys(FLEET, IDS, keys)
+    ep = f"tls/127.0.0.1:{free_port()}"
+    cfg_path = tmp_path / "fleet.yaml"
+    cfg_path.write_text(
+        yaml.safe_dump({
+            "schema_version": 1,
+            "fleet": {"name": FLEET, "origin": {"lat_deg": 47.4, "lon_deg": 8.5}},
+            "vehicles": [{"id": v, "altitude_m": 5.0, "goal_m": [0.0, 40.0 * i]}
+                         for i, v in enumerate(IDS)],
+            "zenoh": {"profile": "fleet-tls", "keys_dir": str(keys), "connect": [ep]},
+        })
+    )  # fmt: skip
+    counts = tmp_path / "denials.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.router", "--config", str(cfg_path), "--listen", ep,
+         "--count-denials", "--denials-file", str(counts)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        line = next((ln for ln in proc.stdout if "listening" in ln), "")
+        assert "fleet-tls" in line, line
+        a1 = ZenohBus(tls(ep, keys, "a1"), link_wait_s=LINK_S)
+        try:
+            a1.publish(state_key(FLEET, "a1"), _state("a1", 1))  # its own: allowed
+
+            def counted() -> dict[str, Any] | None:
+                a1.publish(state_key(FLEET, "a0"), _state("a0", 1))
+                a1.query(goal_key(FLEET, "a0"), b'{"north_m": 0, "east_m": 0}', 0.2)
+                d = json.loads(counts.read_text()) if counts.is_file() else {}
+                got = d.get("denied", {}).get("a1", {})
+                ok = got.get(f"Put {state_key(FLEET, 'a0')}", 0) >= 1 and any(
+                    k.startswith(f"Query {goal_key(FLEET, 'a0')}") for k in got
+                )
+                return d if ok else None
+
+            d = wait_for(counted, 20.0, "a1's denials counted at the router", every_s=0.3)
+            assert not any("fts/F/state/a1" in k for k in d["denied"]["a1"]), d
+        finally:
+            a1.close()
+    finally:
+        proc.terminate()
+        try:
+            out = proc.communicate(timeout=10.0)[0]
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out = proc.communicate()[0]
+    assert "ACL denials so far" in out, out[-2000:]
+
+
+def test_denial_counter_counts_decisions_not_the_cache_being_made() -> None:
+    """Lines in the words of Zenoh 1.10's access-control trace: the cache's making lists every
+    message kind for a key (no message was denied), decisions come after it."""
+    from tools.router import DenialCounter
+
+    zid = "90a98ed48331e62bf5b033eb25d040b3"
+    who = f"{zid} on Interface(lo)+CertCommonName(a1)+Transport(Tls)+{zid}"
+    lines = [
+        "ACL (ingress): caching permissions for `fts/F/state/a0` ...",
+        f"{who} is unauthorized to Put (ingress) on fts/F/state/a0",
+        f"{who} is unauthorized to Query (ingress) on fts/F/state/a0",
+        "ACL (egress): caching permissions for `fts/F/state/a0` ...",
+        f"{who} is authorized to Put (egress) on fts/F/state/a0",
+        f"Using cached result: {zid} is unauthorized to Put (ingress) on fts/F/state/a0",
+        f"Using cached result: {zid} is unauthorized to Put (ingress) on fts/F/state/a0",
+        f"Using cached result: {zid} is unauthorized to Put (egress) on fts/F/state/a0",
+        f"{who} is unauthorized to Query (ingress) on fts/F/goal/a0",
+        f"Using cached result: {zid} is authorized to Put (ingress) on fts/F/state/a1",
+    ]
+    c = DenialCounter()
+    assert [c.feed(ln) for ln in lines].count(True) == 3
+    assert c.snapshot() == {"a1": {"Put fts/F/state/a0": 2, "Query fts/F/goal/a0": 1}}

@@ -10,14 +10,26 @@ it presents the ``router`` certificate of ``zenoh.keys_dir``, requires a fleet c
 every client (mTLS) and enforces ``guidance.zenoh_session.access_control`` for the fleet's
 vehicles; with ``insecure-loopback`` it is a plain router (no access control: nothing to
 name a subject by). Runs until SIGINT / SIGTERM. Exit codes: 0, 2 bad input, 5 Zenoh.
+
+``--count-denials``: the ACL's denials counted per identity and message (``DenialCounter``),
+logged when they change and written to ``--denials-file`` (JSON, atomically). Zenoh 1.x keeps no
+such counter; it traces each decision (``zenoh::net::routing::interceptor::access_control`` at
+trace level), so the router session then runs in a child process whose trace this one reads:
+every message the router handles costs a log line, the price of seeing the attempts.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
+import re
 import signal
+import subprocess
 import sys
 import threading
+import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,6 +91,112 @@ class SwarmSecurity:
             raise ToolError(str(exc)) from None
 
 
+ACL_TRACE = "zenoh::net::routing::interceptor::access_control=trace"
+# "<zid> on Interface(lo)+CertCommonName(a1)+Transport(Tls)+<zid> is ..." names the identity
+_SUBJECT = re.compile(r"\b([0-9a-f]{8,32}) on \S*CertCommonName\(([^)]+)\)")
+# a decision on one message, from the per-key cache (puts, declarations) ...
+_DENIED = re.compile(
+    r"Using cached result: ([0-9a-f]{8,32}) is unauthorized to (.+?) \((ingress|egress)\) on (\S+)"
+)
+# ... or made at once (queries), in the same words as the cache's making (the 9 message kinds
+# listed for the key just named by "caching permissions for `KEY`"), which is not a decision
+_DIRECT = re.compile(
+    r"([0-9a-f]{8,32}) on \S+ is unauthorized to (.+?) \((ingress|egress)\) on (\S+)\s*$"
+)
+_CACHING = re.compile(r"ACL \((ingress|egress)\): caching permissions for `([^`]+)`")
+DENIALS_EVERY_S = 1.0  # --count-denials: log and write the counts at most this often
+
+
+class DenialCounter:
+    """Counts the router's ACL denials from its access-control trace, per identity (the
+    certificate common name; the session id until the name is known) and ``MESSAGE KEY``.
+    Only ingress denials count: an egress denial is the router not forwarding to a
+    subscriber, not an attempt. Pure: feed it lines."""
+
+    def __init__(self) -> None:
+        self.names: dict[str, str] = {}
+        self.denied: dict[str, Counter[str]] = {}
+        self.total = 0
+        self._caching: dict[str, str] = {}  # flow -> the key whose permissions are being cached
+
+    def feed(self, line: str) -> bool:
+        """One trace line; True when it was a denial."""
+        m = _SUBJECT.search(line)
+        if m is not None:
+            self.names.setdefault(m.group(1), m.group(2))
+        c = _CACHING.search(line)
+        if c is not None:
+            self._caching[c.group(1)] = c.group(2)
+            return False
+        d = _DENIED.search(line)
+        if d is None:
+            d = _DIRECT.search(line)
+            if d is not None and d.group(4) == self._caching.get(d.group(3)):
+                return False  # the cache being made for this key, not a message
+        if d is None or d.group(3) != "ingress":
+            return False
+        zid, message, key = d.group(1), d.group(2), d.group(4)
+        who = self.names.get(zid, zid)
+        self.denied.setdefault(who, Counter())[f"{message} {key}"] += 1
+        self.total += 1
+        return True
+
+    def snapshot(self) -> dict[str, dict[str, int]]:
+        return {who: dict(c) for who, c in sorted(self.denied.items())}
+
+
+def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def _count_denials(argv: Sequence[str], denials_file: str, stop: threading.Event) -> int:
+    """Run the router in a child process with the ACL trace on; count what it denies."""
+    child_argv = [a for a in argv if a not in ("--count-denials",)]
+    if "--denials-file" in child_argv:
+        i = child_argv.index("--denials-file")
+        del child_argv[i : i + 2]
+    env = {**os.environ, "RUST_LOG": ACL_TRACE, "NO_COLOR": "1", "FTS_ROUTER_TRACE": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.router", *child_argv], stdout=subprocess.PIPE,
+        stderr=None, text=True, env=env, bufsize=1,
+    )  # fmt: skip
+    counter = DenialCounter()
+    out = Path(denials_file) if denials_file else None
+    last_total, last_write = 0, 0.0
+
+    def report(final: bool = False) -> None:
+        nonlocal last_total, last_write
+        now = time.monotonic()
+        if counter.total == last_total or (not final and now - last_write < DENIALS_EVERY_S):
+            return
+        last_total, last_write = counter.total, now
+        snap = counter.snapshot()
+        log.warning("fts-router: %d ACL denials so far: %s", counter.total, snap)
+        if out is not None:
+            _write_json_atomic(out, {"total": counter.total, "denied": snap})
+
+    def watch() -> None:
+        stop.wait()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+
+    threading.Thread(target=watch, daemon=True).start()
+    if out is not None:
+        _write_json_atomic(out, {"total": 0, "denied": {}})
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if "access_control" not in line:
+            print(line, end="", flush=True)  # the router's own lines (listening on ...)
+            continue
+        counter.feed(line)
+        report()
+    rc = proc.wait()
+    report(final=True)
+    return rc
+
+
 def router_config(cfg_zenoh: ZenohConfig, listen: Sequence[str], zenoh_file: str) -> ZenohConfig:
     return ZenohConfig(
         connect=(),
@@ -101,6 +219,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="print the router's whole Zenoh configuration (JSON, for zenohd -c) and exit",
     )
+    p.add_argument(
+        "--count-denials",
+        action="store_true",
+        help="count the ACL's denials per identity (logged; --denials-file), see the docs",
+    )
+    p.add_argument("--denials-file", default="", metavar="JSON", help="write the counts here")
     args = p.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -125,6 +249,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ToolError, BusError) as exc:
         print(f"fts-router: {exc}", file=sys.stderr)
         return int(ExitCode.BAD_INPUT)
+    if args.count_denials:
+        if zc.profile != "fleet-tls":
+            print("fts-router: --count-denials needs zenoh.profile fleet-tls (an ACL)",
+                  file=sys.stderr)  # fmt: skip
+            return int(ExitCode.BAD_INPUT)
+        return _count_denials(list(sys.argv[1:] if argv is None else argv), args.denials_file,
+                              stop)  # fmt: skip
+    if os.environ.get("FTS_ROUTER_TRACE") == "1":
+        import zenoh
+
+        zenoh.init_log_from_env_or("error")  # the ACL trace, read by the parent (--count-denials)
     if args.print_config:
         try:
             print(str(session_config(zc, "router", acl)))
