@@ -524,24 +524,34 @@ def test_router_counts_denials_per_identity(tmp_path: Path) -> None:
         assert proc.stdout is not None
         line = next((ln for ln in proc.stdout if "listening" in ln), "")
         assert "fleet-tls" in line, line
+        # the victim exists (as in a fleet): its goal queryable and its state subscription,
+        # so a1's query and put have somewhere to go (a Zenoh client sends neither otherwise)
+        a0 = ZenohBus(tls(ep, keys, "a0"), link_wait_s=LINK_S)
+        a0.serve(goal_key(FLEET, "a0"), lambda k, p: b'{"accepted": false}')
+        a0.subscribe(state_wildcard(FLEET), lambda k, p: None)
         a1 = ZenohBus(tls(ep, keys, "a1"), link_wait_s=LINK_S)
         try:
             a1.publish(state_key(FLEET, "a1"), _state("a1", 1))  # its own: allowed
 
             def counted() -> dict[str, Any] | None:
+                a1.publish(state_key(FLEET, "a1"), _state("a1", 1))  # traffic: lines flow
                 a1.publish(state_key(FLEET, "a0"), _state("a0", 1))
                 a1.query(goal_key(FLEET, "a0"), b'{"north_m": 0, "east_m": 0}', 0.2)
                 d = json.loads(counts.read_text()) if counts.is_file() else {}
                 got = d.get("denied", {}).get("a1", {})
-                ok = got.get(f"Put {state_key(FLEET, 'a0')}", 0) >= 1 and any(
-                    k.startswith(f"Query {goal_key(FLEET, 'a0')}") for k in got
-                )
+                goal = goal_key(FLEET, "a0")  # the query: decided from the cache, or refused
+                ok = (got.get(f"Put {state_key(FLEET, 'a0')}", 0) >= 2
+                      and got.get(f"Query {goal}", 0) + got.get(f"refused {goal}", 0) >= 1)  # fmt: skip
                 return d if ok else None
 
-            d = wait_for(counted, 20.0, "a1's denials counted at the router", every_s=0.3)
-            assert not any("fts/F/state/a1" in k for k in d["denied"]["a1"]), d
+            try:
+                d = wait_for(counted, 30.0, "a1's denials counted at the router", every_s=0.3)
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}: {counts.read_text()}") from None
+            assert not any(k.endswith("fts/F/state/a1") for k in d["denied"]["a1"]), d
         finally:
             a1.close()
+            a0.close()
     finally:
         proc.terminate()
         try:
@@ -552,25 +562,102 @@ def test_router_counts_denials_per_identity(tmp_path: Path) -> None:
     assert "ACL denials so far" in out, out[-2000:]
 
 
-def test_denial_counter_counts_decisions_not_the_cache_being_made() -> None:
-    """Lines in the words of Zenoh 1.10's access-control trace: the cache's making lists every
-    message kind for a key (no message was denied), decisions come after it."""
+def test_denial_counter_counts_decisions_and_refused_keys() -> None:
+    """Lines in the words of Zenoh 1.10's access-control trace (as the router printed them for
+    a1 querying a0's goal, then putting a0's state, then its own)."""
     from tools.router import DenialCounter
 
     zid = "90a98ed48331e62bf5b033eb25d040b3"
     who = f"{zid} on Interface(lo)+CertCommonName(a1)+Transport(Tls)+{zid}"
+    kinds = ("Query", "Reply", "Put", "Delete", "Declare/Undeclare Queryable")
     lines = [
+        "ACL (ingress): caching permissions for `fts/F/goal/a0` ...",
+        *(f"{who} is unauthorized to {k} (ingress) on fts/F/goal/a0" for k in kinds),
+        "ACL (egress): caching permissions for `fts/F/goal/a0` ...",
+        f"{who} is unauthorized to Liveliness Query (egress) on fts/F/goal/a0",
         "ACL (ingress): caching permissions for `fts/F/state/a0` ...",
-        f"{who} is unauthorized to Put (ingress) on fts/F/state/a0",
-        f"{who} is unauthorized to Query (ingress) on fts/F/state/a0",
-        "ACL (egress): caching permissions for `fts/F/state/a0` ...",
-        f"{who} is authorized to Put (egress) on fts/F/state/a0",
-        f"Using cached result: {zid} is unauthorized to Put (ingress) on fts/F/state/a0",
+        *(f"{who} is unauthorized to {k} (ingress) on fts/F/state/a0" for k in kinds),
         f"Using cached result: {zid} is unauthorized to Put (ingress) on fts/F/state/a0",
         f"Using cached result: {zid} is unauthorized to Put (egress) on fts/F/state/a0",
-        f"{who} is unauthorized to Query (ingress) on fts/F/goal/a0",
+        "ACL (ingress): caching permissions for `fts/F/state/a1` ...",
+        f"{who} is unauthorized to Query (ingress) on fts/F/state/a1",
+        f"{who} is authorized to Put (ingress) on fts/F/state/a1",
         f"Using cached result: {zid} is authorized to Put (ingress) on fts/F/state/a1",
     ]
     c = DenialCounter()
-    assert [c.feed(ln) for ln in lines].count(True) == 3
-    assert c.snapshot() == {"a1": {"Put fts/F/state/a0": 2, "Query fts/F/goal/a0": 1}}
+    for ln in lines:
+        c.feed(ln)
+    c.flush()
+    assert c.snapshot() == {"a1": {"refused fts/F/goal/a0": 1, "refused fts/F/state/a0": 1,
+                                   "Put fts/F/state/a0": 1}}  # fmt: skip
+    assert c.total == 3
+
+
+def test_the_rate_cap_is_per_requester_with_a_cap_on_all() -> None:
+    """A flooding requester is refused, with the reason, while another requester is still
+    answered; fresh ids (claims are cheap) are bounded by the cap on all requesters."""
+    from guidance.service import api
+    from guidance.service.config import load_service_config
+    from guidance.service.service import Service
+    from guidance.testing.fakelink import FakeLink
+    from guidance.testing.memorybus import MemoryBus, MemoryHub
+
+    now = [50.0]
+    example = Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml"
+    cfg, _ = load_service_config(example, ["records.dir=''"])
+    hub = MemoryHub()
+    svc = Service(cfg, "v0", FakeLink(), MemoryBus(hub), clock=lambda: now[0])
+    key = cmd_key("demo", "v0")
+    ask = b'{"cmd": "reset_stats"}'
+    flood = [json.loads(svc._serve_cmd(key, ask, "rogue")) for _ in range(api.REQUEST_BURST + 5)]
+    assert [a["accepted"] for a in flood].count(False) == 5
+    assert "from this requester" in flood[-1]["reason"]
+    assert json.loads(svc._serve_cmd(key, ask, "gcs-zid"))["accepted"]  # its own bucket
+    # fresh ids every time: the cap on all requesters holds
+    total = api.REQUEST_BURST * api.ALL_REQUESTERS
+    fresh = [json.loads(svc._serve_cmd(key, ask, f"id{i}"))["accepted"] for i in range(total)]
+    assert fresh.count(False) >= api.REQUEST_BURST
+    refused = json.loads(svc._serve_cmd(key, ask, "another"))
+    assert not refused["accepted"] and "from all requesters" in refused["reason"]
+    assert len(svc._request_caps.each) <= api.MAX_REQUESTERS
+
+
+def test_zenoh_queries_name_their_session_to_the_service() -> None:
+    """ZenohBus.query attaches source_info: the serving side sees the asking session's id."""
+    port = free_port()
+    server = ZenohBus(ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",)))
+    client = ZenohBus(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)), link_wait_s=LINK_S)
+    try:
+        seen: list[str] = []
+        server.serve_requests("t/req", lambda k, p, who: (seen.append(who), b"ok")[1])
+        got = wait_for(lambda: client.query("t/req", b"x", 1.0), 10.0, "a reply")
+        assert got == [b"ok"]
+        assert seen and len(seen[0]) >= 16 and seen[0] == str(client._session.info.zid())
+    finally:
+        client.close()
+        server.close()
+
+
+def test_after_an_override_only_engage_re_engages_and_is_marked_unauthenticated() -> None:
+    """The pilot took the vehicle: goals, brake, release, hold do not give it back; ``engage``
+    does, and under insecure-loopback the service says (log) and counts that the requester is
+    not authenticated (docs/security.md, "Re-engage after an override")."""
+    from guidance.service.config import load_service_config
+    from guidance.service.service import Service, State
+    from guidance.testing.fakelink import FakeLink
+    from guidance.testing.memorybus import MemoryBus, MemoryHub
+
+    example = Path(__file__).resolve().parents[1] / "config" / "fleet-example.yaml"
+    cfg, _ = load_service_config(example, ["records.dir=''"])
+    svc = Service(cfg, "v0", FakeLink(), MemoryBus(MemoryHub()))
+    svc.session.state = State.OVERRIDDEN
+    key = cmd_key("demo", "v0")
+    for cmd in ("release", "brake", "hold"):
+        if cmd != "hold":  # (hold would hand the vehicle to the hold mode: a link action)
+            svc._handle(cmd)
+        assert svc.session.state is State.OVERRIDDEN
+        assert json.loads(svc._serve_cmd(key, json.dumps({"cmd": cmd}).encode(), "x"))["accepted"]
+    assert json.loads(svc._serve_goal(goal_key("demo", "v0"), b'{"north_m": 1, "east_m": 2}'))
+    assert svc.session.state is State.OVERRIDDEN and "reengage_unauthenticated" not in svc.counters
+    assert json.loads(svc._serve_cmd(key, b'{"cmd": "engage"}', "zid-of-someone"))["accepted"]
+    assert svc.counters["reengage_unauthenticated"] == 1

@@ -94,52 +94,81 @@ class SwarmSecurity:
 ACL_TRACE = "zenoh::net::routing::interceptor::access_control=trace"
 # "<zid> on Interface(lo)+CertCommonName(a1)+Transport(Tls)+<zid> is ..." names the identity
 _SUBJECT = re.compile(r"\b([0-9a-f]{8,32}) on \S*CertCommonName\(([^)]+)\)")
-# a decision on one message, from the per-key cache (puts, declarations) ...
+# a decision on one message, from the per-key cache: "Using cached result: ZID is unauthorized
+# to Put (ingress) on KEY"
 _DENIED = re.compile(
     r"Using cached result: ([0-9a-f]{8,32}) is unauthorized to (.+?) \((ingress|egress)\) on (\S+)"
 )
-# ... or made at once (queries), in the same words as the cache's making (the 9 message kinds
-# listed for the key just named by "caching permissions for `KEY`"), which is not a decision
-_DIRECT = re.compile(
-    r"([0-9a-f]{8,32}) on \S+ is unauthorized to (.+?) \((ingress|egress)\) on (\S+)\s*$"
-)
+# the cache being made when an identity first touches a key: one line per message kind
 _CACHING = re.compile(r"ACL \((ingress|egress)\): caching permissions for `([^`]+)`")
+_KIND = re.compile(
+    r"([0-9a-f]{8,32}) on \S+ is (un)?authorized to (.+?) \((ingress|egress)\) on (\S+)\s*$"
+)
+
+
 DENIALS_EVERY_S = 1.0  # --count-denials: log and write the counts at most this often
 
 
 class DenialCounter:
     """Counts the router's ACL denials from its access-control trace, per identity (the
-    certificate common name; the session id until the name is known) and ``MESSAGE KEY``.
-    Only ingress denials count: an egress denial is the router not forwarding to a
-    subscriber, not an attempt. Pure: feed it lines."""
+    certificate common name; the session id until the name is known):
+
+    - ``MESSAGE KEY``: a message denied at ingress (a put, a declaration) as decided from the
+      per-key cache. A Zenoh client whose first put was denied often sends no more (its
+      publisher sees nobody interested), so this counts attempts the router saw, not tries;
+    - ``refused KEY``: an identity touched a key (a query, a put) on which it may neither put
+      nor query (both unauthorized at ingress when the router made that key's cache, which it
+      does at the identity's first message on the key). Zenoh does not always trace a line per
+      denied query; this catches the first one.
+
+    Egress denials are the router not forwarding to a subscriber, not attempts: not counted.
+    Pure: feed it lines."""
 
     def __init__(self) -> None:
         self.names: dict[str, str] = {}
         self.denied: dict[str, Counter[str]] = {}
         self.total = 0
-        self._caching: dict[str, str] = {}  # flow -> the key whose permissions are being cached
+        self._block: dict[str, Any] | None = None  # the ingress cache being made
+
+    def _count(self, zid: str, what: str) -> None:
+        who = self.names.get(zid, zid)
+        self.denied.setdefault(who, Counter())[what] += 1
+        self.total += 1
+
+    def _close_block(self) -> bool:
+        b, self._block = self._block, None
+        if b is not None and b["zid"] is not None and {"Put", "Query"} <= b["denied"]:
+            self._count(b["zid"], f"refused {b['key']}")
+            return True
+        return False
 
     def feed(self, line: str) -> bool:
-        """One trace line; True when it was a denial."""
+        """One trace line; True when it completed a denial."""
         m = _SUBJECT.search(line)
         if m is not None:
             self.names.setdefault(m.group(1), m.group(2))
+        k = _KIND.search(line)
+        b = self._block
+        if k is not None and b is not None and k.group(4) == "ingress" and k.group(5) == b["key"]:
+            b["zid"] = k.group(1)
+            if k.group(2) is not None:
+                b["denied"].add(k.group(3))
+            return False
+        counted = self._close_block()
         c = _CACHING.search(line)
         if c is not None:
-            self._caching[c.group(1)] = c.group(2)
-            return False
+            if c.group(1) == "ingress":
+                self._block = {"key": c.group(2), "zid": None, "denied": set()}
+            return counted
         d = _DENIED.search(line)
-        if d is None:
-            d = _DIRECT.search(line)
-            if d is not None and d.group(4) == self._caching.get(d.group(3)):
-                return False  # the cache being made for this key, not a message
-        if d is None or d.group(3) != "ingress":
-            return False
-        zid, message, key = d.group(1), d.group(2), d.group(4)
-        who = self.names.get(zid, zid)
-        self.denied.setdefault(who, Counter())[f"{message} {key}"] += 1
-        self.total += 1
-        return True
+        if d is not None and d.group(3) == "ingress":
+            self._count(d.group(1), f"{d.group(2)} {d.group(4)}")
+            return True
+        return counted
+
+    def flush(self) -> None:
+        """End of the trace (or a pause in it): close the cache being made."""
+        self._close_block()
 
     def snapshot(self) -> dict[str, dict[str, int]]:
         return {who: dict(c) for who, c in sorted(self.denied.items())}
@@ -190,9 +219,10 @@ def _count_denials(argv: Sequence[str], denials_file: str, stop: threading.Event
         if "access_control" not in line:
             print(line, end="", flush=True)  # the router's own lines (listening on ...)
             continue
-        counter.feed(line)
+        counter.feed(line)  # a cache being made closes at the next line (traffic never stops)
         report()
     rc = proc.wait()
+    counter.flush()
     report(final=True)
     return rc
 

@@ -30,14 +30,14 @@ IMMEDIATE = ("reset_stats",)  # no vehicle effect: done at once, in the bus thre
 MAX_REQUEST_BYTES = 4096  # a goal or command request is a few dozen bytes; checked before parsing
 
 
-REQUEST_RATE_HZ = 10.0  # goal + command requests a service answers per second, sustained
+REQUEST_RATE_HZ = 10.0  # goal + command requests a service answers per requester per second
 REQUEST_BURST = 20  # ... and in a burst
+ALL_REQUESTERS = 4  # every requester together: this many times the per-requester cap
+MAX_REQUESTERS = 64  # requesters with a bucket of their own (the least recent goes beyond)
 
 
 class RateCap:
-    """Token bucket: ``allow(now_s)`` is False beyond ``rate_hz`` sustained / ``burst`` at once.
-    One per service for its goal and command requests: a requester's identity is the
-    router's to check (fleet-tls: only ``gcs`` may ask at all), so the cap is per vehicle."""
+    """Token bucket: ``allow(now_s)`` is False beyond ``rate_hz`` sustained / ``burst`` at once."""
 
     def __init__(self, rate_hz: float = REQUEST_RATE_HZ, burst: int = REQUEST_BURST) -> None:
         self.rate_hz, self.burst = rate_hz, float(burst)
@@ -52,6 +52,37 @@ class RateCap:
             return False
         self._tokens -= 1.0
         return True
+
+
+class RequestCaps:
+    """The rate cap on goal and command requests, per requester and for all of them.
+
+    A requester is the Zenoh session that asked (``source_info``'s session id, which our tools
+    attach; "" when none is attached: all such requesters share one bucket). The id is the
+    sender's claim, not an authenticated name (under ``fleet-tls`` the router checks who may ask
+    at all: only ``gcs``); so a flood under fresh ids is bounded by the cap on all requesters
+    together, and a flooding requester cannot use up another requester's bucket.
+    ``check(requester, now_s)``: None (go on) or the refusal's reason."""
+
+    def __init__(self, rate_hz: float = REQUEST_RATE_HZ, burst: int = REQUEST_BURST) -> None:
+        self.rate_hz, self.burst = rate_hz, burst
+        self.total = RateCap(rate_hz * ALL_REQUESTERS, burst * ALL_REQUESTERS)
+        self.each: dict[str, RateCap] = {}
+
+    def check(self, requester: str, now_s: float) -> str | None:
+        cap = self.each.pop(requester, None)
+        if cap is None:
+            cap = RateCap(self.rate_hz, self.burst)
+            if len(self.each) >= MAX_REQUESTERS:
+                self.each.pop(next(iter(self.each)))  # the least recently heard
+        self.each[requester] = cap  # most recent last
+        if not cap.allow(now_s):
+            return (f"refused: more than {self.rate_hz:g} requests/s from this requester "
+                    f"(burst {self.burst}); try again later")  # fmt: skip
+        if not self.total.allow(now_s):
+            return (f"refused: more than {self.rate_hz * ALL_REQUESTERS:g} requests/s from all "
+                    "requesters; try again later")  # fmt: skip
+        return None
 
 
 def _json_object(payload: bytes, keys: tuple[str, ...]) -> dict[str, Any]:

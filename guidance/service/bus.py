@@ -23,6 +23,9 @@ log = logging.getLogger(__name__)
 
 SampleHandler = Callable[[str, bytes], None]
 QueryHandler = Callable[[str, bytes], bytes]
+# (key, payload, requester) -> reply; requester: the asking session's id as it claims it
+# (Zenoh ``source_info``, attached by ``ZenohBus.query``), "" when none is attached
+RequestHandler = Callable[[str, bytes, str], bytes]
 POLL_CAPACITY = 4096  # samples a polled subscription holds between polls (the oldest go first)
 
 
@@ -34,6 +37,8 @@ class Bus(Protocol):
     def poll(self) -> int: ...
 
     def serve(self, key: str, handler: QueryHandler) -> None: ...
+
+    def serve_requests(self, key: str, handler: RequestHandler) -> None: ...
 
     def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]: ...
 
@@ -60,6 +65,8 @@ class ZenohBus:
         self._poll_lock = threading.Lock()
         self._pubs: dict[str, Any] = {}
         self._lock = threading.Lock()
+        self._querier_id: Any = None  # an entity of this session: names us in source_info
+        self._query_sn = 0
 
     def publish(self, key: str, payload: bytes) -> None:
         with self._lock:
@@ -110,10 +117,18 @@ class ZenohBus:
         return n
 
     def serve(self, key: str, handler: QueryHandler) -> None:
+        self.serve_requests(key, lambda k, p, _requester: handler(k, p))
+
+    def serve_requests(self, key: str, handler: RequestHandler) -> None:
+        """Answer queries on ``key``; the handler also gets the requester (its session id as
+        its ``source_info`` claims, "" without one)."""
+
         def cb(query: Any) -> None:
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
-                query.reply(key, handler(str(query.key_expr), payload))
+                si = query.source_info
+                requester = "" if si is None else str(si.source_id.zid)
+                query.reply(key, handler(str(query.key_expr), payload, requester))
             except Exception:  # never let a handler bug kill zenoh's thread
                 log.exception("queryable %s handler failed", key)
 
@@ -122,8 +137,17 @@ class ZenohBus:
     def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]:
         """The payloads of every successful reply (a wildcard: one per queryable) within
         ``timeout_s``; ``b""``: a query without a payload."""
+        with self._lock:
+            if self._querier_id is None:
+                q = self._session.declare_querier(key)
+                self._keep.append(q)
+                self._querier_id = q.id
+            self._query_sn += 1
+            info = self._zenoh.SourceInfo(self._querier_id, self._query_sn)
         out = []
-        for reply in self._session.get(key, payload=payload or None, timeout=timeout_s):
+        for reply in self._session.get(
+            key, payload=payload or None, timeout=timeout_s, source_info=info
+        ):
             if reply.ok is not None:
                 out.append(reply.ok.payload.to_bytes())
         return out

@@ -87,7 +87,7 @@ class Service:
         self.law = law if law is not None else make_law(cfg.law)
         self.stop_event = stop_event if stop_event is not None else threading.Event()
         self.counters: Counter[str] = Counter()
-        self._request_cap = api.RateCap()  # goal + command requests (docs/security.md)
+        self._request_caps = api.RequestCaps()  # goal + command requests (docs/security.md)
         self.streamer = Streamer(
             link,
             cfg.rates.setpoint_hz,
@@ -285,24 +285,21 @@ class Service:
         except GuidanceError as exc:
             log.warning("goal not announced: %s", exc)
 
-    def _one_vehicle(self, key: str, own: str) -> bytes | None:
+    def _one_vehicle(self, key: str, own: str, requester: str) -> bytes | None:
         """A goal or command names exactly one vehicle: a query on any other key expression
         (a wildcard ``fts/F/cmd/*``) is refused, with its reason, and counted; so is one
-        beyond the request rate cap (``api.RateCap``)."""
+        beyond the request rate cap (``api.RequestCaps``: per requester and for all)."""
         if key != own:
             self.counters["wildcard_request_refused"] += 1
             return api.Reply(False, f"refused: {key!r} does not name this vehicle ({own})").encode()
-        if not self._request_cap.allow(self.clock()):
+        why = self._request_caps.check(requester, self.clock())
+        if why is not None:
             self.counters["request_rate_refused"] += 1
-            return api.Reply(
-                False,
-                f"refused: more than {api.REQUEST_RATE_HZ:g} requests/s "
-                f"(burst {api.REQUEST_BURST}); try again later",
-            ).encode()
+            return api.Reply(False, why).encode()
         return None
 
-    def _serve_goal(self, key: str, payload: bytes) -> bytes:
-        refused = self._one_vehicle(key, goal_key(self.cfg.fleet.name, self.id))
+    def _serve_goal(self, key: str, payload: bytes, requester: str = "") -> bytes:
+        refused = self._one_vehicle(key, goal_key(self.cfg.fleet.name, self.id), requester)
         if refused is not None:
             return refused
         reply, changed = self.goals.request(payload)
@@ -310,11 +307,24 @@ class Service:
             self._goal_changed()
         return reply.encode()
 
-    def _serve_cmd(self, key: str, payload: bytes) -> bytes:
-        refused = self._one_vehicle(key, cmd_key(self.cfg.fleet.name, self.id))
+    def _serve_cmd(self, key: str, payload: bytes, requester: str = "") -> bytes:
+        refused = self._one_vehicle(key, cmd_key(self.cfg.fleet.name, self.id), requester)
         if refused is not None:
             return refused
         reply, cmd = api.command_request(payload)
+        if cmd is not None:
+            log.info("%s: %s requested by %s", self.id, cmd, requester or "an unnamed requester")
+        if cmd == "engage" and self.session.state is State.OVERRIDDEN:
+            # After a pilot's / ground station's mode change only an authenticated ground
+            # station re-engages: under fleet-tls the router lets only gcs ask at all; under
+            # insecure-loopback nobody is authenticated (docs/security.md): said and counted.
+            if self.cfg.zenoh.profile == "fleet-tls":
+                self.counters["reengage_gcs"] += 1
+            else:
+                self.counters["reengage_unauthenticated"] += 1
+                log.warning("%s: re-engage after an override asked by %s over the %s profile: "
+                            "the requester is not authenticated", self.id, requester or "?",
+                            self.cfg.zenoh.profile)  # fmt: skip
         if cmd == "reset_stats":
             self.loop.latency_us.clear()
         elif cmd is not None:
@@ -416,9 +426,9 @@ class Service:
             f = self.cfg.fleet.name
             self.bus.subscribe(state_wildcard(f), self.loop.on_state, polled=True)
             self.bus.subscribe(goal_wildcard(f), self.goals.on_announcement)
-            self.bus.serve(goal_key(f, self.id), self._serve_goal)
+            self.bus.serve_requests(goal_key(f, self.id), self._serve_goal)
             self.bus.serve(status_key(f, self.id), self._serve_status)
-            self.bus.serve(cmd_key(f, self.id), self._serve_cmd)
+            self.bus.serve_requests(cmd_key(f, self.id), self._serve_cmd)
             self._announce_goal()
         self.session.setup_done()
 

@@ -7,7 +7,7 @@ import fnmatch
 import threading
 from collections import deque
 
-from ..service.bus import POLL_CAPACITY, QueryHandler, SampleHandler
+from ..service.bus import POLL_CAPACITY, QueryHandler, RequestHandler, SampleHandler
 
 
 class MemoryHub:
@@ -15,7 +15,7 @@ class MemoryHub:
 
     def __init__(self) -> None:
         self.subs: list[tuple[str, SampleHandler, deque[tuple[str, bytes]] | None]] = []
-        self.queryables: dict[str, QueryHandler] = {}
+        self.queryables: dict[str, RequestHandler] = {}
         self.drop = False
         self.lock = threading.Lock()
 
@@ -23,8 +23,9 @@ class MemoryHub:
 class MemoryBus:
     """In-memory ``Bus``: synchronous delivery to every matching subscriber of the hub."""
 
-    def __init__(self, hub: MemoryHub) -> None:
+    def __init__(self, hub: MemoryHub, requester: str = "") -> None:
         self.hub = hub
+        self.requester = requester  # what this bus's queries claim to be (source_info)
         self.published: list[tuple[str, bytes]] = []
         self._polled: list[tuple[SampleHandler, deque[tuple[str, bytes]]]] = []
 
@@ -58,13 +59,16 @@ class MemoryBus:
         return n
 
     def serve(self, key: str, handler: QueryHandler) -> None:
+        self.serve_requests(key, lambda k, p, _requester: handler(k, p))
+
+    def serve_requests(self, key: str, handler: RequestHandler) -> None:
         with self.hub.lock:
             self.hub.queryables[key] = handler
 
     def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]:
         with self.hub.lock:
             handler = self.hub.queryables.get(key)
-        return [] if handler is None else [handler(key, payload)]
+        return [] if handler is None else [handler(key, payload, self.requester)]
 
     def close(self) -> None:
         pass
