@@ -17,13 +17,16 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import yaml
 
 from guidance.ports import free_port, free_udp_base
 from tests.helpers import wait_for
 from tools.common import parse_sim_line, pid_alive
+
+if TYPE_CHECKING:
+    from guidance.service.bus import ZenohBus as ZenohBusT
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -303,3 +306,64 @@ def tool(name: str, *args: str, timeout_s: float = 60.0) -> subprocess.Completed
         text=True,
         timeout=timeout_s,
     )
+
+
+# ------------------------------------------------------------------ a crossing pair on fts-sim
+
+CROSSING_LAW: dict[str, Any] = {
+    "d_m": 1.0, "eps_s": 0.5, "delta_e": 0.5, "d_s": 3.0, "R_c": 10.0, "d_r": 3.5,
+    "k_1": 4.0, "Delta_e": 0.3, "speed_max": 6.0, "velocity_max": 8.0, "accel_max": 6.0,
+    "w_av": [0.0, 0.0], "delta_w": 0.3,
+}  # fmt: skip
+# v0 flies north along east = 0; v1 flies east along north = 10, ahead of v0 at the crossing.
+CROSSING = (("v0", (-40.0, 0.0), (40.0, 0.0), 5.0), ("v1", (10.0, -40.0), (10.0, 40.0), 6.0))
+CROSSING_FENCE = 80.0  # the geofence: |north|, |east| <= this [m]
+
+
+def start_crossing_pair(live: LiveFleet, fleet: str, **config: Any) -> ZenohBusT:
+    """fts-sim (PX4, autopilot plant, recording its truth in ``live.tmp/sim``) with the
+    crossing pair, both fts-guidance processes (--arm-takeoff, --record), and a bus of the
+    test's own on the simulator's endpoint; ``config``: extra fleet-config sections."""
+    from sim_bridge.scenario import check_assumptions, load_scenario
+
+    agents = [{"id": v, "start": list(s), "goal": list(g), "altitude_m": a}
+              for v, s, g, a in CROSSING]  # fmt: skip
+    scen = live.tmp / "scenario.yaml"
+    scen.write_text(yaml.safe_dump({
+        "schema_version": 1, "name": fleet, "duration_s": 3600.0, "agents": agents,
+        "wind": {"kind": "constant"}, "sensing": {"model": "none"}, "law": CROSSING_LAW,
+    }))  # fmt: skip
+    assert check_assumptions(load_scenario(scen)[0]) == []
+    live.start_sim(scen, "px4", 2, zenoh_fleet=fleet,
+                   args=("--plant", "autopilot", "--record", str(live.tmp / "sim")))  # fmt: skip
+    f = CROSSING_FENCE
+    live.write_config({
+        "schema_version": 1,
+        "fleet": {"name": fleet, "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594,
+                                            "alt_m": 488.0},
+                  "geofence": {"north_min_m": -f, "north_max_m": f, "east_min_m": -f,
+                               "east_max_m": f}},
+        "vehicles": [{"id": a["id"], "altitude_m": a["altitude_m"], "goal_m": a["goal"]}
+                     for a in agents],
+        "neighbours": {"max_speed_mps": 10.0, "latency_s": 0.02, "forget_s": 60.0},
+        "records": {"dir": ""},
+        "law": CROSSING_LAW,
+        **config,
+    })  # fmt: skip
+    for v, *_ in CROSSING:
+        live.zenoh_endpoint(v)
+    for v, *_ in CROSSING:
+        live.spawn(v, "--arm-takeoff", record=True)
+    assert live.sim_endpoint is not None
+    from guidance.service.bus import ZenohBus
+    from guidance.zenoh_session import ZenohConfig
+
+    return ZenohBus(ZenohConfig(connect=(live.sim_endpoint,)))
+
+
+def status_of(bus: ZenohBusT, fleet: str, vid: str) -> dict[str, Any]:
+    from guidance.wire import status_key
+
+    for reply in bus.query(status_key(fleet, vid), b"", 1.0):
+        return json.loads(reply)  # type: ignore[no-any-return]
+    return {}

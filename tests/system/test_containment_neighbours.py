@@ -12,17 +12,22 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
 from guidance.ports import free_port
+from guidance.service.bus import ZenohBus
 from guidance.service.neighbours import Gates, NeighbourTable, StaleRule
 from guidance.wire import KIND_OBSTACLE, KIND_VEHICLE, NeighbourState, state_key, status_key
+from guidance.zenoh_session import ZenohConfig
 from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec
 from tests.helpers import wait_for
 from tests.mavsim_helpers import running_sim
+from tests.system.fleet import LiveFleet
 from tests.system.single import ROOT, final_counters, fleet_yaml, stop_service
 
 GATES = Gates(
@@ -163,3 +168,93 @@ def test_hostile_neighbour_states_neither_freeze_nor_blind_the_vehicle(tmp_path:
     assert proc.returncode == 0, out
     c = final_counters(out)
     assert c.get("neighbours.gate_future", 0) >= 5 and c.get("neighbours.gate_speed", 0) >= 5, c
+
+
+@pytest.mark.slow
+def test_a_hostile_peer_during_a_crossing(live_fleet: Callable[[str], LiveFleet]) -> None:
+    """Issue 12 with two real vehicles crossing (fts-sim, two fts-guidance processes): a hostile
+    Zenoh peer on the bus publishes a body at 3 km/s, states stamped 3 h ahead on both vehicles'
+    keys, a state speaking for v1 on another key, and a plausible phantom standing next to v0's
+    path. By fts-sim's truth: true separation >= d_m, both inside the fence, the true speed and
+    every recorded setpoint within the limits, both arrive; the counters that saw each attack."""
+    from guidance.service.records import load
+    from tests.system.fleet import (
+        CROSSING,
+        CROSSING_FENCE,
+        CROSSING_LAW,
+        start_crossing_pair,
+        status_of,
+    )
+
+    fleet = "hostile"
+    live = live_fleet("hostile")
+    bus = start_crossing_pair(live, fleet)
+    assert live.sim_endpoint is not None
+    rogue = ZenohBus(ZenohConfig(connect=(live.sim_endpoint,)))
+    seq = [0]
+
+    def attack() -> None:
+        seq[0] += 1
+        now, k = time.time(), seq[0]
+        for vid in ("v0", "v1"):  # far-future stamps on the real vehicles' keys
+            rogue.publish(
+                state_key(fleet, vid),
+                NeighbourState(
+                    vid, KIND_VEHICLE, 10**6 + k, now + 1e4, 0.0, 0.0, -5.0, 0.0, 0.0
+                ).encode(),
+            )
+        rogue.publish(
+            state_key(fleet, "x1"),
+            NeighbourState(  # absurd velocity
+                "x1", KIND_VEHICLE, k, now, 0.0, 5.0, -5.0, 3000.0, 0.0
+            ).encode(),
+        )
+        rogue.publish(
+            state_key(fleet, "x2"),
+            NeighbourState(  # spoofed id
+                "v1", KIND_VEHICLE, k, now, -10.0, 0.0, -5.0, 0.0, 0.0
+            ).encode(),
+        )
+        rogue.publish(state_key(fleet, "ph1"), NeighbourState(  # a phantom by v0's path
+            "ph1", KIND_VEHICLE, k, now, 20.0, 2.0, -5.0, 0.0, 0.0).encode())  # fmt: skip
+
+    try:
+        wait_for(lambda: all(status_of(bus, fleet, v).get("active") for v in ("v0", "v1")),
+                 90.0, "both engaged")  # fmt: skip
+
+        def arrived() -> bool:
+            attack()
+            for vid, *_ in CROSSING:
+                st = status_of(bus, fleet, vid)
+                v = st.get("velocity_estimate_mps") or {"north": 9.0, "east": 9.0}
+                d = st.get("distance_to_goal_m")
+                if d is None or d > 0.5 or math.hypot(v["north"], v["east"]) > 0.3:
+                    return False
+            return True
+
+        wait_for(arrived, 90.0, "both at their goals under attack", every_s=0.05)
+        counters = {v: status_of(bus, fleet, v)["counters"] for v in ("v0", "v1")}
+    finally:
+        rogue.close()
+        bus.close()
+    rcs = live.stop()
+    assert rcs == {"v0": 0, "v1": 0}, rcs
+    for vid, c in counters.items():
+        assert c.get("neighbours.gate_future", 0) >= 5, (vid, c)  # the other's key, stamped ahead
+        assert c.get("neighbours.gate_speed", 0) >= 5, (vid, c)
+        assert c.get("neighbours.id_mismatch", 0) >= 5, (vid, c)
+    metrics = json.loads((live.tmp / "sim" / "metrics.json").read_text())
+    assert metrics["min_separation_m"] >= CROSSING_LAW["d_m"], metrics
+    tr = np.load(live.tmp / "sim" / "trajectories.npz")
+    pos, vel = tr["pos_a_m"], tr["vel_a_mps"]
+    assert (np.abs(pos) <= CROSSING_FENCE).all()  # inside the fence, always
+    v_max, a_max = float(CROSSING_LAW["velocity_max"]), float(CROSSING_LAW["accel_max"])
+    assert np.hypot(vel[..., 0], vel[..., 1]).max() <= 1.05 * v_max
+    for i, (vid, _, goal, _) in enumerate(CROSSING):
+        assert np.hypot(*(pos[-1, i] - np.array(goal))) < 1.0, (vid, pos[-1, i])
+        rec = load(live.record_path(vid, 0))
+        assert np.hypot(rec["vsp_n_mps"], rec["vsp_e_mps"]).max() <= v_max + 1e-3
+        assert np.hypot(rec["asp_n_mps2"], rec["asp_e_mps2"]).max() <= a_max + 1e-3
+    # the phantom was taken as present: v0 kept away from it (its recorded position)
+    rec0 = load(live.record_path("v0", 0))
+    assert np.hypot(rec0["y_n_m"] - 20.0, rec0["y_e_m"] - 2.0).min() >= CROSSING_LAW["d_m"]

@@ -15,64 +15,26 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-import yaml
 
-from guidance.service.bus import ZenohBus
 from guidance.service.controller import FLAG_SERVICE_BRAKE
 from guidance.service.records import load
-from guidance.wire import status_key
-from guidance.zenoh_session import ZenohConfig
-from sim_bridge.scenario import check_assumptions, load_scenario
 from tests.helpers import wait_for
-from tests.system.fleet import LiveFleet
+from tests.system.fleet import CROSSING, CROSSING_LAW, LiveFleet, start_crossing_pair, status_of
 
 FLEET = "leave"
-# v0 flies north along east = 0; v1 flies east along north = 10, ahead of v0 at the crossing.
-AGENTS = (("v0", (-40.0, 0.0), (40.0, 0.0), 5.0), ("v1", (10.0, -40.0), (10.0, 40.0), 6.0))
-LAW = {
-    "d_m": 1.0, "eps_s": 0.5, "delta_e": 0.5, "d_s": 3.0, "R_c": 10.0, "d_r": 3.5,
-    "k_1": 4.0, "Delta_e": 0.3, "speed_max": 6.0, "velocity_max": 8.0, "accel_max": 6.0,
-    "w_av": [0.0, 0.0], "delta_w": 0.3,
-}  # fmt: skip
+AGENTS = CROSSING
+LAW = CROSSING_LAW
 
 
-def _status(bus: ZenohBus, vid: str) -> dict[str, Any]:
-    for reply in bus.query(status_key(FLEET, vid), b"", 1.0):
-        return json.loads(reply)  # type: ignore[no-any-return]
-    return {}
+def _status(bus: Any, vid: str) -> dict[str, Any]:
+    return status_of(bus, FLEET, vid)
 
 
 def test_ctrl_c_mid_crossing_the_other_neither_brakes_nor_loses_separation(
     live_fleet: Callable[[str], LiveFleet],
 ) -> None:
     live = live_fleet("leave")
-    agents = [
-        {"id": v, "start": list(s), "goal": list(g), "altitude_m": a} for v, s, g, a in AGENTS
-    ]
-    scen = live.tmp / "scenario.yaml"
-    scen.write_text(yaml.safe_dump({
-        "schema_version": 1, "name": "leave", "duration_s": 3600.0, "agents": agents,
-        "wind": {"kind": "constant"}, "sensing": {"model": "none"}, "law": LAW,
-    }))  # fmt: skip
-    assert check_assumptions(load_scenario(scen)[0]) == []
-    live.start_sim(scen, "px4", 2, zenoh_fleet=FLEET,
-                   args=("--plant", "autopilot", "--record", str(live.tmp / "sim")))  # fmt: skip
-    live.write_config({
-        "schema_version": 1,
-        "fleet": {"name": FLEET, "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594,
-                                            "alt_m": 488.0}},
-        "vehicles": [{"id": a["id"], "altitude_m": a["altitude_m"], "goal_m": a["goal"]}
-                     for a in agents],
-        "neighbours": {"max_speed_mps": 10.0, "latency_s": 0.02, "forget_s": 60.0},
-        "records": {"dir": ""},
-        "law": LAW,
-    })  # fmt: skip
-    for v in ("v0", "v1"):
-        live.zenoh_endpoint(v)
-    for v in ("v0", "v1"):
-        live.spawn(v, "--arm-takeoff", record=True)
-    assert live.sim_endpoint is not None
-    bus = ZenohBus(ZenohConfig(connect=(live.sim_endpoint,)))
+    bus = start_crossing_pair(live, FLEET)
     try:
         wait_for(lambda: all(_status(bus, v).get("active") for v in ("v0", "v1")), 90.0,
                  "both engaged")  # fmt: skip
