@@ -629,7 +629,12 @@ def test_zenoh_queries_name_their_session_to_the_service() -> None:
     client = ZenohBus(ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",)), link_wait_s=LINK_S)
     try:
         seen: list[str] = []
-        server.serve_requests("t/req", lambda k, p, who: (seen.append(who), b"ok")[1])
+
+        def answer(key: str, payload: bytes, who: str) -> bytes:
+            seen.append(who)
+            return b"ok"
+
+        server.serve_requests("t/req", answer)
         got = wait_for(lambda: client.query("t/req", b"x", 1.0), 10.0, "a reply")
         assert got == [b"ok"]
         assert seen and len(seen[0]) >= 16 and seen[0] == str(client._session.info.zid())
