@@ -57,3 +57,36 @@ def test_a_newer_normal_state_ends_the_hold() -> None:
 
 def test_held_speed_is_a_hover() -> None:
     assert 0.0 < HELD_SPEED_MPS <= 1.0
+
+
+def test_an_unreliable_own_position_is_never_announced_as_held() -> None:
+    """Held states are published only while parked, slow and with a trusted own position."""
+    from pathlib import Path
+
+    from guidance.service.config import load_service_config
+    from guidance.service.controller import TickResult
+    from guidance.service.link import BRAKE
+    from guidance.service.loop import TickLoop
+    from guidance.service.streamer import Streamer
+    from guidance.testing.fakelink import FakeLink
+    from guidance.testing.memorybus import MemoryBus, MemoryHub
+
+    cfg, _ = load_service_config(Path(__file__).resolve().parents[1] / "config" /
+                                 "fleet-example.yaml", ["records.dir=''"])  # fmt: skip
+    link, bus = FakeLink(), MemoryBus(MemoryHub())
+    streamer = Streamer(link, 25.0, 0.25, 1.0, lambda: 0.0, limits=cfg.envelope_limits("v0"))
+    loop = TickLoop(cfg, "v0", link, bus, streamer, None, lambda: 100.0)
+    loop.parked = lambda: True
+    r = TickResult(0.0, (1.0, 2.0), -5.0, (1.0, 2.0), (0.0, 0.0), (0.1, 0.0), (0.0, 0.0),
+                   (0.0, 0.0), (0.0, 0.0), BRAKE, 0, 0, 99.0, 0.02)  # fmt: skip
+
+    def kind() -> int:
+        loop._publish_state(r)
+        return NeighbourState.decode(bus.published[-1][1]).kind
+
+    assert kind() == KIND_HELD
+    loop.flags.add("position_unreliable")
+    assert kind() == KIND_VEHICLE and loop.held_published == 0
+    loop.flags.discard("position_unreliable")
+    loop.parked = lambda: False
+    assert kind() == KIND_VEHICLE

@@ -213,7 +213,9 @@ class TickLoop:
             return
         self._seq += 1
         kind, (vn, ve) = KIND_VEHICLE, r.velocity_estimate_mps
-        if self.parked() and math.hypot(vn, ve) <= HELD_SPEED_MPS:
+        # an own position we do not trust is never announced as a body that stops ageing
+        trusted = "position_unreliable" not in self.flags
+        if trusted and self.parked() and math.hypot(vn, ve) <= HELD_SPEED_MPS:
             kind, vn, ve = KIND_HELD, 0.0, 0.0  # stationary in the hold: silence explained
             self.held_published += 1
         else:
