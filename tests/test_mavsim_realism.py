@@ -383,7 +383,7 @@ def test_px4_firmware_dynamics_integrator_windup_matches_sitl() -> None:
 
 @pytest.mark.parametrize("dialect", ["ardupilot", "px4"])
 def test_local_frame_is_the_firmware_projection(dialect: str) -> None:
-    """ArduPilot: spherical earth R = 6378137 m (Location::offset); PX4: azimuthal equidistant
+    """ArduPilot: spherical earth R = 6378100 m (Location::offset); PX4: azimuthal equidistant
     map projection R = 6371000 m (MapProjection). 700 m from home they differ from the WGS-84
     tangent plane (guidance.geo) by > 0.5 m."""
     m = MemSim(dialect=dialect, plant="autopilot", speed_max_mps=50.0, hold_gain_per_s=2.0)

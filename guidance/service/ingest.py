@@ -123,6 +123,7 @@ def _kernel(
         data[r, 4] = s
         data[r, 5] = now
         data[r, 6] = q
+        data[r, 7] = 0.0  # a normal state: not held (neighbours.py, KIND_HELD goes to offer)
         stored += 1
     return n, stored, own
 

@@ -31,6 +31,7 @@ from . import api
 from .bus import Bus
 from .config import ServiceConfig
 from .controller import Controller
+from .goalstore import GoalStore, GoalStoreError
 from .link import (
     BRAKE,
     Attitude,
@@ -55,6 +56,8 @@ __all__ = ["Service", "SetupError", "State"]
 log = logging.getLogger(__name__)
 
 JOIN_S = 2.0  # wait for a thread to end at shutdown
+LEAVE_S = 10.0  # shutdown: wait this long for the vehicle to stop in the hold (leaving)
+LEAVE_STATES = 5  # ... and for this many held states published (docs/service.md)
 IDLE_POLL_S = 0.2  # no position sample for this long: the main thread drains the bus
 
 
@@ -86,7 +89,7 @@ class Service:
         self.law = law if law is not None else make_law(cfg.law)
         self.stop_event = stop_event if stop_event is not None else threading.Event()
         self.counters: Counter[str] = Counter()
-        self._request_cap = api.RateCap()  # goal + command requests (docs/security.md)
+        self._request_caps = api.RequestCaps()  # goal + command requests (docs/security.md)
         self.streamer = Streamer(
             link,
             cfg.rates.setpoint_hz,
@@ -109,6 +112,11 @@ class Service:
         if record_error is not None:
             self.loop.record_failed(record_error, record_path)
         self.goals = api.Goals(cfg, vehicle_id)
+        # the latest accepted goal survives a restart (state.dir, goalstore)
+        self.goal_source = "config"  # config | resumed | request
+        self.goal_store = GoalStore(cfg.state.dir, cfg.fleet.name, vehicle_id) if (
+            cfg.state.dir) else None  # fmt: skip
+        self._resume_goal()
         self._cmds: queue.Queue[str] = queue.Queue()
         self._rx_thread: threading.Thread | None = None
         self._rx_stop = threading.Event()
@@ -116,6 +124,36 @@ class Service:
         # braked and handed to hold and the process exits ExitCode.INTERNAL (docs/service.md).
         self.fault: str | None = None
         self.hold_confirmed: bool | None = None
+        self._held_mode: int | None = None  # the hold mode the heartbeat confirmed
+        self.loop.parked = self._parked
+
+    def _hold(self) -> bool:
+        """Hand the vehicle to the hold mode; remember the mode the heartbeat confirmed."""
+        ok = self.session.hold()
+        self._held_mode = self.session.mode if ok else None
+        return ok
+
+    def _parked(self) -> bool:
+        """Held, and the autopilot still in the hold mode we handed it to (a pilot who took it
+        from there flies it: no longer stationary)."""
+        s = self.session
+        return s.state is State.HELD and self._held_mode is not None and s.mode == self._held_mode
+
+    def _leave(self) -> None:
+        """Shutdown in the hold: wait (bounded) until the vehicle stopped and a few held states
+        went out, so neighbours keep avoiding it without braking (docs/service.md)."""
+        if self.bus is None or not self._parked():
+            return
+        ok = self.session.wait(lambda: self.loop.held_published >= LEAVE_STATES, LEAVE_S,
+                               abortable=False)  # fmt: skip
+        last = self.loop.last
+        if ok and last is not None:
+            self.counters["left_held"] += 1
+            log.info("%s: left the fleet held at (%.1f, %.1f): neighbours avoid it as a "
+                     "stationary body", self.id, *last.y_m)  # fmt: skip
+        else:
+            log.warning("%s: the vehicle did not settle in the hold within %g s: neighbours "
+                        "will treat our silence by their brake rule", self.id, LEAVE_S)  # fmt: skip
 
     @property
     def state(self) -> State:
@@ -195,8 +233,55 @@ class Service:
         return ok, reason
 
     def _goal_changed(self) -> None:
+        self.goal_source = "request"
         self.loop.set_goal(self.goals.goal_m)
+        self._save_goal()
         self._announce_goal()
+
+    def _state_failed(self, exc: GoalStoreError) -> None:
+        self.counters["state_error"] += 1
+        if "state_failed" not in self.loop.flags:
+            log.error("%s: %s: the goal is not kept across a restart", self.id, exc)
+        self.loop.flags.add("state_failed")
+
+    def _save_goal(self) -> None:
+        """Before the reply says accepted: the goal is on disk (atomic) or the failure flagged."""
+        if self.goal_store is None:
+            return
+        try:
+            self.goal_store.save(self.goals.goal_m, self.vcfg.goal_m, self.wall())
+            self.loop.flags.discard("state_failed")
+        except GoalStoreError as exc:
+            self._state_failed(exc)
+
+    def _resume_goal(self) -> None:
+        """At start: the goal accepted before a restart, if the config's goal is still the one it
+        was accepted against and the goal rules still accept it."""
+        if self.goal_store is None:
+            return
+        try:
+            saved = self.goal_store.load()
+        except GoalStoreError as exc:
+            self._state_failed(exc)
+            return
+        if saved is None:
+            return
+        when = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(saved.accepted_at_s))
+        n, e = saved.goal_m
+        if saved.config_goal_m != tuple(self.vcfg.goal_m):
+            log.info("%s: not resuming goal (%g, %g) of %s: the config goal changed since "
+                     "(%s -> %s)", self.id, n, e, when, saved.config_goal_m, self.vcfg.goal_m)  # fmt: skip
+            return
+        ok, reason = self.goals.validate_goal(n, e)
+        if not ok:
+            self.counters["goal_resume_refused"] += 1
+            log.warning("%s: not resuming goal (%g, %g) of %s: %s", self.id, n, e, when, reason)
+            return
+        self.goals.goal_m = (n, e)
+        self.goal_source = "resumed"
+        self.counters["goal_resumed"] += 1
+        log.info("%s: resumed goal (%g, %g) accepted %s (%s)", self.id, n, e, when,
+                 self.goal_store.path)  # fmt: skip
 
     def _announce_goal(self) -> None:
         if self.bus is None:
@@ -206,24 +291,21 @@ class Service:
         except GuidanceError as exc:
             log.warning("goal not announced: %s", exc)
 
-    def _one_vehicle(self, key: str, own: str) -> bytes | None:
+    def _one_vehicle(self, key: str, own: str, requester: str) -> bytes | None:
         """A goal or command names exactly one vehicle: a query on any other key expression
         (a wildcard ``fts/F/cmd/*``) is refused, with its reason, and counted; so is one
-        beyond the request rate cap (``api.RateCap``)."""
+        beyond the request rate cap (``api.RequestCaps``: per requester and for all)."""
         if key != own:
             self.counters["wildcard_request_refused"] += 1
             return api.Reply(False, f"refused: {key!r} does not name this vehicle ({own})").encode()
-        if not self._request_cap.allow(self.clock()):
+        why = self._request_caps.check(requester, self.clock())
+        if why is not None:
             self.counters["request_rate_refused"] += 1
-            return api.Reply(
-                False,
-                f"refused: more than {api.REQUEST_RATE_HZ:g} requests/s "
-                f"(burst {api.REQUEST_BURST}); try again later",
-            ).encode()
+            return api.Reply(False, why).encode()
         return None
 
-    def _serve_goal(self, key: str, payload: bytes) -> bytes:
-        refused = self._one_vehicle(key, goal_key(self.cfg.fleet.name, self.id))
+    def _serve_goal(self, key: str, payload: bytes, requester: str = "") -> bytes:
+        refused = self._one_vehicle(key, goal_key(self.cfg.fleet.name, self.id), requester)
         if refused is not None:
             return refused
         reply, changed = self.goals.request(payload)
@@ -231,11 +313,24 @@ class Service:
             self._goal_changed()
         return reply.encode()
 
-    def _serve_cmd(self, key: str, payload: bytes) -> bytes:
-        refused = self._one_vehicle(key, cmd_key(self.cfg.fleet.name, self.id))
+    def _serve_cmd(self, key: str, payload: bytes, requester: str = "") -> bytes:
+        refused = self._one_vehicle(key, cmd_key(self.cfg.fleet.name, self.id), requester)
         if refused is not None:
             return refused
         reply, cmd = api.command_request(payload)
+        if cmd is not None:
+            log.info("%s: %s requested by %s", self.id, cmd, requester or "an unnamed requester")
+        if cmd == "engage" and self.session.state is State.OVERRIDDEN:
+            # After a pilot's / ground station's mode change only an authenticated ground
+            # station re-engages: under fleet-tls the router lets only gcs ask at all; under
+            # insecure-loopback nobody is authenticated (docs/security.md): said and counted.
+            if self.cfg.zenoh.profile == "fleet-tls":
+                self.counters["reengage_gcs"] += 1
+            else:
+                self.counters["reengage_unauthenticated"] += 1
+                log.warning("%s: re-engage after an override asked by %s over the %s profile: "
+                            "the requester is not authenticated", self.id, requester or "?",
+                            self.cfg.zenoh.profile)  # fmt: skip
         if cmd == "reset_stats":
             self.loop.latency_us.clear()
         elif cmd is not None:
@@ -287,6 +382,7 @@ class Service:
             ),
             latency_us=list(lp.latency_us),
             counters=dict(counters),
+            goal_source=self.goal_source,
         )
 
     def _own_flags(self) -> set[str]:
@@ -295,6 +391,8 @@ class Service:
             out.add("setpoint_clamped")  # the latest setpoint sent was clamped by the envelope
         if self.fault is not None:
             out.add("internal_error")
+        if self.goal_source == "resumed":
+            out.add("goal_resumed")
         out |= set(getattr(self.link, "flags", ()))  # link alarms: second_autopilot
         out |= {f"neighbour_{f}" for f in self.loop.table.flags}  # neighbour_table_full
         return out
@@ -324,15 +422,16 @@ class Service:
             t.sample_s,
             mask,
             self.cfg.position_gate_bounds(),
+            frame=self.session.frame,
         )
         self.loop.goal_m = self.goals.goal_m
         if self.bus is not None:
             f = self.cfg.fleet.name
             self.bus.subscribe(state_wildcard(f), self.loop.on_state, polled=True)
             self.bus.subscribe(goal_wildcard(f), self.goals.on_announcement)
-            self.bus.serve(goal_key(f, self.id), self._serve_goal)
+            self.bus.serve_requests(goal_key(f, self.id), self._serve_goal)
             self.bus.serve(status_key(f, self.id), self._serve_status)
-            self.bus.serve(cmd_key(f, self.id), self._serve_cmd)
+            self.bus.serve_requests(cmd_key(f, self.id), self._serve_cmd)
             self._announce_goal()
         self.session.setup_done()
 
@@ -345,7 +444,7 @@ class Service:
             self.loop.brake_requested = False
             self.session.engage()
         elif cmd == "hold":
-            self.session.hold()
+            self._hold()
         elif cmd == "arm_takeoff":
             if self._arm_takeoff():
                 self.session.engage()
@@ -384,7 +483,7 @@ class Service:
                 if why is not None:
                     self.loop.hold_request = None
                     log.error("%s: %s: handing the vehicle to hold", self.id, why)
-                    s.hold()
+                    self._hold()
                 if self.bus is not None and self.clock() - s.health.last_sample_s > IDLE_POLL_S:
                     self.bus.poll()  # no ticks polling: keep the neighbour table current
                 s.check_health()
@@ -402,7 +501,8 @@ class Service:
     def shutdown(self) -> None:
         try:
             if self.streamer.streaming:
-                self.hold_confirmed = self.session.hold()
+                self.hold_confirmed = self._hold()
+            self._leave()
         finally:
             self.streamer.pause()
             self.streamer.stop()

@@ -12,7 +12,8 @@ tests/test_service_ingest.py holds the two to the same output bit for bit. The r
     lost (hold_s < age <= forget_s): near if |r - p_last| - age x v_max <= R_c
     forgotten: age > forget_s
 
-Rows are (north, east, vn, ve, stamp_s, received_at, seq). Returns (keep, p, v, lost_near,
+Rows are (north, east, vn, ve, stamp_s, received_at, seq, held); a held row (KIND_HELD,
+"Leaving the fleet") has age 0. Returns (keep, p, v, lost_near,
 forget, nearest, nearest_m, n_stale, max_age_s): keep / lost_near / forget are row indices in
 order, p and v the kept bodies' (K, 2) position and velocity, nearest the live body nearest
 after the staleness pull (-1 if none) and its distance.
@@ -54,6 +55,8 @@ def classify(
     max_age = -math.inf
     for i in range(n):
         age = max(max(now_s - raw[i, 4], now_s - raw[i, 5]), 0.0)
+        if raw.shape[1] > 7 and raw[i, 7] > 0.0:
+            age = 0.0  # held (KIND_HELD): stationary where it said, its silence explained
         max_age = max(max_age, age)
         if age > forget_s:
             forget[nf] = i
@@ -107,6 +110,8 @@ def classify_numpy(
 ) -> Classified:
     """The reference: ``classify`` in numpy (what ``snapshot`` computed before)."""
     age = np.maximum(np.maximum(now_s - raw[:, 4], now_s - raw[:, 5]), 0.0)
+    if raw.shape[1] > 7:
+        age[raw[:, 7] > 0.0] = 0.0  # held: stationary where it said
     live = age <= hold_s
     lost = (age > hold_s) & (age <= forget_s)
     d_last = np.hypot(sx - raw[:, 0], sy - raw[:, 1])

@@ -47,7 +47,7 @@ class VehicleOptions:
     ``origin``: PX4 GPS_GLOBAL_ORIGIN ``firmware`` (sent once when the EKF origin is set, then
     only on request, as PX4 does) or ``stream`` (the old 1 Hz / 0.1 Hz stream of fts-sim).
     ``frame``: LOCAL_NED as the firmware computes it (``firmware``: PX4's azimuthal equidistant
-    map projection on R = 6371000 m, ArduPilot's spherical ``Location`` on R = 6378137 m) or
+    map projection on R = 6371000 m, ArduPilot's spherical ``Location`` on R = 6378100 m) or
     ``wgs84`` (the WGS-84 tangent plane at home, ``guidance.geo``: fts-sim before issue 13).
     """
 

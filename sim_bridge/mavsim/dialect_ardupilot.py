@@ -76,10 +76,11 @@ DATA_STREAMS: dict[int, tuple[str, ...]] = {
 }
 
 
-# ArduPilot's Location (libraries/AP_Common/Location.cpp): a spherical earth, R = 6378137 m;
+# ArduPilot's Location (libraries/AP_Common/Location.cpp): a spherical earth, R = 6378100 m
+# (AP_Math/definitions.h RADIUS_OF_EARTH, the R behind LATLON_TO_M; not WGS-84's 6378137);
 # LOCATION_SCALING_FACTOR = 0.011131884502145034 m per 1e-7 deg, longitude scaled by
 # cos(latitude) at the midpoint of the offset (offset_latlng).
-AP_RADIUS_M = 6378137.0
+AP_RADIUS_M = 6378100.0
 
 
 def ap_offset(home: GeoPoint, n: float, e: float) -> tuple[float, float]:
