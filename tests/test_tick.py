@@ -112,3 +112,31 @@ def test_masked_slots_draw_nothing() -> None:
         before[0, 2], after[0, 2]
     )
     assert not p[0, 1].any() and not v[0, 1].any()
+
+
+def test_bench_suites_merge_into_one_json_object(tmp_path: Path) -> None:
+    """fts-bench: each suite's dict merged into one object, written with --json-file too; a
+    suite repeating a key is refused (the service's suite adds its keys the same way)."""
+    import json
+
+    import tools.bench as tb
+
+    tb.SUITES["a_"] = "tests.test_tick:_suite_a"
+    tb.SUITES["b_"] = "tests.test_tick:_suite_b"
+    try:
+        out = tmp_path / "bench.json"
+        assert tb.main(["a_", "--json-file", str(out)]) == 0
+        got = json.loads(out.read_text())
+        assert got["x_key"] == {"48": 1.0} and "machine" in got
+        with pytest.raises(SystemExit, match="repeats keys"):
+            tb.main(["a_", "b_"])
+    finally:
+        del tb.SUITES["a_"], tb.SUITES["b_"]
+
+
+def _suite_a(quick: bool) -> dict[str, object]:
+    return {"x_key": {"48": 1.0}}
+
+
+def _suite_b(quick: bool) -> dict[str, object]:
+    return {"x_key": 2.0}
