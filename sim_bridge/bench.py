@@ -202,6 +202,6 @@ def run_scenario_suite(quick: bool = False) -> dict[str, Any]:
         if quick:
             cmd += ["--set", "duration_s=60"]
         t0 = time.perf_counter()
-        subprocess.run(cmd, check=True, capture_output=True, timeout=600)
+        subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=PAPER5.parents[2])
         out["paper5_command_wall_s"] = round(time.perf_counter() - t0, 3)
     return out

@@ -140,3 +140,25 @@ def _suite_a(quick: bool) -> dict[str, object]:
 
 def _suite_b(quick: bool) -> dict[str, object]:
     return {"x_key": 2.0}
+
+
+def test_compiled_grows_its_neighbour_slots() -> None:
+    """Ten agents on a ring of 50 m: each senses nine, more than the compiled tick's first
+    buffers hold (8 slots), so it grows them mid-run; still the reference's trajectories."""
+    from sim_bridge.scenario import AgentSpec, Scenario
+
+    ang = 2 * np.pi * np.arange(10) / 10
+    agents = tuple(
+        AgentSpec(
+            f"a{i}",
+            (50.0 * float(np.cos(a)), 50.0 * float(np.sin(a))),
+            (400.0 * float(np.cos(a)), 400.0 * float(np.sin(a))),
+        )
+        for i, a in enumerate(ang)
+    )
+    sc = Scenario("ring", 8.0, agents)
+    ref = run_scenario(sc, engine="reference", check=False)
+    com = run_scenario(sc, engine="compiled", check=False)
+    for f in FIELDS:
+        np.testing.assert_array_equal(getattr(ref.trajectory, f), getattr(com.trajectory, f), f)
+    assert ref.min_sep_aa_m == com.min_sep_aa_m < 40.0
