@@ -190,11 +190,13 @@ def run_scenario_suite(quick: bool = False) -> dict[str, Any]:
         walls.append(res.wall_time_s)
     assert res is not None
     wall = float(np.median(walls))
+    sep = min(res.min_sep_aa_m, res.min_sep_ab_m)
     out: dict[str, Any] = {
         "scenario5_wall_s": round(wall, 3),
         "scenario5_sim_s": round(res.sim_time_s, 1),
         "scenario5_agent_steps_per_s": round(res.agent_steps / wall),
-        "scenario5_min_separation_m": round(min(res.min_sep_aa_m, res.min_sep_ab_m), 3),
+        # None: no pair came within R_c (JSON has no inf)
+        "scenario5_min_separation_m": round(sep, 3) if math.isfinite(sep) else None,
     }
     with tempfile.TemporaryDirectory(prefix="fts-bench-") as tmp:
         cmd = [sys.executable, "-m", "sim_bridge.cli", "run", str(PAPER5), "--out", tmp,

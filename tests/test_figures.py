@@ -134,6 +134,18 @@ def test_default_out_dir_is_the_run_dir_and_no_gif(tmp_path: Path) -> None:
     assert not (run / GIF_NAME).exists()
 
 
+def test_parallel_drawing_writes_the_same_set(tmp_path: Path) -> None:
+    """A process pool draws what was asked, no more: PNGs and GIF each skippable."""
+    run = make_run(tmp_path / "run")
+    paths = write_figures(run, tmp_path / "par", workers=2, max_frames=4)
+    assert [p.name for p in paths] == [*PNG_NAMES, GIF_NAME]
+    assert all(p.is_file() and p.stat().st_size > 0 for p in paths)
+    only_gif = write_figures(run, tmp_path / "gif", pngs=False, workers=2, max_frames=4)
+    assert [p.name for p in only_gif] == [GIF_NAME]
+    assert write_figures(run, tmp_path / "none", pngs=False, gif=False, workers=2) == []
+    assert not list((tmp_path / "gif").glob("*.png"))
+
+
 @pytest.mark.parametrize(
     "kw",
     [
