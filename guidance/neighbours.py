@@ -75,7 +75,7 @@ def build_cells(
     return finite, bad, minx, miny, cell, nx, ny, reach, start, members
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # inlined: no per-call array refcounting
 def query_cells(
     pos: F64,
     q: int,

@@ -139,7 +139,7 @@ def walk_update(
     return clip_disc(cx + sd * gx, cy + sd * gy, bound)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # inlined: no per-call array refcounting
 def sensing_error(
     model: int, seed: int, stream: int, tick: int, observer: int, target: int, bound: float,
     walk_state: F64, walk_step: float,
