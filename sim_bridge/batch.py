@@ -9,6 +9,10 @@ then all states advance.
 
 Ground truth is the referee: separations are measured on the true positions at every plant step
 (for every pair that was within R_c at the tick), never on estimates.
+
+Two engines (docs/batch.md): ``compiled`` (default, ``sim_bridge.tick``: the ticks of about a
+simulated second in one numba call) and ``reference`` (``_run_reference``, this module's
+readable loop); the same set-up (``_setup``) and the same trajectories for a seed.
 """
 
 from __future__ import annotations
@@ -419,10 +423,9 @@ def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunO
         for key in _REC_KEYS:
             parts[key].append(rec[key][:n_rec])
         t = k * dt
-        if progress is not None:
-            while t >= next_progress:  # the reference path's calls, one per simulated second
-                next_progress += 1.0
+        if progress is not None and t >= next_progress:  # about once per simulated second
             progress(t)
+            next_progress = math.floor(t) + 1.0
         if stopped:
             break
         k0 = k1
