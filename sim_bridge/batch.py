@@ -10,8 +10,8 @@ then all states advance.
 Ground truth is the referee: separations are measured on the true positions at every plant step
 (for every pair that was within R_c at the tick), never on estimates.
 
-Two engines (docs/batch.md): ``compiled`` (default, ``sim_bridge.tick``: the ticks of about a
-simulated second in one numba call) and ``reference`` (``_run_reference``, this module's
+Two engines (docs/batch.md): ``compiled`` (default, ``sim_bridge.tick``: ~2e5 agent-steps of
+ticks, at most 10 simulated seconds, per numba call) and ``reference`` (``_run_reference``, this module's
 readable loop); the same set-up (``_setup``) and the same trajectories for a seed.
 """
 
@@ -191,7 +191,8 @@ def run_scenario(
     record_every_s: float | None = None,
     check: bool = True,
 ) -> RunResult:
-    """Run ``sc``; ``progress(sim_time_s)`` is called about once per simulated second.
+    """Run ``sc``; ``progress(sim_time_s)`` is called about once per simulated second
+    (``reference``) or once per compiled chunk (at most 10 simulated seconds).
 
     ``engine``: ``compiled`` (``sim_bridge.tick``: the ticks between progress points in one
     numba call) or ``reference`` (this module's readable Python/NumPy loop); both give the same
@@ -346,7 +347,7 @@ def _run_reference(su: _Setup, progress: Callable[[float], None] | None) -> _Run
 
 
 def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunOut:
-    """``sim_bridge.tick.run_chunk`` over chunks of about one simulated second."""
+    """``sim_bridge.tick.run_chunk`` over chunks of ~2e5 agent-steps (at most 10 s simulated)."""
     sc, law, p = su.sc, su.law, su.sc.law
     n, m, goals = su.n, su.m, su.goals
     dt, sub, h, ticks, rec_every = su.dt, su.sub, su.h, su.ticks, su.rec_every
@@ -378,7 +379,10 @@ def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunO
     ip[tick.IP_STOP] = int(sc.stop_when_reached)
     walk_p, walk_v = su.sens.walk_state()
     truth = np.array([math.inf, math.inf, math.inf])
-    chunk = max(rec_every, rec_every * round(p.control_rate_hz / rec_every))  # ~1 s of ticks
+    # ticks per call: ~2e5 agent-steps (a fraction of a second of wall time, so progress and
+    # Ctrl-C stay prompt), at most 10 simulated seconds; whole records
+    per_call = min(2e5 / n, 10.0 * p.control_rate_hz)
+    chunk = max(rec_every, rec_every * round(per_call / rec_every))
     parts: dict[str, list[F64]] = {key: [] for key in _REC_KEYS}
     k0 = 0
     k = 0
@@ -423,7 +427,7 @@ def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunO
         for key in _REC_KEYS:
             parts[key].append(rec[key][:n_rec])
         t = k * dt
-        if progress is not None and t >= next_progress:  # about once per simulated second
+        if progress is not None and t >= next_progress:  # after each chunk
             progress(t)
             next_progress = math.floor(t) + 1.0
         if stopped:

@@ -1,5 +1,5 @@
 """The batch simulator's compiled tick (issue 14): controller ticks and plant substeps between
-two progress points run in one numba call over preallocated arrays, with no Python per tick.
+two progress points (recorded samples written as they fall) run in one numba call over preallocated arrays, with no Python per tick.
 
 Per control tick k (t = k dt), in the order of the reference path (``sim_bridge.batch``,
 ``engine="reference"``), with the same arithmetic so the two give the same trajectories:
