@@ -112,3 +112,53 @@ def test_masked_slots_draw_nothing() -> None:
         before[0, 2], after[0, 2]
     )
     assert not p[0, 1].any() and not v[0, 1].any()
+
+
+def test_bench_suites_merge_into_one_json_object(tmp_path: Path) -> None:
+    """fts-bench: each suite's dict merged into one object, written with --json-file too; a
+    suite repeating a key is refused (the service's suite adds its keys the same way)."""
+    import json
+
+    import tools.bench as tb
+
+    tb.SUITES["a_"] = "tests.test_tick:_suite_a"
+    tb.SUITES["b_"] = "tests.test_tick:_suite_b"
+    try:
+        out = tmp_path / "bench.json"
+        assert tb.main(["a_", "--json-file", str(out)]) == 0
+        got = json.loads(out.read_text())
+        assert got["x_key"] == {"48": 1.0} and "machine" in got
+        with pytest.raises(SystemExit, match="repeats keys"):
+            tb.main(["a_", "b_"])
+    finally:
+        del tb.SUITES["a_"], tb.SUITES["b_"]
+
+
+def _suite_a(quick: bool) -> dict[str, object]:
+    return {"x_key": {"48": 1.0}}
+
+
+def _suite_b(quick: bool) -> dict[str, object]:
+    return {"x_key": 2.0}
+
+
+def test_compiled_grows_its_neighbour_slots() -> None:
+    """Ten agents on a ring of 50 m: each senses nine, more than the compiled tick's first
+    buffers hold (8 slots), so it grows them mid-run; still the reference's trajectories."""
+    from sim_bridge.scenario import AgentSpec, Scenario
+
+    ang = 2 * np.pi * np.arange(10) / 10
+    agents = tuple(
+        AgentSpec(
+            f"a{i}",
+            (50.0 * float(np.cos(a)), 50.0 * float(np.sin(a))),
+            (400.0 * float(np.cos(a)), 400.0 * float(np.sin(a))),
+        )
+        for i, a in enumerate(ang)
+    )
+    sc = Scenario("ring", 8.0, agents)
+    ref = run_scenario(sc, engine="reference", check=False)
+    com = run_scenario(sc, engine="compiled", check=False)
+    for f in FIELDS:
+        np.testing.assert_array_equal(getattr(ref.trajectory, f), getattr(com.trajectory, f), f)
+    assert ref.min_sep_aa_m == com.min_sep_aa_m < 40.0
