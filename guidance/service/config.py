@@ -29,6 +29,7 @@ from ..params import LawParams
 from ..sensing import SENSING_MODELS
 from ..wire import WireError, check_chunk
 from ..zenoh_session import RESERVED_IDENTITIES, ZenohConfig
+from .airframe import AirframeOptions
 from .controller import PositionGate
 from .envelope import Limits
 from .neighbours import Gates
@@ -235,6 +236,7 @@ class ServiceConfig:
     mavlink: MavlinkOptions = field(default_factory=MavlinkOptions)
     position_gate: PositionGateOptions = field(default_factory=PositionGateOptions)
     failsafe: Failsafe = field(default_factory=Failsafe)
+    airframe: AirframeOptions = field(default_factory=AirframeOptions)
     law: LawParams = field(default_factory=LawParams)
 
     def vehicle(self, vehicle_id: str) -> VehicleConfig:
@@ -330,6 +332,13 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     "neighbours.max_speed_mps": (0.0, 1000.0, True),
     "neighbours.latency_s": (0.0, 10.0, True),
     "failsafe.param_s": (0.0, 60.0, True),
+    "airframe.param_s": (0.0, 60.0, False),
+    "airframe.accel_fraction": (0.0, 1.0, True),
+    "airframe.approach_fraction": (0.0, 1.0, False),
+    "airframe.velocity_gain_per_s": (0.0, 1000.0, False),
+    "airframe.velocity_bound_mps": (0.0, 100.0, False),
+    "airframe.position_bound_fraction": (0.0, 1.0, False),
+    "airframe.jerk_mps3": (0.0, 1000.0, False),
     "position_gate.speed_margin_mps": (0.0, 100.0, False),
     "position_gate.slack_m": (0.0, 1e4, False),
     "position_gate.unreliable_s": (0.0, 60.0, True),

@@ -6,6 +6,22 @@ sample bookkeeping (dt from the samples' own ``time_boot_ms``, duplicates, gaps)
 change (fleet = local + origin offset; velocities and accelerations are the same vectors in both
 flat-earth frames), the altitude hold and the brake. No I/O, threads or clocks.
 
+Real velocity loops (issue 13; docs/decisions.md R1-R5): ``Shaping`` holds the service-side
+measures; all default off, so a ``Controller`` without one is the paper's observer and law.
+With LOCAL_POSITION_NED's measured velocity v_m (``PositionSample.vn_mps``, ``ve_mps``):
+
+- R2 arrival braking: the law sees a goal moved toward r_hat along the same ray, so that its
+  own nominal speed (eq. 14a) never exceeds sqrt(2 a_b |r_hat - r_g|), a braking profile the
+  autopilot can follow (a_b = ``approach_mps2``);
+- R3 velocity bound: after each observer step, u_hat is kept within ``velocity_bound_mps`` of
+  u_m = v_m - w_av (the observer's own u_hat otherwise: eq. 18b unchanged inside the bound);
+- R4 position bound: r_hat is kept within ``position_bound_m`` of y;
+- R5 engage from the measured state: while waiting to engage (``priming()``) u_hat = u_m and the
+  setpoint is v_m (velocity only), so the mode switch finds the vehicle's own velocity; the
+  observer (re)starts with u_hat(0) = u_m (Thm 4 starts from 0); on engage the acceleration
+  setpoint ramps from the measured acceleration to the law's at ``jerk_mps3`` (released once
+  it meets it, or at once when a brake or the safety filter acts).
+
 Brake: the law's own D8 brake (u_hat_id = -w_av, eq. 27 tracking it), reached by handing it one
 non-finite neighbour slot, so the velocity setpoint u_hat + w_av ramps down within accel_max and
 stays continuous. Inactive (before engage, after a pilot override): the observer tracks with
@@ -23,7 +39,15 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ..law import FLAG_BRAKE, ControlMemory, Law, Neighbours
+from ..law import (
+    FLAG_BRAKE,
+    FLAG_SAFETY_BRAKE,
+    FLAG_SAFETY_INFEASIBLE,
+    FLAG_SAFETY_PROJECT,
+    ControlMemory,
+    Law,
+    Neighbours,
+)
 from ..mapping import setpoint_from_state
 from ..observer import ObserverState
 from .link import BRAKE, TYPE_MASK_VEL_ACCEL, TYPE_MASK_VEL_ONLY, LocalSetpoint, PositionSample
@@ -33,6 +57,12 @@ F64 = NDArray[np.float64]
 FLAG_SERVICE_BRAKE = 1 << 16  # service-level brake (lost neighbour nearby, request)
 FLAG_INACTIVE = 1 << 17  # not commanding (before engage / after override)
 FLAG_RESTARTED = 1 << 18  # observer (re)started at this sample
+FLAG_APPROACH = 1 << 19  # R2: the arrival braking profile lowered the nominal speed
+FLAG_VEL_BOUND = 1 << 20  # R3: u_hat pulled to within velocity_bound_mps of the measured
+FLAG_POS_BOUND = 1 << 21  # R4: r_hat pulled to within position_bound_m of y
+FLAG_RAMP = 1 << 22  # R5: the acceleration setpoint is ramping in after engage
+_NO_RAMP = FLAG_BRAKE | FLAG_SAFETY_BRAKE | FLAG_SAFETY_PROJECT | FLAG_SAFETY_INFEASIBLE
+ACCEL_TAU_S = 0.2  # low-pass of the measured acceleration (differenced measured velocity)
 
 _BRAKE_NEIGHBOURS = Neighbours(
     np.full((1, 1, 2), math.nan), np.full((1, 1, 2), math.nan), np.ones((1, 1), dtype=bool)
@@ -70,6 +100,27 @@ class PositionGate:
     unreliable_s: float = math.inf
 
 
+@dataclass(frozen=True)
+class Shaping:
+    """The service-side measures for a real velocity loop (R2-R5); each 0 / inf is off.
+    ``guidance.service.airframe.shaping`` builds them from the autopilot's parameters."""
+
+    approach_mps2: float = 0.0  # R2: arrival braking budget [m/s^2]; 0: off
+    velocity_bound_mps: float = 0.0  # R3: |u_hat - u_measured| bound [m/s]; 0: off
+    velocity_gain_per_s: float = 0.0  # R3: u_hat' += L (u_measured - u_hat); 0: off
+    step_mps2: float = 0.0  # R3: the velocity setpoint's step bound / dt; 0: law.accel_max
+    position_bound_m: float = 0.0  # R4: |y - r_hat| bound [m]; 0: off
+    jerk_mps3: float = 0.0  # R5: acceleration setpoint ramp at engage [m/s^3]; 0: no ramp
+    use_velocity: bool = False  # R3/R5: use the measured velocity, when the samples carry it
+
+
+def _clip(x: float, y: float, limit: float) -> tuple[float, float, bool]:
+    n = math.hypot(x, y)
+    if n > limit:
+        return x * limit / n, y * limit / n, True
+    return x, y, False
+
+
 def _t2(a: F64) -> tuple[float, float]:
     return float(a[0]), float(a[1])
 
@@ -88,6 +139,8 @@ class Controller:
         gap_s: float = 0.5,
         type_mask: int = TYPE_MASK_VEL_ACCEL,
         gate: PositionGate | None = None,
+        shaping: Shaping | None = None,
+        priming: Callable[[], bool] | None = None,
     ) -> None:
         self.law = law
         self.goal_m = goal_m
@@ -105,6 +158,13 @@ class Controller:
         self._last_ne: tuple[float, float] | None = None  # last accepted sample (local frame)
         self._reject_since_ms: int | None = None  # first of the current run of rejections
         self.unreliable = False  # rejections persisted longer than gate.unreliable_s
+        self.shaping = shaping if shaping is not None else Shaping()
+        # R5: True while waiting to engage (the setpoint then follows the measured velocity)
+        self.priming = priming if priming is not None else (lambda: False)
+        self._v_meas: tuple[float, float] | None = None  # last measured velocity, fleet frame
+        self._a_meas = (0.0, 0.0)  # low-passed measured acceleration [m/s^2]
+        self._a_prev = (0.0, 0.0)  # acceleration commanded at the previous tick
+        self._ramping = True  # R5: ramp the acceleration in at the next engage
 
     def to_fleet(self, s: PositionSample) -> tuple[float, float, float]:
         on, oe, od = self.offset_ned_m
@@ -159,6 +219,107 @@ class Controller:
             self.unreliable = True
         return False
 
+    def _measured_velocity(self, s: PositionSample, dt: float) -> tuple[float, float] | None:
+        """The sample's measured velocity (fleet = local axes), None without one; keeps the
+        low-passed measured acceleration (difference of the velocities, ACCEL_TAU_S)."""
+        if not (self.shaping.use_velocity and math.isfinite(s.vn_mps) and math.isfinite(s.ve_mps)):
+            self._v_meas = None
+            return None
+        v = (s.vn_mps, s.ve_mps)
+        prev, self._v_meas = self._v_meas, v
+        if prev is None or dt <= 0.0:
+            self._a_meas = (0.0, 0.0)
+        else:
+            k = dt / (ACCEL_TAU_S + dt)
+            ax, ay = self._a_meas
+            self._a_meas = (
+                ax + k * ((v[0] - prev[0]) / dt - ax),
+                ay + k * ((v[1] - prev[1]) / dt - ay),
+            )
+        return v
+
+    def _bounded(
+        self,
+        ob: ObserverState,
+        y: F64,
+        u_m: F64 | None,
+        vel_bound: float | None,
+        dt: float,
+        u_prev: F64 | None,
+    ) -> tuple[ObserverState, int]:
+        """R3 / R4: u_hat corrected toward u_m (gain L; the correction's own step within what
+        accel_max x dt leaves after the observer's step, so the velocity setpoint never steps
+        for it), then within the velocity bound of u_m (the guard; ``vel_bound`` overrides it:
+        0 pins u_hat to u_m while priming); r_hat within the position bound of y."""
+        sh, flags = self.shaping, 0
+        r, u, e = ob.r_hat_m, ob.u_hat_mps, ob.e_m
+        bound = sh.velocity_bound_mps if vel_bound is None else vel_bound
+        if u_m is not None and sh.velocity_gain_per_s > 0.0 and vel_bound is None and dt > 0.0:
+            k = min(sh.velocity_gain_per_s * dt, 1.0)
+            cx, cy = k * (u_m[0, 0] - u[0, 0]), k * (u_m[0, 1] - u[0, 1])
+            if u_prev is not None:
+                step = math.hypot(u[0, 0] - u_prev[0, 0], u[0, 1] - u_prev[0, 1])
+                limit = self.shaping.step_mps2 or self.law.params.accel_max
+                cx, cy, _ = _clip(cx, cy, max(0.0, limit * dt - step))
+            u = np.array([[u[0, 0] + cx, u[0, 1] + cy]])
+        if u_m is not None and (bound > 0.0 or vel_bound is not None):
+            dx, dy, hit = _clip(u[0, 0] - u_m[0, 0], u[0, 1] - u_m[0, 1], bound)
+            if hit:
+                u = np.array([[u_m[0, 0] + dx, u_m[0, 1] + dy]])
+                if vel_bound is None:
+                    flags |= FLAG_VEL_BOUND
+                    self.counters["velocity_bound"] += 1
+        if sh.position_bound_m > 0.0 and math.isfinite(e[0, 0]) and math.isfinite(e[0, 1]):
+            ex, ey, hit = _clip(e[0, 0], e[0, 1], sh.position_bound_m)
+            if hit:
+                e = np.array([[ex, ey]])
+                r = y - e
+                flags |= FLAG_POS_BOUND
+                self.counters["position_bound"] += 1
+        if flags or u is not ob.u_hat_mps:
+            ob = ObserverState(r, u, e, ob.a_mps2)
+        return ob, flags
+
+    def _approach_goal(self, r_hat: F64) -> tuple[F64, int]:
+        """R2: the goal the law sees, ``(1, 2)``. The law's nominal speed u_ic(D) (eq. 14a) at
+        the distance D to the real goal is capped at v_b = sqrt(2 a_b D): the goal is moved
+        along the same ray to the distance u_ic^-1(v_b) < D. Direction (eq. 3) unchanged."""
+        g = np.array([self.goal_m], dtype=np.float64)
+        a_b = self.shaping.approach_mps2
+        dx, dy = g[0, 0] - r_hat[0], g[0, 1] - r_hat[1]
+        dist = math.hypot(dx, dy)
+        if not (a_b > 0.0 and math.isfinite(dist) and dist > self.law.params.goal_eps):
+            return g, 0
+        p, dv = self.law.params, self.law.derived
+        v_b = math.sqrt(2.0 * a_b * dist)
+        if dist > dv.R_1:
+            u_ic = p.k_1 * math.tanh(dist)
+        else:
+            u_ic = dv.k_2 * dist**p.alpha_r
+        if v_b >= u_ic:
+            return g, 0
+        if v_b > p.k_1 * math.tanh(dv.R_1):  # invert eq. (14a) on its branch
+            d_v = math.atanh(v_b / p.k_1)
+        else:
+            d_v = (v_b / dv.k_2) ** (1.0 / p.alpha_r)
+        d_v = min(d_v, dist)
+        f = d_v / dist
+        return np.array([[r_hat[0] + f * dx, r_hat[1] + f * dy]]), FLAG_APPROACH
+
+    def _ramp(self, a: F64, flags: int, dt: float) -> tuple[F64, int]:
+        """R5: after engage the acceleration setpoint moves from the previous one (the measured
+        acceleration) toward the law's at jerk_mps3 x dt per tick, until it meets it."""
+        j = self.shaping.jerk_mps3
+        if not self._ramping or j <= 0.0 or (flags & _NO_RAMP) or (flags & FLAG_SERVICE_BRAKE):
+            self._ramping = False
+            return a, 0
+        px, py = self._a_prev
+        dx, dy, hit = _clip(float(a[0, 0]) - px, float(a[0, 1]) - py, j * dt)
+        if not hit:
+            self._ramping = False
+            return a, 0
+        return np.array([[px + dx, py + dy]]), FLAG_RAMP
+
     def tick(
         self,
         s: PositionSample,
@@ -175,20 +336,31 @@ class Controller:
         self._last_ne = (s.north_m, s.east_m)
         n, e, d = self.to_fleet(s)
         y = np.array([[n, e]])
+        w = self.law.params.w_av_vec
+        v_m = self._measured_velocity(s, dt)
+        u_m = None if v_m is None else np.array([[v_m[0] - w[0], v_m[1] - w[1]]])
+        priming = not active and v_m is not None and self.priming()
         flags = 0
+        u_prev = None if self.observer is None else self.observer.u_hat_mps
         if dt == 0.0 or self.observer is None:
-            self.observer = ObserverState.start(y)  # Thm 4: r_hat(0) = y(0), u_hat(0) = 0
+            # Thm 4: r_hat(0) = y(0), u_hat(0) = 0; R5: u_hat(0) = the measured velocity
+            self.observer = ObserverState.start(y, u_m)
             self.memory = ControlMemory.initial(1)
+            self._ramping = True
+            self._a_prev = self._a_meas
             flags |= FLAG_RESTARTED
             dt = 0.0
         else:
             self.observer = self.observer.advance(self.law, y, dt)
-        ob = self.observer
+        ob, f_bound = self._bounded(self.observer, y, u_m, 0.0 if priming else None, dt, u_prev)
+        flags |= f_bound
+        self.observer = ob
         self.counters["ticks"] += 1
         neighbours, lost_near = neighbours_at(_t2(ob.r_hat_m[0]))
         brake = brake or lost_near
         nb = _BRAKE_NEIGHBOURS if (brake and active) else neighbours
-        goal = np.array([self.goal_m], dtype=np.float64)
+        goal, f_app = self._approach_goal(ob.r_hat_m[0])
+        flags |= f_app
         out, mem = self.law(ob.r_hat_m, ob.u_hat_mps, ob.e_m, goal, nb, dt, self.memory)
         self.memory = mem
         flags |= int(out.flags[0])
@@ -198,8 +370,14 @@ class Controller:
         if not active:
             a = np.zeros((1, 2))
             flags |= FLAG_INACTIVE
+            self._ramping = True
+            self._a_prev = self._a_meas
+        else:
+            a, f_ramp = self._ramp(a, flags, dt)
+            flags |= f_ramp
+            self._a_prev = (float(a[0, 0]), float(a[0, 1]))
         self.observer = ob.with_command(a)
-        v_sp, a_sp = setpoint_from_state(ob.u_hat_mps, a, self.law.params.w_av_vec)
+        v_sp, a_sp = setpoint_from_state(ob.u_hat_mps, a, w)
         vz = self.vertical_mps(s.down_m)
         if active:
             sp = LocalSetpoint(
@@ -207,6 +385,9 @@ class Controller:
                 (float(a_sp[0, 0]), float(a_sp[0, 1]), 0.0),
                 self.type_mask,
             )
+        elif priming and v_m is not None:
+            # R5: the vehicle's own velocity, so the switch to OFFBOARD / GUIDED is no step
+            sp = LocalSetpoint((v_m[0], v_m[1], vz), (0.0, 0.0, 0.0), TYPE_MASK_VEL_ONLY)
         else:
             # velocity only: the firmware's velocity loop holds it (see link.BRAKE)
             sp = LocalSetpoint((0.0, 0.0, vz), (0.0, 0.0, 0.0), TYPE_MASK_VEL_ONLY)
@@ -214,7 +395,6 @@ class Controller:
             self.counters["nonfinite_setpoint"] += 1
             sp = BRAKE
             flags |= FLAG_BRAKE
-        w = self.law.params.w_av_vec
         u_hat = _t2(ob.u_hat_mps[0])
         return TickResult(
             t_s=s.time_boot_ms / 1000.0,

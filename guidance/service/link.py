@@ -69,13 +69,17 @@ class LinkError(GuidanceError, ConnectionError):
 
 @dataclass(frozen=True)
 class PositionSample:
-    """LOCAL_POSITION_NED: the vehicle's own local frame [m], its boot time [ms]."""
+    """LOCAL_POSITION_NED: the vehicle's own local frame [m], its boot time [ms], and the
+    autopilot's velocity estimate [m/s] (NaN: not given; controller.py R3/R5 use it)."""
 
     time_boot_ms: int
     north_m: float
     east_m: float
     down_m: float
     rx_t: float = 0.0  # time.perf_counter() when its bytes arrived (latency accounting)
+    vn_mps: float = math.nan
+    ve_mps: float = math.nan
+    vd_mps: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -503,8 +507,9 @@ class MavlinkLink:
 
     def _on_local_position(self, msg: Any) -> Event | None:
         return PositionSample(
-            int(msg.time_boot_ms), float(msg.x), float(msg.y), float(msg.z), self.rx_t
-        )
+            int(msg.time_boot_ms), float(msg.x), float(msg.y), float(msg.z), self.rx_t,
+            float(msg.vx), float(msg.vy), float(msg.vz),
+        )  # fmt: skip
 
     def _on_origin(self, msg: Any) -> Event | None:
         return Origin(

@@ -28,9 +28,11 @@ from ..exitcodes import ExitCode
 from ..law import Law, flag_names, make_law, warm_up
 from ..wire import cmd_key, goal_key, goal_wildcard, state_wildcard, status_key
 from . import api
+from .airframe import AirframeLimits, describe, limit_law, read_limits
+from .airframe import shaping as airframe_shaping
 from .bus import Bus
 from .config import ServiceConfig
-from .controller import Controller
+from .controller import Controller, Shaping
 from .link import (
     BRAKE,
     CommandAck,
@@ -311,6 +313,7 @@ class Service:
             raise SetupError(
                 f"{self.link.url}: no LOCAL_POSITION_NED within {t.first_sample_s:g} s"
             )
+        shaping = self._airframe()
         self.loop.controller = Controller(
             self.law,
             self.goals.goal_m,
@@ -321,6 +324,8 @@ class Service:
             t.sample_s,
             mask,
             self.cfg.position_gate_bounds(),
+            shaping,
+            lambda: self.session.state in (State.WAITING_ENGAGE, State.OVERRIDDEN),
         )
         self.loop.goal_m = self.goals.goal_m
         if self.bus is not None:
@@ -332,6 +337,21 @@ class Service:
             self.bus.serve(cmd_key(f, self.id), self._serve_cmd)
             self._announce_goal()
         self.session.setup_done()
+
+    def _airframe(self) -> Shaping:
+        """The airframe's limits into the law's (airframe.py, docs/decisions.md R1-R5)."""
+        opt, s = self.cfg.airframe, self.session
+        lim = AirframeLimits(s.autopilot)
+        if opt.read_params:
+            lim = read_limits(s.autopilot, self.link.request_param, s.params, s.wait,
+                              self.clock, opt.param_s)  # fmt: skip
+        before = self.law.params
+        params = limit_law(before, lim, opt)
+        if params != before:
+            self.law = make_law(params)
+        shaping = airframe_shaping(params, lim, opt, before)
+        log.info("%s: %s", self.id, describe(before, params, lim, shaping))
+        return shaping
 
     def _arm_takeoff(self) -> bool:
         return self.session.arm_takeoff(self.loop.down_m)

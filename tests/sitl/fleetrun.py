@@ -270,6 +270,18 @@ def ctrl_c_hold(run: Run) -> dict[str, Any]:
     return out
 
 
+def check_rejoin(rj: dict[str, Any]) -> None:
+    """No setpoint step at a rejoin (issue 13, 6a; harness.rejoin_step): the first velocity
+    setpoint is the vehicle's velocity (within one tick's accel_max x dt plus 0.5 m/s between
+    the EKF's velocity and the truth's), every per-tick change after it within the configured
+    accel_max x dt (5 % for the record's rounding), and the acceleration setpoint ramps in
+    (a step to the law's acceleration was 6-11 m/s^2)."""
+    assert rj["ticks_checked"] >= 25, rj
+    assert rj["first_setpoint_error_mps"] <= LAW["accel_max"] * 0.02 + 0.5, rj
+    assert rj["max_step_over_limit"] <= 1.05, rj
+    assert rj["max_accel_step_mps2"] <= 0.25 * LAW["accel_max"], rj
+
+
 def max_heading(leg: Leg) -> float:
     return max(v["heading_drift_deg"] for v in leg.figures["vehicles"].values())
 

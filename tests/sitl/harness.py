@@ -619,11 +619,16 @@ def rejoin_step(rec_path: Path, truth: Truth, accel_max: float) -> dict[str, flo
     v_true = (tr[-1, 1:3] - tr[0, 1:3]) / max(tr[-1, 0] - tr[0, 0], 1e-3)
     v_first = np.array([rec["vsp_n_mps"][k], rec["vsp_e_mps"][k]])
     j = max(k - 1, 0)  # the last tick before engage: the step into the first command counts
-    vs = np.stack([rec["vsp_n_mps"], rec["vsp_e_mps"]], 1)[j : k + 250]
-    dt = np.diff(rec["t_s"][j : k + 250])
+    # up to 250 ticks, and only while the goal is the one engaged with: a goal change after the
+    # rejoin (the test sends the runtime goal again) is the law's own new transient
+    goal = np.stack([rec["goal_n_m"], rec["goal_e_m"]], 1)
+    changed = np.flatnonzero(np.any(goal[k:] != goal[k], axis=1))
+    end = k + min(250, int(changed[0]) if len(changed) else 250)
+    vs = np.stack([rec["vsp_n_mps"], rec["vsp_e_mps"]], 1)[j:end]
+    dt = np.diff(rec["t_s"][j:end])
     dv = np.hypot(*np.diff(vs, axis=0).T)
     ratio = dv / (accel_max * np.maximum(dt, 1e-3))
-    acc = np.stack([rec["asp_n_mps2"], rec["asp_e_mps2"]], 1)[j : k + 250]
+    acc = np.stack([rec["asp_n_mps2"], rec["asp_e_mps2"]], 1)[k:end]  # from the first command
     da = np.hypot(*np.diff(acc, axis=0).T)
     return {
         "max_accel_step_mps2": round(float(da.max()), 2) if len(da) else math.nan,
@@ -631,6 +636,7 @@ def rejoin_step(rec_path: Path, truth: Truth, accel_max: float) -> dict[str, flo
         "first_setpoint_speed_mps": round(float(np.hypot(*v_first)), 2),
         "first_setpoint_error_mps": round(float(np.hypot(*(v_first - v_true))), 2),
         "max_step_over_limit": round(float(ratio.max()), 2) if len(ratio) else math.nan,
+        "ticks_checked": len(dv),
     }
 
 

@@ -16,6 +16,7 @@ from .conftest import LAW, require
 from .fleetrun import (
     Run,
     arrivals,
+    check_rejoin,
     crossing_vehicles,
     ctrl_c_hold,
     figures,
@@ -67,9 +68,9 @@ def test_ardupilot_crossing_arrivals_within_Delta_e(run: Run) -> None:
     assert max(errs.values()) <= LAW["Delta_e"], errs
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: overshoot at arrival (1.5-2.8 m measured: the "
-                   "law brakes harder than ArduCopter's shaped velocity loop follows)")  # fmt: skip
 def test_ardupilot_crossing_no_overshoot(run: Run) -> None:
+    """docs/decisions.md R1-R3 (1.5-2.8 m before them: the law braked harder than ArduCopter's
+    WPNAV_ACCEL-shaped velocity loop follows)."""
     o = overshoots(run.leg("crossing"))
     assert max(o.values()) <= 0.5, o
 
@@ -80,10 +81,9 @@ def test_ardupilot_heading_held_through_crossing(run: Run) -> None:
     assert max_heading(run.leg("crossing")) <= 5.0, run.leg("crossing").figures
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: observer bound broken on ArduCopter: the "
-                   "observer integrates the commanded acceleration, the vehicle lags it by ~1 s; "
-                   "|y - r_hat| 7.5-16 m measured against delta_e = 3-4 m")  # fmt: skip
 def test_ardupilot_observer_within_its_bound(run: Run) -> None:
+    """docs/decisions.md R1, R3: the observer integrated the commanded acceleration the vehicle
+    lagged by ~1 s (|y - r_hat| 7.5-16 m against delta_e = 4 m before)."""
     run.leg("crossing")
     obs = figures(run, run.leg("crossing"))["observer"]
     assert all(o["max_y_minus_rhat_m"] < LAW["delta_e"] for o in obs.values()), obs
@@ -97,14 +97,12 @@ def test_ardupilot_kill9_and_restart_while_moving(run: Run) -> None:
     assert leg.figures["min_separation_m"] >= LAW["d_m"], leg.figures
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: rejoin starts from zero velocity while the "
-                   "vehicle still flies its last setpoint (GUID_TIMEOUT): 4.4-9.4 m/s steps measured")  # fmt: skip
 def test_ardupilot_rejoin_without_setpoint_step(run: Run) -> None:
+    """docs/decisions.md R5 (4.4-9.4 m/s velocity and 0 -> 6-11 m/s^2 acceleration steps
+    before: the rejoin started from zero while the vehicle still flew its last setpoint)."""
     if "rejoin" not in run.state:
         pytest.skip("the kill/restart leg did not run")
-    rj = run.state["rejoin"]
-    assert rj["first_setpoint_error_mps"] <= LAW["accel_max"] * 0.02 + 0.5, rj
-    assert rj["max_step_over_limit"] <= 1.1, rj
+    check_rejoin(run.state["rejoin"])
 
 
 def test_ardupilot_ctrl_c_hands_over_to_brake(run: Run) -> None:

@@ -16,6 +16,7 @@ from .fleetrun import (
     ARRIVAL_REASON,
     Run,
     arrivals,
+    check_rejoin,
     crossing_vehicles,
     ctrl_c_hold,
     figures,
@@ -52,9 +53,9 @@ def test_px4_crossing_arrivals_within_Delta_e(run: Run) -> None:
     assert max(errs.values()) <= LAW["Delta_e"], errs
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: overshoot at every PX4 arrival (law brakes at "
-                   "accel_max the velocity loop cannot follow)")  # fmt: skip
 def test_px4_crossing_no_overshoot(run: Run) -> None:
+    """docs/decisions.md R1-R3: the airframe's limits (MPC_*), the arrival braking profile and
+    the measured velocity in the observer (1.5-2.3 m before them)."""
     o = overshoots(run.leg("crossing"))
     assert max(o.values()) <= 0.5, o
 
@@ -92,16 +93,14 @@ def test_px4_kill9_and_restart_while_moving(run: Run) -> None:
     assert leg.figures["min_separation_m"] >= LAW["d_m"], leg.figures
 
 
-# Not strict: the step shows only when PX4's RTL is flying home at the rejoin (the issue: ~4 m/s
-# then 0, then 6.7-8 m/s); a rejoin during RTL's climb or at home has nothing to step from.
-@pytest.mark.xfail(strict=False, reason="issue 13: rejoin starts from zero velocity, not the "
-                   "vehicle's measured velocity")  # fmt: skip
 def test_px4_rejoin_without_setpoint_step(run: Run) -> None:
+    """docs/decisions.md R5: the restarted service waits to engage streaming the vehicle's own
+    velocity and starts its observer there; after engage the velocity setpoint moves by <= the
+    configured accel_max x one control period per tick and the acceleration setpoint ramps
+    (the issue: ~4 m/s then 0, then 6.7-8 m/s)."""
     if "rejoin" not in run.state:
         pytest.skip("the kill/restart leg did not run")
-    rj = run.state["rejoin"]
-    assert rj["first_setpoint_error_mps"] <= LAW["accel_max"] * 0.02 + 0.5, rj
-    assert rj["max_step_over_limit"] <= 1.1, rj
+    check_rejoin(run.state["rejoin"])
 
 
 @pytest.mark.xfail(strict=True, reason="issue 13: a restarted service forgets the goal set "
