@@ -9,7 +9,7 @@ defect the measure removes, so the assertion could fail."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pytest
@@ -131,7 +131,11 @@ class VelocityLoop:
     accel_mps2: float
     speed_mps: float = 10.0
     gain_per_s: float = 1.8  # PX4 MPC_XY_VEL_P_ACC's default
+    jerk_mps3: float = math.inf  # ArduCopter's shaping: the acceleration moves this fast
+    lag_s: float = 0.0  # and reaches the vehicle with this first-order lag
     pos: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    acc: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    cmd: np.ndarray = field(default_factory=lambda: np.zeros(2))
     vel: np.ndarray = field(default_factory=lambda: np.zeros(2))
     t_ms: int = 1000
 
@@ -146,6 +150,12 @@ class VelocityLoop:
         n = float(np.hypot(*a)) if follow else 0.0
         if follow and n > self.accel_mps2:
             a = a * self.accel_mps2 / n
+        dc = a - self.cmd  # the shaped acceleration: jerk-limited, then lagged
+        if np.hypot(*dc) > self.jerk_mps3 * DT:
+            dc = dc * self.jerk_mps3 * DT / np.hypot(*dc)
+        self.cmd = self.cmd + dc
+        self.acc = self.acc + (self.cmd - self.acc) * (DT / max(self.lag_s, DT))
+        a = self.acc
         self.vel = self.vel + DT * a
         sn = float(np.hypot(*self.vel))
         if sn > self.speed_mps:
@@ -200,6 +210,32 @@ def test_arrival_without_overshoot_and_observer_within_its_bound(
     assert ours["overshoot_m"] <= 0.5, ours
     assert ours["final_m"] <= SITL_LAW.Delta_e, ours
     assert ours["max_e_m"] < SITL_LAW.delta_e and ours["max_vel_err_mps"] < SITL_LAW.delta_e, ours
+
+
+def test_no_hunting_at_the_goal_on_a_jerk_limited_loop() -> None:
+    """R3's ArduCopter setting (half the gain, innovation beyond 0.4 m/s): a full-gain
+    correction closes eq. (27)'s finite-time tracking around a jerk-limited, lagging loop and
+    hunts at the goal (seen on ArduCopter SITL: +-0.7 m/s at +-accel_max); this one settles."""
+    lim, opt = limits_from_params("ardupilot", AP_DEFAULTS), AirframeOptions()
+    law = limit_law(SITL_LAW, lim, opt)
+    goal = (40.0, 0.0)
+    speeds = {}
+    for name, sh in (
+        ("full", replace(shaping(law, lim, opt, SITL_LAW), velocity_gain_per_s=10.0,
+                         velocity_deadband_mps=0.0)),
+        ("ardupilot", shaping(law, lim, opt, SITL_LAW)),
+    ):  # fmt: skip
+        plant = VelocityLoop(2.5, gain_per_s=2.0, jerk_mps3=5.0, lag_s=0.2)
+        c = controller(law, sh, goal)
+        tail = []
+        for k in range(3000):
+            r = c.tick(plant.sample(), no_neighbours, active=True)
+            assert r is not None
+            plant.step(r)
+            if k >= 2500:
+                tail.append(float(np.hypot(*plant.vel)))
+        speeds[name] = max(tail)
+    assert speeds["full"] > 0.3 and speeds["ardupilot"] < 0.05, speeds
 
 
 def test_approach_goal_caps_the_nominal_speed_at_the_braking_profile() -> None:

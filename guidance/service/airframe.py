@@ -44,6 +44,14 @@ log = logging.getLogger(__name__)
 G_MPS2 = 9.80665
 PARAM_RETRY_S = 0.5  # PARAM_REQUEST_READ re-sent this often for the ones not answered yet
 
+# R3 per autopilot: (gain L [1/s], deadband [m/s]) of the measured-velocity correction. PX4's
+# OFFBOARD loop follows the acceleration feed-forward within ~0.15 s: correct all of it. ArduCopter
+# shapes GUIDED targets (jerk-limited, PSC_JERK_XY): a full-gain correction closes eq. (27)'s
+# finite-time tracking term around that lag and hunts at the goal (measured on SITL: +-0.7 m/s,
+# +-accel_max, ~1.2 s period); half the gain and only the innovation beyond 0.4 m/s do not.
+VELOCITY_LOOP = {"px4": (10.0, 0.0), "ardupilot": (5.0, 0.4)}
+DEFAULT_LOOP = (10.0, 0.0)
+
 PX4_PARAMS = (
     "MPC_XY_VEL_MAX",
     "MPC_ACC_HOR",
@@ -62,7 +70,10 @@ class AirframeOptions:
     param_s: float = 2.0  # wait this long for the parameters (all requested at once)
     accel_fraction: float = 0.9  # share of the autopilot's acceleration given to law.accel_max
     approach_fraction: float = 0.5  # share of accel_max the arrival budgets for braking (R2)
-    velocity_gain_per_s: float = 10.0  # u_hat corrected toward v_measured - w_av (R3)
+    velocity_gain_per_s: float = (
+        0.0  # u_hat corrected toward v_measured - w_av (R3); 0: VELOCITY_LOOP
+    )
+    velocity_deadband_mps: float = -1.0  # R3: the innovation below this is not; < 0: VELOCITY_LOOP
     velocity_bound_mps: float = 1.5  # |u_hat - (v_measured - w_av)| bound; 0: off (R3)
     position_bound_fraction: float = 0.5  # |y - r_hat| bound as a share of delta_e; 0: off (R4)
     jerk_mps3: float = 0.0  # engage ramp (R5); 0: the autopilot's, else accel_max / 0.5 s
@@ -173,6 +184,7 @@ def shaping(
     """The controller's service-side measures for this airframe (law: after ``limit_law``;
     ``configured``: the law as configured, whose accel_max bounds a setpoint step, R3/R5)."""
     approach = min(opt.approach_fraction * law.accel_max, lim.approach_mps2)
+    gain, deadband = VELOCITY_LOOP.get(lim.autopilot, DEFAULT_LOOP)
     if opt.jerk_mps3 > 0.0:
         jerk = opt.jerk_mps3
     elif math.isfinite(lim.jerk_mps3):
@@ -182,7 +194,10 @@ def shaping(
     return Shaping(
         approach_mps2=approach,
         velocity_bound_mps=opt.velocity_bound_mps,
-        velocity_gain_per_s=opt.velocity_gain_per_s,
+        velocity_gain_per_s=opt.velocity_gain_per_s or gain,
+        velocity_deadband_mps=deadband
+        if opt.velocity_deadband_mps < 0.0
+        else opt.velocity_deadband_mps,
         step_mps2=(configured or law).accel_max,
         position_bound_m=opt.position_bound_fraction * law.delta_e,
         jerk_mps3=jerk,
@@ -198,6 +213,6 @@ def describe(before: LawParams, after: LawParams, lim: AirframeLimits, sh: Shapi
         f"velocity_max {before.velocity_max:g} -> {after.velocity_max:g} m/s, accel_max "
         f"{before.accel_max:g} -> {after.accel_max:g} m/s^2; arrival braking "
         f"{sh.approach_mps2:g} m/s^2, engage jerk {sh.jerk_mps3:g} m/s^3, velocity gain "
-        f"{sh.velocity_gain_per_s:g} /s, bound {sh.velocity_bound_mps:g} m/s, position bound "
+        f"{sh.velocity_gain_per_s:g} /s beyond {sh.velocity_deadband_mps:g} m/s, bound {sh.velocity_bound_mps:g} m/s, position bound "
         f"{sh.position_bound_m:g} m"
     )

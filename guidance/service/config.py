@@ -336,6 +336,7 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     "airframe.accel_fraction": (0.0, 1.0, True),
     "airframe.approach_fraction": (0.0, 1.0, False),
     "airframe.velocity_gain_per_s": (0.0, 1000.0, False),
+    "airframe.velocity_deadband_mps": (-1.0, 100.0, False),
     "airframe.velocity_bound_mps": (0.0, 100.0, False),
     "airframe.position_bound_fraction": (0.0, 1.0, False),
     "airframe.jerk_mps3": (0.0, 1000.0, False),

@@ -108,6 +108,7 @@ class Shaping:
     approach_mps2: float = 0.0  # R2: arrival braking budget [m/s^2]; 0: off
     velocity_bound_mps: float = 0.0  # R3: |u_hat - u_measured| bound [m/s]; 0: off
     velocity_gain_per_s: float = 0.0  # R3: u_hat' += L (u_measured - u_hat); 0: off
+    velocity_deadband_mps: float = 0.0  # R3: only the innovation beyond this is corrected
     step_mps2: float = 0.0  # R3: the velocity setpoint's step bound / dt; 0: law.accel_max
     position_bound_m: float = 0.0  # R4: |y - r_hat| bound [m]; 0: off
     jerk_mps3: float = 0.0  # R5: acceleration setpoint ramp at engage [m/s^3]; 0: no ramp
@@ -256,7 +257,9 @@ class Controller:
         bound = sh.velocity_bound_mps if vel_bound is None else vel_bound
         if u_m is not None and sh.velocity_gain_per_s > 0.0 and vel_bound is None and dt > 0.0:
             k = min(sh.velocity_gain_per_s * dt, 1.0)
-            cx, cy = k * (u_m[0, 0] - u[0, 0]), k * (u_m[0, 1] - u[0, 1])
+            ix, iy = u_m[0, 0] - u[0, 0], u_m[0, 1] - u[0, 1]
+            bx, by, _ = _clip(ix, iy, sh.velocity_deadband_mps)
+            cx, cy = k * (ix - bx), k * (iy - by)
             if u_prev is not None:
                 step = math.hypot(u[0, 0] - u_prev[0, 0], u[0, 1] - u_prev[0, 1])
                 limit = self.shaping.step_mps2 or self.law.params.accel_max

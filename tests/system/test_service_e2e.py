@@ -263,6 +263,44 @@ def test_ardupilot_paper_plant_wind_kill_restart(fleet_factory: Callable[..., Fl
     _no_jump(f.live.record_path("v3", 1))
 
 
+def test_ardupilot_rejoin_while_moving_has_no_setpoint_step(
+    fleet_factory: Callable[..., Fleet],
+) -> None:
+    """Issue 13, 6a (docs/decisions.md R5): GUID_TIMEOUT set to 30 s, so after its service is
+    killed the vehicle keeps flying its last setpoint; the restarted service engages while it
+    moves (> 2 m/s by the record's own positions). Waiting to engage it streams the vehicle's
+    measured velocity, then the velocity setpoint moves by <= accel_max x dt per tick from it
+    and the acceleration setpoint ramps in (before: zero velocity, then the law's acceleration
+    at once). Then every vehicle reaches its goal, separation kept (the simulator's truth)."""
+    f = fleet_factory("ardupilot", "autopilot", (0.0, 0.0), sim_sets=("sim.guid_timeout_s=30",))
+    wait_for(lambda: all(f.status(v).get("active") for v in f.ids), 60.0, "all engaged")
+
+    def fast() -> bool:
+        v = f.status("v3").get("velocity_estimate_mps") or {"north": 0.0, "east": 0.0}
+        return bool(np.hypot(v["north"], v["east"]) > 3.0)
+
+    wait_for(fast, 30.0, "v3 flying > 3 m/s")
+    f.kill("v3")  # the vehicle flies on at its last setpoint (GUID_TIMEOUT 30 s)
+    f.spawn("v3", arm=False)
+    wait_for(lambda: bool(f.status("v3").get("active")), 40.0, "v3 re-engaged")
+    wait_for(lambda: f.all_near_goals(0.5), 90.0, "every vehicle at its goal")
+    rcs = f.stop()
+    assert set(rcs.values()) == {0}, rcs
+    metrics, tr = truth(f)
+    assert metrics["min_separation_m"] >= LAW["d_m"], metrics
+    pos = tr["pos_a_m"][-1]
+    for i, a in enumerate(f.agents):
+        assert np.hypot(*(pos[i] - np.array(a["goal"]))) < 1.0
+    rec = load(f.live.record_path("v3", 1))
+    k = int(np.argmax(rec["active"] > 0.5))
+    t, yn, ye = rec["t_s"], rec["y_n_m"], rec["y_e_m"]
+    speed = np.hypot(yn[k] - yn[k - 10], ye[k] - ye[k - 10]) / (t[k] - t[k - 10])
+    assert speed > 2.0, speed  # it was moving when the service engaged
+    _no_jump(f.live.record_path("v3", 1))
+    acc = np.stack([rec["asp_n_mps2"], rec["asp_e_mps2"]], 1)[k : k + 100]
+    assert np.hypot(*np.diff(acc, axis=0).T).max() <= 0.25 * LAW["accel_max"]
+
+
 def test_other_two_combinations_in_parallel(fleet_factory: Callable[..., Fleet]) -> None:
     """PX4 on the paper plant with wind, and ArduCopter 4.0 (velocity-only setpoints, the
     pre-4.1 GUIDED rules) on the autopilot plant: two fleets at once, each to its goals."""
