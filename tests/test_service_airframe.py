@@ -239,8 +239,9 @@ def test_no_hunting_at_the_goal_on_a_jerk_limited_loop() -> None:
 
 
 def test_approach_goal_caps_the_nominal_speed_at_the_braking_profile() -> None:
-    """R2: the law's u_ic at the moved goal equals sqrt(2 a_b D) where that is lower, along the
-    same ray; far out (and off) the goal is the real one."""
+    """R2: the law's u_ic at the moved goal equals sqrt(2 a_b D) where that is lower (with
+    settle_s: sqrt(2 a_b D + (a_b tau)^2) - a_b tau), along the same ray; far out (and off)
+    the goal is the real one."""
     law = make_law(SITL_LAW)
     c = Controller(law, (10.0, 0.0), (0.0, 0.0, 0.0), -10.0, shaping=Shaping(approach_mps2=1.0))
     for dist in (0.3, 1.0, 2.0, 5.0):
@@ -250,6 +251,14 @@ def test_approach_goal_caps_the_nominal_speed_at_the_braking_profile() -> None:
         p, dv = law.params, law.derived
         u_ic = p.k_1 * math.tanh(d_v) if d_v > dv.R_1 else dv.k_2 * d_v**p.alpha_r
         assert u_ic == pytest.approx(math.sqrt(2.0 * dist), rel=1e-9)
+    s2 = Controller(law, (10.0, 0.0), (0.0, 0.0, 0.0), -10.0,
+                    shaping=Shaping(approach_mps2=1.0, settle_s=0.5))  # fmt: skip
+    for dist in (0.05, 0.3, 2.0):  # near the goal ~ D / settle_s: exponential, gentler
+        g, f = s2._approach_goal(np.array([10.0 - dist, 0.0]))
+        d_v = g[0, 0] - (10.0 - dist)
+        u_ic = p.k_1 * math.tanh(d_v) if d_v > dv.R_1 else dv.k_2 * d_v**p.alpha_r
+        assert u_ic == pytest.approx(math.sqrt(2.0 * dist + 0.25) - 0.5, rel=1e-9)
+        assert u_ic < min(math.sqrt(2.0 * dist), dist / 0.5)
     g, f = c._approach_goal(np.array([-40.0, 0.0]))  # 50 m: k_1 tanh 50 = 5 < sqrt(100)
     assert f == 0 and tuple(g[0]) == (10.0, 0.0)
     off = Controller(law, (10.0, 0.0), (0.0, 0.0, 0.0), -10.0)

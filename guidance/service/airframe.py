@@ -70,6 +70,7 @@ class AirframeOptions:
     param_s: float = 2.0  # wait this long for the parameters (all requested at once)
     accel_fraction: float = 0.9  # share of the autopilot's acceleration given to law.accel_max
     approach_fraction: float = 0.5  # share of accel_max the arrival budgets for braking (R2)
+    settle_s: float = 0.0  # R2: near the goal the nominal speed ~ distance / settle_s; 0: off
     velocity_gain_per_s: float = (
         0.0  # u_hat corrected toward v_measured - w_av (R3); 0: VELOCITY_LOOP
     )
@@ -193,6 +194,7 @@ def shaping(
         jerk = law.accel_max / 0.5
     return Shaping(
         approach_mps2=approach,
+        settle_s=opt.settle_s,
         velocity_bound_mps=opt.velocity_bound_mps,
         velocity_gain_per_s=opt.velocity_gain_per_s or gain,
         velocity_deadband_mps=deadband

@@ -335,6 +335,7 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     "airframe.param_s": (0.0, 60.0, False),
     "airframe.accel_fraction": (0.0, 1.0, True),
     "airframe.approach_fraction": (0.0, 1.0, False),
+    "airframe.settle_s": (0.0, 100.0, False),
     "airframe.velocity_gain_per_s": (0.0, 1000.0, False),
     "airframe.velocity_deadband_mps": (-1.0, 100.0, False),
     "airframe.velocity_bound_mps": (0.0, 100.0, False),

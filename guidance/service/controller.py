@@ -106,6 +106,7 @@ class Shaping:
     ``guidance.service.airframe.shaping`` builds them from the autopilot's parameters."""
 
     approach_mps2: float = 0.0  # R2: arrival braking budget [m/s^2]; 0: off
+    settle_s: float = 0.0  # R2: and the nominal speed <= D / settle_s near the goal; 0: off
     velocity_bound_mps: float = 0.0  # R3: |u_hat - u_measured| bound [m/s]; 0: off
     velocity_gain_per_s: float = 0.0  # R3: u_hat' += L (u_measured - u_hat); 0: off
     velocity_deadband_mps: float = 0.0  # R3: only the innovation beyond this is corrected
@@ -285,16 +286,27 @@ class Controller:
 
     def _approach_goal(self, r_hat: F64) -> tuple[F64, int]:
         """R2: the goal the law sees, ``(1, 2)``. The law's nominal speed u_ic(D) (eq. 14a) at
-        the distance D to the real goal is capped at v_b = sqrt(2 a_b D): the goal is moved
-        along the same ray to the distance u_ic^-1(v_b) < D. Direction (eq. 3) unchanged."""
+        the distance D to the real goal is capped at v_b = sqrt(2 a_b D + (a_b tau)^2) - a_b tau
+        (a braking profile: sqrt(2 a_b D) far out, D / tau near the goal; tau = settle_s): the
+        goal is moved along the same ray to the distance u_ic^-1(v_b) < D. Direction (eq. 3)
+        unchanged."""
         g = np.array([self.goal_m], dtype=np.float64)
-        a_b = self.shaping.approach_mps2
+        a_b, tau = self.shaping.approach_mps2, self.shaping.settle_s
         dx, dy = g[0, 0] - r_hat[0], g[0, 1] - r_hat[1]
         dist = math.hypot(dx, dy)
-        if not (a_b > 0.0 and math.isfinite(dist) and dist > self.law.params.goal_eps):
+        if not ((a_b > 0.0 or tau > 0.0) and math.isfinite(dist)):
+            return g, 0
+        if dist <= self.law.params.goal_eps:
             return g, 0
         p, dv = self.law.params, self.law.derived
-        v_b = math.sqrt(2.0 * a_b * dist)
+        if a_b > 0.0 and tau > 0.0:
+            # sqrt(2 a_b D) far out, D / tau near the goal (exponential, not finite-time), and
+            # its deceleration v dv/dD = a_b v / (v + a_b tau) < a_b everywhere between
+            v_b = math.sqrt(2.0 * a_b * dist + (a_b * tau) ** 2) - a_b * tau
+        elif a_b > 0.0:
+            v_b = math.sqrt(2.0 * a_b * dist)
+        else:
+            v_b = dist / tau
         if dist > dv.R_1:
             u_ic = p.k_1 * math.tanh(dist)
         else:
