@@ -313,3 +313,30 @@ def test_engage_while_moving_has_no_setpoint_step() -> None:
         assert max(steps_v) <= SITL_LAW.accel_max * DT + 1e-9, max(steps_v)
         assert len(steps_a) > 10 and max(steps_a) <= sh.jerk_mps3 * DT + 1e-9, steps_a
         assert plant.vel[0] > 2.0  # and it turned round toward the goal
+
+
+def test_observer_stays_bound_to_the_measurements_through_a_position_jump() -> None:
+    """R3 / R4 against the issue's failure: whatever the position does (here a 50 m jump for
+    1 s, then back), |y - r_hat| <= position_bound_m and |u_hat - u_measured| <= the velocity
+    bound at every tick, counted; the paper's observer leaves both (|e| 50 m, |u_hat - u_m| 2.5 m/s)."""
+    lim, opt = limits_from_params("px4", PX4_DEFAULTS), AirframeOptions()
+    law = limit_law(SITL_LAW, lim, opt)
+    worst = {}
+    for name, sh in (("paper", None), ("ours", shaping(law, lim, opt, SITL_LAW))):
+        plant = VelocityLoop(5.0)
+        c = controller(law, sh, (60.0, 0.0))
+        e_max = du_max = 0.0
+        for k in range(600):
+            s = plant.sample()
+            if 300 <= k < 350:
+                s = PositionSample(s.time_boot_ms, s.north_m + 50.0, s.east_m, s.down_m, 0.0,
+                                   s.vn_mps, s.ve_mps, 0.0)  # fmt: skip
+            r = c.tick(s, no_neighbours, active=True)
+            assert r is not None
+            e_max = max(e_max, math.hypot(r.y_m[0] - r.r_hat_m[0], r.y_m[1] - r.r_hat_m[1]))
+            du_max = max(du_max, math.hypot(r.u_hat_mps[0] - s.vn_mps, r.u_hat_mps[1] - s.ve_mps))
+            plant.step(r)
+        worst[name] = (e_max, du_max, c.counters["position_bound"], c.counters["velocity_bound"])
+    assert worst["paper"][0] > 40.0 and worst["paper"][1] > 1.5, worst
+    e_max, du_max, n_pos, _ = worst["ours"]
+    assert e_max <= 0.5 * SITL_LAW.delta_e + 1e-9 and du_max <= 1.5 + 1e-9 and n_pos > 0, worst

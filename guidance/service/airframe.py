@@ -67,6 +67,7 @@ class AirframeOptions:
     """Config section ``airframe:`` (docs/service.md "Airframe limits")."""
 
     read_params: bool = True  # read the limits from the autopilot at setup
+    measured_velocity: bool = True  # R3 / R5 use LOCAL_POSITION_NED's velocity; false: off
     param_s: float = 2.0  # wait this long for the parameters (all requested at once)
     accel_fraction: float = 0.9  # share of the autopilot's acceleration given to law.accel_max
     approach_fraction: float = 0.5  # share of accel_max the arrival budgets for braking (R2)
@@ -203,7 +204,7 @@ def shaping(
         step_mps2=(configured or law).accel_max,
         position_bound_m=opt.position_bound_fraction * law.delta_e,
         jerk_mps3=jerk,
-        use_velocity=True,
+        use_velocity=opt.measured_velocity,
     )
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -131,6 +132,11 @@ def test_spoofed_position_never_yields_a_setpoint_beyond_velocity_max(tmp_path: 
         # the innovation gate off: the glitched samples reach the observer (the gate is tested in
         # test_containment_position.py); the envelope alone must hold the setpoints
         cfg = fleet_yaml(tmp_path, goal, gate=False)
+        # and the controller's own bounds off (docs/decisions.md R3, R4: they keep r_hat near
+        # the measurement and u_hat near the measured velocity): the envelope alone
+        data = yaml.safe_load(cfg.read_text())
+        data["airframe"] = {"measured_velocity": False, "position_bound_fraction": 0.0}
+        cfg.write_text(yaml.safe_dump(data))
         proc = service(cfg, sim.endpoints()[0]["offboard"], "--arm-takeoff")
         try:
             wait_for(lambda: v.mode == "OFFBOARD", 30, "engaged in OFFBOARD")

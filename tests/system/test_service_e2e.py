@@ -20,6 +20,7 @@ import pytest
 import yaml
 
 from guidance.service.bus import ZenohBus
+from guidance.service.controller import FLAG_RAMP
 from guidance.service.records import load
 from guidance.wire import goal_key, status_key
 from guidance.zenoh_session import ZenohConfig
@@ -297,8 +298,14 @@ def test_ardupilot_rejoin_while_moving_has_no_setpoint_step(
     speed = np.hypot(yn[k] - yn[k - 10], ye[k] - ye[k - 10]) / (t[k] - t[k - 10])
     assert speed > 2.0, speed  # it was moving when the service engaged
     _no_jump(f.live.record_path("v3", 1))
-    acc = np.stack([rec["asp_n_mps2"], rec["asp_e_mps2"]], 1)[k : k + 100]
-    assert np.hypot(*np.diff(acc, axis=0).T).max() <= 0.25 * LAW["accel_max"]
+    # the acceleration setpoint starts from the measured acceleration and moves by <= jerk x dt
+    # per tick while it ramps (controller FLAG_RAMP; fts-sim serves no PSC_JERK_XY: accel_max /
+    # 0.5 s); here the vehicle flew the law's own cruise, so the law's first command is close
+    acc = np.stack([rec["asp_n_mps2"], rec["asp_e_mps2"]], 1)
+    ramp = (rec["flags"][k:].astype(np.int64) & FLAG_RAMP) != 0
+    n = int(np.argmin(ramp)) if not ramp.all() else len(ramp)
+    steps = np.hypot(*np.diff(acc[k : k + max(n, 10) + 1], axis=0).T)
+    assert steps.max() <= LAW["accel_max"] / 0.5 * 0.031 + 2e-3, steps.max()  # dt <= 31 ms
 
 
 def test_other_two_combinations_in_parallel(fleet_factory: Callable[..., Fleet]) -> None:
