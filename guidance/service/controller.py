@@ -12,9 +12,11 @@ With LOCAL_POSITION_NED's measured velocity v_m (``PositionSample.vn_mps``, ``ve
 
 - R2 arrival braking: the law sees a goal moved toward r_hat along the same ray, so that its
   own nominal speed (eq. 14a) never exceeds sqrt(2 a_b |r_hat - r_g|), a braking profile the
-  autopilot can follow (a_b = ``approach_mps2``);
-- R3 velocity bound: after each observer step, u_hat is kept within ``velocity_bound_mps`` of
-  u_m = v_m - w_av (the observer's own u_hat otherwise: eq. 18b unchanged inside the bound);
+  autopilot can follow (a_b = ``approach_mps2``; ``settle_s``: linear near the goal);
+- R3 measured velocity: after each observer step (eq. 18 unchanged), u_hat is corrected
+  toward u_m = v_m - w_av (gain ``velocity_gain_per_s`` on the innovation beyond
+  ``velocity_deadband_mps``, its step within ``step_mps2`` x dt), then kept within
+  ``velocity_bound_mps`` of u_m;
 - R4 position bound: r_hat is kept within ``position_bound_m`` of y;
 - R5 engage from the measured state: while waiting to engage (``priming()``) u_hat = u_m and the
   setpoint is v_m (velocity only), so the mode switch finds the vehicle's own velocity; the
