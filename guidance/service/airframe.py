@@ -144,6 +144,7 @@ def read_limits(
     wait: Callable[[Callable[[], bool], float], bool],
     clock: Callable[[], float],
     timeout_s: float,
+    stopped: Callable[[], bool] = lambda: False,
 ) -> AirframeLimits:
     """Request the autopilot's limit parameters (all at once, again every PARAM_RETRY_S for the
     ones not answered) until all came or ``timeout_s``; the limits from what came."""
@@ -153,7 +154,7 @@ def read_limits(
     def missing() -> list[str]:
         return [n for n in names if n not in answered]
 
-    while missing() and clock() < deadline:
+    while missing() and clock() < deadline and not stopped():
         for n in missing():
             request(n)
         wait(lambda: not missing(), max(0.0, min(PARAM_RETRY_S, deadline - clock())))

@@ -344,7 +344,7 @@ class Service:
         lim = AirframeLimits(s.autopilot)
         if opt.read_params:
             lim = read_limits(s.autopilot, self.link.request_param, s.params, s.wait,
-                              self.clock, opt.param_s)  # fmt: skip
+                              self.clock, opt.param_s, self.stop_event.is_set)  # fmt: skip
         before = self.law.params
         params = limit_law(before, lim, opt)
         if params != before:
