@@ -53,12 +53,9 @@ def test_ardupilot_crossing_from_cold_boot(run: Run) -> None:
     assert leg.settled, (leg.figures, run.debug())
 
 
-# Not strict: the outcome depends on how the three meet (0.05, 0.13, 8.2, 4.6, 19.1 m in five
-# runs); the deterministic witness of the defect is test_ardupilot_observer_within_its_bound.
-@pytest.mark.xfail(strict=False, reason="issue 13: observer bound broken on ArduCopter (|y - r_hat| "
-                   "7.5-16 m > delta_e, the margin d_s rests on): true separation 0.05 m and "
-                   "0.13 m in two of five crossings (paths through the centre, d_m = 3 m, delta_e = 3 m)")  # fmt: skip
 def test_ardupilot_crossing_true_separation(run: Run) -> None:
+    """With the observer inside its bound (docs/decisions.md R3; before: |y - r_hat| 7.5-16 m
+    and true separations of 0.05 and 0.13 m in two of five crossings)."""
     leg = run.leg("crossing")
     assert leg.figures["min_separation_m"] >= LAW["d_m"], leg.figures
 
