@@ -21,8 +21,9 @@ from .harness import sitl_script, skip_reason
 # guidance.params.validate holds, and the Thm 5 bound: r_e (eq. 36) with |u_ide(0)| <= 6 m/s
 # (a hovering start, k_1 = 5) is 2.39 m, d_m + r_e + delta_e + eps_s = 10.39 <= d_s = 12;
 # R_c = 26 > 2 d_s; goals >= 2 R_c = 52 m apart (docs/decisions.md D16) on a 40 m ring (3: 69 m,
-# 4: 57 m). delta_e = 4 m covers the observer error measured on PX4 SIH (1.6-3.1 m); on
-# ArduCopter it is 12-16 m (a defect, test_ardupilot.py).
+# 4: 57 m). delta_e = 4 m covers the observer error measured on PX4 SIH (1.6-3.1 m before the
+# measured velocity entered the observer, 0.6-1.6 m since; ArduCopter 12-16 m before, 0.2-0.4 m
+# since: docs/decisions.md R3).
 LAW: dict[str, Any] = {
     "d_m": 3.0, "eps_s": 1.0, "delta_e": 4.0, "d_s": 12.0, "R_c": 26.0, "d_r": 13.0,
     "Delta_e": 0.8824, "k_1": 5.0, "speed_max": 8.0, "velocity_max": 10.0, "accel_max": 6.0,
