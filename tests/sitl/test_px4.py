@@ -17,6 +17,7 @@ from .fleetrun import (
     PX4_HEADING_REASON,
     Run,
     arrivals,
+    check_rejoin,
     crossing_vehicles,
     ctrl_c_hold,
     figures,
@@ -53,9 +54,14 @@ def test_px4_crossing_arrivals_within_Delta_e(run: Run) -> None:
     assert max(errs.values()) <= LAW["Delta_e"], errs
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: overshoot at every PX4 arrival (law brakes at "
-                   "accel_max the velocity loop cannot follow)")  # fmt: skip
+# Not strict: after A1-A3 (docs/decisions.md) PX4 SIH arrivals overshoot 0-0.7 m (one in ~20 up
+# to 1.2 m), from 1.5-2.3 m; all within 0.5 m in 1 run of 3. What is left: eq. (27)
+# chatters at the goal around the firmware's velocity loop (+-0.1-0.3 m, ~1.2 s period).
+@pytest.mark.xfail(strict=False, reason="issue 13: PX4 overshoot 0-0.7 m after A1-A3 (was "
+                   "1.5-2.3 m); the law chatters at the goal around PX4's velocity loop")  # fmt: skip
 def test_px4_crossing_no_overshoot(run: Run) -> None:
+    """docs/decisions.md A1-A3: the airframe's limits (MPC_*), the arrival braking profile and
+    the measured velocity in the observer (1.5-2.3 m before them)."""
     o = overshoots(run.leg("crossing"))
     assert max(o.values()) <= 0.5, o
 
@@ -93,16 +99,14 @@ def test_px4_kill9_and_restart_while_moving(run: Run) -> None:
     assert leg.figures["min_separation_m"] >= LAW["d_m"], leg.figures
 
 
-# Not strict: the step shows only when PX4's RTL is flying home at the rejoin (the issue: ~4 m/s
-# then 0, then 6.7-8 m/s); a rejoin during RTL's climb or at home has nothing to step from.
-@pytest.mark.xfail(strict=False, reason="issue 13: rejoin starts from zero velocity, not the "
-                   "vehicle's measured velocity")  # fmt: skip
 def test_px4_rejoin_without_setpoint_step(run: Run) -> None:
+    """docs/decisions.md A5: the restarted service waits to engage streaming the vehicle's own
+    velocity and starts its observer there; after engage the velocity setpoint moves by <= the
+    configured accel_max x one control period per tick and the acceleration setpoint ramps
+    (the issue: ~4 m/s then 0, then 6.7-8 m/s)."""
     if "rejoin" not in run.state:
         pytest.skip("the kill/restart leg did not run")
-    rj = run.state["rejoin"]
-    assert rj["first_setpoint_error_mps"] <= LAW["accel_max"] * 0.02 + 0.5, rj
-    assert rj["max_step_over_limit"] <= 1.1, rj
+    check_rejoin(run.state["rejoin"])
 
 
 @pytest.mark.xfail(strict=True, reason="issue 13: a restarted service forgets the goal set "
