@@ -246,10 +246,7 @@ def kill_restart(run: Run, victim: str, failsafe_modes: set[int], after: str) ->
     st = run.svc.status(victim)
     run.state["restarted_goal"] = st.get("goal")
     run.state["runtime_goal"] = {"north_m": goals[victim][0], "east_m": goals[victim][1]}
-    # what an operator must do today: send the runtime goal again
-    r = tool("goal", "--config", str(run.svc.cfg_path), "--zenoh", run.svc.router,
-             "--vehicle", victim, "--goal", *map(str, goals[victim]), timeout_s=30.0)  # fmt: skip
-    assert r.returncode == 0, (r.stdout, r.stderr)
+    # the runtime goal is resumed from the service's state dir (issue 13 6b): not sent again
     run.state["rejoin"] = rejoin_step(run.svc.records[victim][-1], truth, LAW["accel_max"])
     run.legs["kill_restart"] = fly_leg(run.fleet, run.svc, leg, LAW, 150.0)
     fig = figures(run, run.legs["kill_restart"])

@@ -427,7 +427,7 @@ class Services:
         self.logs.setdefault(vid, []).append(log)
         args = [sys.executable, "-m", "guidance.service.cli", "--config", str(self.cfg_path),
                 "--vehicle", vid, "--mavlink", v.mavlink, "--zenoh", self.router,
-                "--record", str(rec)]  # fmt: skip
+                "--record", str(rec), "--state-dir", str(self.dir / "state" / vid)]  # fmt: skip
         for s in sets:
             args += ["--set", s]
         if arm_takeoff:

@@ -109,9 +109,9 @@ def test_px4_rejoin_without_setpoint_step(run: Run) -> None:
     check_rejoin(run.state["rejoin"])
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: a restarted service forgets the goal set "
-                   "with fts-goal and flies to the config goal")  # fmt: skip
 def test_px4_restart_resumes_runtime_goal(run: Run) -> None:
+    """The goal set with fts-goal before the kill survives it (state.dir, docs/decisions.md B3):
+    the restarted service reports it and the leg flies to it without a second fts-goal."""
     if "restarted_goal" not in run.state:
         pytest.skip("the kill/restart leg did not run")
     assert run.state["restarted_goal"] == run.state["runtime_goal"], run.state
