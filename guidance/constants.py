@@ -4,7 +4,7 @@
 it. The field list is generated from those two types, so a parameter added to ``LawParams`` is
 readable in every kernel as ``c.<name>`` with no second list to keep in step. Two fields are
 translated: ``w_av`` becomes ``w_av_x``, ``w_av_y`` (north, east), and ``speed_law`` becomes the
-flag ``cooperative`` (True: eqs. 23-26, False: eqs. 39-41); ``safety_filter`` is a bool field.
+flag ``cooperative`` (True: eqs. 23-26, False: eqs. 39-41); ``safety_filter`` and ``liveness`` are bool fields.
 
 The kernels take the one-element record array (``Constants.array``, read-only; numba passes it
 by pointer) and start with ``c = load_constants(carr[0])``: every field loaded once into a
@@ -46,6 +46,7 @@ _TRANSLATED: dict[str, tuple[tuple[str, Any], ...]] = {
     "w_av": (("w_av_x", np.float64), ("w_av_y", np.float64)),
     "speed_law": (("cooperative", np.bool_),),
     "safety_filter": (("safety_filter", np.bool_),),  # D18 on/off
+    "liveness": (("liveness", np.bool_),),  # D21 on/off
 }
 
 

@@ -88,6 +88,33 @@ class LawParams:
     safety_track_s: float = _f(
         0.04, "s", "velocity-error removal time when the filter acts, >= 1/control_rate_hz (D18)"
     )
+    # --- liveness beyond the paper (issue 10 item 4; docs/safety.md, decision D21) ---
+    liveness: bool = field(
+        default=True,
+        metadata={
+            "unit": "-",
+            "doc": "no-progress detection and escape by a rotated goal (D21); false: the "
+            "goal as given",
+        },
+    )
+    liveness_window_s: float = _f(
+        30.0, "s", "no new best distance to the goal for this long (not blocked): stalled (D21)"
+    )
+    liveness_progress_m: float = _f(
+        5.0, "m", "a new best is this much closer to the goal; no detection within it (D21)"
+    )
+    liveness_escape_s: float = _f(
+        20.0, "s", "length of the first escape (each further one doubles, up to 8 x) (D21)"
+    )
+    liveness_escape_rad: float = _f(
+        1.2, "rad", "rotation of the goal direction while escaping, 0 < x < pi/2 (D21)"
+    )
+    liveness_rest_mps: float = _f(
+        7.0, "m/s", "a neighbour sensed this slow counts as resting (eps_s + delta_w) (D21)"
+    )
+    liveness_block_m: float = _f(
+        36.0, "m", "a resting neighbour this close to the goal blocks it: no stall (D21)"
+    )
 
     @property
     def w_av_vec(self) -> tuple[float, float]:
@@ -220,8 +247,19 @@ def validate(p: LawParams, prefix: str = "law") -> list[str]:
         "goal_eps",
         "coincident_eps",
         "safety_track_s",
+        "liveness_window_s",
+        "liveness_progress_m",
+        "liveness_escape_s",
     ):
         positive(name)
+    for name in ("liveness_rest_mps", "liveness_block_m"):
+        non_negative(name)
+    if not 0.0 < p.liveness_escape_rad < math.pi / 2:
+        raise ConfigError(
+            k("liveness_escape_rad"),
+            p.liveness_escape_rad,
+            "must satisfy 0 < liveness_escape_rad < pi/2 (the escape still closes on the goal, D21)",
+        )
     for name in ("eps_s", "delta_e", "Delta_e", "delta_w", "u_ide0_max", "closing_deadband_mps"):
         non_negative(name)
     open_unit("alpha_r")

@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from guidance.law import FLAG_NAMES, ControlMemory, make_law, warm_up
+from guidance.liveness import Liveness
 from guidance.mapping import setpoint_from_state
 from guidance.neighbours import find_neighbours, gather
 from guidance.observer import ObserverState
@@ -56,6 +57,8 @@ class RunResult:
     agent_steps: int
     guard_ticks: dict[str, int]
     violations: list[Violation] = field(default_factory=list)
+    stalled: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))  # D21, at end
+    stall_time_s: F64 = field(default_factory=lambda: np.zeros(0))  # D21, total per agent
 
 
 def _goals_clear(pos_b: F64, goals: F64, radius_m: float) -> bool:
@@ -128,6 +131,7 @@ def run_scenario(
     )
     obs = ObserverState.start(plant.pos_m)  # r_hat(0) = y(0), Thm 4
     mem = ControlMemory.initial(n)
+    live = Liveness(law, n)  # no-progress detection and escape (D21)
     dt = 1.0 / p.control_rate_hz
     sub = round(sc.plant_rate_hz / p.control_rate_hz)
     h = dt / sub
@@ -163,7 +167,8 @@ def run_scenario(
         dpos, dvel = sens.draw(everyone, np.where(idx >= 0, idx, 0))
         nb.pos_m[...] += dpos
         nb.vel_mps[...] += dvel
-        out, mem = law(obs.r_hat_m, obs.u_hat_mps, obs.e_m, goals, nb, dt, mem)
+        o_goal = live.goal(obs.r_hat_m, goals, nb.pos_m, nb.vel_mps, nb.mask, t, dt)
+        out, mem = law(obs.r_hat_m, obs.u_hat_mps, obs.e_m, o_goal, nb, dt, mem)
         flag_hist += np.bincount(out.flags, minlength=flag_hist.size)[: flag_hist.size]
         obs = obs.with_command(out.accel_mps2)
         vel_sp, acc_sp = setpoint_from_state(obs.u_hat_mps, out.accel_mps2, p.w_av_vec)
@@ -259,6 +264,8 @@ def run_scenario(
             name: int(c) for name, c in zip(FLAG_NAMES.values(), guard_counts, strict=True)
         },
         violations=check_assumptions(sc),
+        stalled=live.stalled,
+        stall_time_s=live.stall_time_s,
     )
 
 
@@ -280,6 +287,8 @@ def result_metrics(res: RunResult) -> dict[str, Any]:
         wall_time_s=res.wall_time_s,
         agent_steps=res.agent_steps,
         violations=[str(v) for v in res.violations],
+        stalled=res.stalled,
+        stall_time_s=res.stall_time_s,
         extra={"guard_ticks": res.guard_ticks, "plant": sc.plant, "seed": sc.seed},
     )
 

@@ -6,7 +6,12 @@ pair involving a class-A agent while within R_c, all time; null if no pair ever 
 ``sim_bridge.trajectory.pair_minima``), min_separation_aa_m, min_separation_ab_m,
 final_goal_error_m (per class-A agent), reached, time_to_goal_s (null where not reached),
 sim_time_s, wall_time_s, agent_steps; plus Delta_e, reach_tolerance_m, assumption_violations,
-guard_ticks (how often each guard of the law acted, agent-ticks) and min_separation_ok.
+guard_ticks (how often each guard of the law acted, agent-ticks) and min_separation_ok;
+``guarantee``: "applies" when the run was checked (fts-scenario) and broke none of Assumptions
+3, 5 and the product's conditions S3-S6 (docs/safety.md), else "does not apply: <condition>:
+<numbers>; ..." (or "not checked" where no check ran); ``stalled`` (per class-A agent: stalled
+at the end, D21), ``stalled_count`` and ``stall_time_s`` (per agent, total time stalled) where
+the run tracked them.
 
 Files are written to a temporary name and renamed, so a reader never sees half a file.
 """
@@ -66,6 +71,8 @@ def metrics_dict(
     agent_steps: int,
     violations: list[str] | None = None,
     extra: dict[str, Any] | None = None,
+    stalled: Any = None,
+    stall_time_s: Any = None,
 ) -> dict[str, Any]:
     min_all = min(min_aa_m, min_ab_m)
     out: dict[str, Any] = {
@@ -86,10 +93,26 @@ def metrics_dict(
         "reach_tolerance_m": float(tolerance_m),
         "min_separation_ok": bool(min_all >= d_m),
         "assumption_violations": list(violations or []),
+        "guarantee": guarantee_text(violations),
     }
+    if stalled is not None and stall_time_s is not None:
+        out["stalled"] = [bool(x) for x in stalled]
+        out["stalled_count"] = int(sum(bool(x) for x in stalled))
+        out["stall_time_s"] = [round(float(x), 3) for x in stall_time_s]
     if extra:
         out.update(extra)
     return out
+
+
+def guarantee_text(violations: list[str] | None) -> str:
+    """Whether the separation guarantee (true distance >= d_m) applies to a run: "applies" if
+    the check found nothing, else "does not apply: " and every broken condition with its
+    numbers; "not checked" when no check ran (``None``)."""
+    if violations is None:
+        return "not checked"
+    if not violations:
+        return "applies"
+    return "does not apply: " + "; ".join(violations)
 
 
 def write_json_atomic(path: str | Path, data: dict[str, Any]) -> None:

@@ -255,6 +255,8 @@ class Outcome:
     accepted: bool
     guard_ticks: dict[str, int]
     wall_s: float
+    stalled: int = 0  # agents stalled at the end (D21)
+    stall_time_s: float = 0.0  # total stalled time over the agents (D21)
 
     def line(self) -> str:
         flags = ",".join(f"{k}={v}" for k, v in self.guard_ticks.items() if v)
@@ -263,7 +265,8 @@ class Outcome:
             f"sensing={self.sensing} wind={self.wind} mu={self.mu:g} amax={self.accel_max:g} "
             f"min_sep={self.min_sep_m:.4g} m {'BELOW d_m ' if self.below_d_m else ''}"
             f"reached={self.reached}/{self.n_agents} T={self.sim_time_s:.0f}/{self.duration_s:.0f} s "
-            f"accepted={self.accepted} violations={len(self.violations)} [{flags}] "
+            f"accepted={self.accepted} violations={len(self.violations)} "
+            f"stalled={self.stalled} stall_time={self.stall_time_s:.0f} s [{flags}] "
             f"({self.wall_s:.1f} s)"
         )
 
@@ -303,6 +306,8 @@ def outcome(
         accepted=not viol,
         guard_ticks=dict(res.guard_ticks),
         wall_s=wall_s,
+        stalled=int(res.stalled.sum()),
+        stall_time_s=float(res.stall_time_s.sum()),
     )
 
 
@@ -314,6 +319,11 @@ def run_one(family: str, seed: int, **overrides: Any) -> Outcome:
     t0 = time.perf_counter()
     res = run_scenario(sc)
     return outcome(family, seed, sc, res, time.perf_counter() - t0)
+
+
+def paper_law(p: LawParams) -> LawParams:
+    """``p`` with the product's departures off: the paper's law (D18, D19, D21 off)."""
+    return replace(p, safety_filter=False, closing_deadband_mps=0.0, liveness=False)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -328,7 +338,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--paper-law",
         action="store_true",
-        help="run the paper's law alone (no safety filter D18, no closing deadband D19): the "
+        help="run the paper's law alone (no safety filter D18, no closing deadband D19, no "
+        "liveness escape D21): the "
         "baseline; the check still judges the scenario as the product would run it",
     )
     ap.add_argument(
@@ -352,7 +363,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         sc = checked
         if args.paper_law:
-            sc = replace(sc, law=replace(sc.law, safety_filter=False, closing_deadband_mps=0.0))
+            sc = replace(sc, law=paper_law(sc.law))
         t0 = time.perf_counter()
         res = run_scenario(sc)
         o = outcome(args.family, seed, sc, res, time.perf_counter() - t0, checked)
