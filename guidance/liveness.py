@@ -53,12 +53,16 @@ Pure: numpy, numba, math.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
 from .constants import ConstantsArray, ConstantsLike, constants_of, load_constants
+
+if TYPE_CHECKING:  # the type only (guidance.law does not import this module)
+    from .law import Neighbours
 
 F64 = NDArray[np.float64]
 
@@ -243,6 +247,27 @@ class Liveness:
             self._o_goal,
         )
         return self._o_goal.copy()
+
+    def goal_for(
+        self,
+        active: bool,
+        r_hat_m: F64,
+        goal_m: F64,
+        neighbours: Neighbours,
+        t_s: float,
+        dt_s: float,
+    ) -> F64:
+        """The service's call: ``goal`` with the neighbours the law sees; not ``active`` (not
+        commanding, braking, observer restarted): the episode resets and the goal is returned
+        as given (a stall is counted only while the law flies the vehicle)."""
+        if not active:
+            keep = self.state[:, STALL_TIME_S].copy(), self.state[:, ESCAPES].copy()
+            self.reset()
+            self.state[:, STALL_TIME_S], self.state[:, ESCAPES] = keep
+            return np.asarray(goal_m, dtype=np.float64)
+        return self.goal(
+            r_hat_m, goal_m, neighbours.pos_m, neighbours.vel_mps, neighbours.mask, t_s, dt_s
+        )
 
     @property
     def stalled(self) -> NDArray[np.bool_]:

@@ -408,3 +408,49 @@ def law_conditions(
             )
         )
     return out
+
+
+class GuaranteeMonitor:
+    """Whether the separation guarantee applies to one vehicle's flight, for its status
+    (docs/safety.md, "Outside the conditions"): "applies", or "does not apply: <condition>
+    <numbers>; ...". Config-level: ``law_conditions(p, ...)`` (S1, S4-S6 with the class-B bounds
+    given). At engage (first active tick): S3 on the *sensed* nearest distance, which must be
+    >= D_f + stopping distance of the start closing speed between two agents (the class-A
+    threshold: a class-B body needs more, see ``start_distance_min_m``). In flight: a sensed
+    distance below D_f (the barrier's floor) is reported, latched until the next engage. Pure;
+    ``update`` once per tick."""
+
+    def __init__(
+        self, p: LawParams, obstacle_speed_mps: float = 0.0, obstacle_accel_mps2: float = 0.0
+    ) -> None:
+        self.p = p
+        self.static = [
+            f"{name}: {detail}"
+            for name, detail in law_conditions(p, obstacle_speed_mps, obstacle_accel_mps2)
+        ]
+        self.D_f = p.d_m + p.eps_s + p.delta_e
+        self.engage_m = start_distance_min_m(p) - p.eps_s  # sensed, two agents
+        self.at_engage: str | None = None
+        self.in_flight: str | None = None
+        self._active = False
+
+    def update(self, active: bool, nearest_m: float, t_s: float) -> None:
+        if active and not self._active:
+            self.at_engage = self.in_flight = None
+            if nearest_m < self.engage_m:
+                self.at_engage = (
+                    f"S3 (start distance): nearest neighbour at {nearest_m:.2f} m (sensed) at "
+                    f"engage (t = {t_s:.2f} s) < {self.engage_m:.2f} m = D_f + stopping distance "
+                    "of the start closing speed"
+                )
+        elif active and self.in_flight is None and nearest_m < self.D_f:
+            self.in_flight = (
+                f"barrier floor: sensed distance {nearest_m:.2f} m < D_f = {self.D_f:.2f} m "
+                f"at t = {t_s:.2f} s"
+            )
+        self._active = active
+
+    @property
+    def text(self) -> str:
+        parts = [*self.static, *(x for x in (self.at_engage, self.in_flight) if x)]
+        return "does not apply: " + "; ".join(parts) if parts else "applies"

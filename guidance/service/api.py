@@ -220,6 +220,9 @@ def status_document(
         "flags": flags,
         "loop_latency_us": percentiles(latency_us),
         "counters": counters,
+        "stalled": None if last is None else last.stalled,  # D21
+        "stall_time_s": None if last is None else round(last.stall_time_s, 3),
+        "guarantee": None if last is None else last.guarantee,  # docs/safety.md
     }
 
 

@@ -26,6 +26,7 @@ from ..config import Marks, apply_overrides, build, check_schema_version, load_y
 from ..errors import ConfigError
 from ..geo import GeoPoint
 from ..params import LawParams
+from ..safety import flee_speed_mps, law_conditions
 from ..sensing import SENSING_MODELS
 from ..wire import WireError, check_chunk
 from ..zenoh_session import RESERVED_IDENTITIES, ZenohConfig
@@ -507,7 +508,30 @@ def validate_service(cfg: ServiceConfig, marks: Marks) -> list[str]:
             marks.get("sensing.pos_bound_m"),
         )
     warnings.extend(eps_s_warnings(cfg))
+    warnings.extend(product_condition_warnings(cfg))
     return warnings
+
+
+def product_condition_warnings(cfg: ServiceConfig) -> list[str]:
+    """The product's conditions (docs/safety.md) one vehicle's config can be checked against,
+    beyond S1 and S6 (``params.validate``): S4, the class-B speed bound
+    ``neighbours.max_speed_mps`` + eps_s <= velocity_max - |w_av|. S3 (start distances) is
+    checked at engage on the sensed distances (the status' ``guarantee``); S5 needs a class-B
+    acceleration bound the config does not state. Soft: the guarantee does not apply, flying
+    is still the law's best effort."""
+    n, law = cfg.neighbours, cfg.law
+    out = []
+    for name, _ in law_conditions(law, n.max_speed_mps):
+        if name.startswith("S4"):
+            flee = flee_speed_mps(law)
+            out.append(
+                f"neighbours.max_speed_mps = {n.max_speed_mps:g}: {name}: the class-B speed bound "
+                f"+ the sensing error bound {law.eps_s:g} m/s must be <= the flee speed "
+                f"law.velocity_max - |law.w_av| = {flee:.2f} m/s (exceeds it by "
+                f"{n.max_speed_mps + law.eps_s - flee:.2f} m/s): the separation guarantee does "
+                "not apply to class-B bodies this fast"
+            )
+    return out
 
 
 def _validate_zenoh(cfg: ServiceConfig, marks: Marks) -> None:

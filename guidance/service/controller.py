@@ -24,8 +24,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..law import FLAG_BRAKE, ControlMemory, Law, Neighbours
+from ..liveness import Liveness
 from ..mapping import setpoint_from_state
 from ..observer import ObserverState
+from ..safety import GuaranteeMonitor
 from .link import BRAKE, TYPE_MASK_VEL_ACCEL, TYPE_MASK_VEL_ONLY, LocalSetpoint, PositionSample
 
 F64 = NDArray[np.float64]
@@ -57,6 +59,9 @@ class TickResult:
     n_neighbours: int
     nearest_m: float
     dt_s: float
+    stalled: bool = False  # no progress to the goal for a window (D21)
+    stall_time_s: float = 0.0  # total time stalled (D21)
+    guarantee: str = "applies"  # separation guarantee: "applies" / "does not apply: ..."
 
 
 @dataclass(frozen=True)
@@ -105,6 +110,8 @@ class Controller:
         self._last_ne: tuple[float, float] | None = None  # last accepted sample (local frame)
         self._reject_since_ms: int | None = None  # first of the current run of rejections
         self.unreliable = False  # rejections persisted longer than gate.unreliable_s
+        self.liveness = Liveness(law, 1)  # D21
+        self.guarantee = GuaranteeMonitor(law.params)
 
     def to_fleet(self, s: PositionSample) -> tuple[float, float, float]:
         on, oe, od = self.offset_ned_m
@@ -189,7 +196,10 @@ class Controller:
         brake = brake or lost_near
         nb = _BRAKE_NEIGHBOURS if (brake and active) else neighbours
         goal = np.array([self.goal_m], dtype=np.float64)
+        live = active and not brake and dt > 0.0
+        goal = self.liveness.goal_for(live, ob.r_hat_m, goal, neighbours, s.time_boot_ms / 1e3, dt)
         out, mem = self.law(ob.r_hat_m, ob.u_hat_mps, ob.e_m, goal, nb, dt, self.memory)
+        self.guarantee.update(active, float(out.nearest_m[0]), s.time_boot_ms / 1e3)
         self.memory = mem
         flags |= int(out.flags[0])
         if brake:
@@ -231,4 +241,7 @@ class Controller:
             n_neighbours=int(out.in_range[0]) if not brake else 0,
             nearest_m=float(out.nearest_m[0]),
             dt_s=dt,
+            stalled=bool(self.liveness.stalled[0]),
+            stall_time_s=float(self.liveness.stall_time_s[0]),
+            guarantee=self.guarantee.text,
         )
