@@ -32,7 +32,7 @@ from guidance.safety import (
 )
 from sim_bridge.batch import run_scenario
 from sim_bridge.scenario import check_assumptions, load_scenario
-from sim_bridge.search import make_scenario
+from sim_bridge.search import make_scenario, paper_law
 
 SAFETY_BITS = FLAG_SAFETY_BRAKE | FLAG_SAFETY_PROJECT | FLAG_SAFETY_INFEASIBLE
 P = LawParams()
@@ -207,9 +207,7 @@ def test_dense_lattice_collides_with_the_papers_law_and_not_with_the_filter() ->
     lattice, d_s = 29, goals 2 R_c apart, constant-bias sensing, mild spatial wind)."""
     sc = make_scenario("lattice", 3)
     assert len(sc.agents) == 14
-    paper = run_scenario(
-        replace(sc, law=replace(sc.law, safety_filter=False, closing_deadband_mps=0.0))
-    )
+    paper = run_scenario(replace(sc, law=paper_law(sc.law)))
     safe = run_scenario(sc)
     assert min(paper.min_sep_aa_m, paper.min_sep_ab_m) < P.d_m
     assert min(safe.min_sep_aa_m, safe.min_sep_ab_m) >= P.d_m
@@ -298,7 +296,9 @@ def test_the_config_check_warns_when_the_filter_is_off() -> None:
     assert "law.safety_filter" in w and "S6" in w
 
 
-def _passing_a_resting_agent(seed: int, band_mps: float) -> tuple[int, float]:
+def _passing_a_resting_agent(
+    seed: int, band_mps: float, liveness: bool = True
+) -> tuple[int, float]:
     from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec, WindSpec
 
     sc = Scenario(
@@ -309,7 +309,7 @@ def _passing_a_resting_agent(seed: int, band_mps: float) -> tuple[int, float]:
             AgentSpec("a", (0.0, 0.0), (0.0, 0.0)),  # resting at its goal
             AgentSpec("b", (-250.0, 50.0), (250.0, 50.0), 32.0),  # passes it 50 m off
         ),
-        law=replace(P, closing_deadband_mps=band_mps),
+        law=replace(P, closing_deadband_mps=band_mps, liveness=liveness),
         sensing=SensingSpec(model="bias"),
         wind=WindSpec(kind="constant"),
         record_rate_hz=1.0,
@@ -322,9 +322,12 @@ def _passing_a_resting_agent(seed: int, band_mps: float) -> tuple[int, float]:
 def test_bias_standstill_scenario_arrives_with_the_deadband() -> None:
     """Scenario-level C2: agent b passes agent a resting at its goal; constant-bias sensing. With
     eq. (41) as printed, b stops about 300 m short for good in 5 of seeds 0-9 (seed 2 here);
-    with D19 all 10 arrive (min separation 72-79 m)."""
-    reached, err = _passing_a_resting_agent(2, 0.0)
+    with D19 all 10 arrive (min separation 72-79 m). Liveness (D21) off for the first: with it
+    on, the standstill is detected and escaped even without D19."""
+    reached, err = _passing_a_resting_agent(2, 0.0, liveness=False)
     assert reached == 1 and err > 250.0
+    reached, err = _passing_a_resting_agent(2, 0.0, liveness=True)
+    assert reached == 2 and err < P.Delta_e
     reached, err = _passing_a_resting_agent(2, P.closing_deadband_mps)
     assert reached == 2 and err < P.Delta_e
 
