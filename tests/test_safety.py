@@ -342,3 +342,46 @@ def test_bias_chatter_beside_a_resting_neighbour_arrives() -> None:
     res = run_scenario(sc)
     assert res.reached.all(), res.final_goal_error_m
     assert min(res.min_sep_aa_m, res.min_sep_ab_m) >= sc.law.d_m
+
+
+def test_a_head_on_pair_inside_d_s_separates_at_full_acceleration() -> None:
+    """Outside the conditions (deliverable 5): two agents 10 m apart at rest, each goal beyond
+    the other (the worst case: the paper's field pulls them through each other). The run says
+    the guarantee does not apply (Assumption 3, S3 with the numbers); the filter pushes them
+    apart at accel_max (saturated, mostly along the line of centres) from the first tick, the
+    distance never shrinks, the pair separates at the barrier's rate and D_f is regained within
+    4 s (2.9 s measured)."""
+    from sim_bridge.batch import result_metrics
+    from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec, WindSpec
+
+    sc = Scenario(
+        name="inside-head-on",
+        duration_s=10.0,
+        seed=0,
+        agents=(
+            AgentSpec("a", (0.0, 0.0), (600.0, 0.0)),
+            AgentSpec("b", (10.0, 0.0), (-600.0, 0.0), 32.0),
+        ),
+        law=P,
+        sensing=SensingSpec(model="none"),
+        wind=WindSpec(kind="constant"),
+        record_rate_hz=50.0,
+    )
+    res = run_scenario(sc)
+    m = result_metrics(res)
+    assert m["guarantee"].startswith("does not apply: Assumption 3 (starts): a and b start 10.0 m")
+    assert "Product S3 (start distance)" in m["guarantee"] and "short by 31.18 m" in m["guarantee"]
+    tr = res.trajectory
+    rel = tr.pos_a_m[:, 0] - tr.pos_a_m[:, 1]
+    d = np.hypot(*rel.T)
+    assert (np.diff(d) >= -1e-9).all() and res.min_sep_aa_m >= 10.0 - 1e-9
+    early = tr.t_s < 0.1
+    acc = tr.accel_mps2[early, 0]
+    assert np.allclose(np.hypot(*acc.T), P.accel_max)  # saturated: as fast as the limit allows
+    assert ((acc * rel[early] / d[early, None]).sum(-1) > 0.8 * P.accel_max).all()  # a flees b
+    # then apart at the barrier's separating rate (>= eps_s = 5 m/s between the two) until D_f
+    rate = np.diff(d) / np.diff(tr.t_s)
+    mid = (tr.t_s[1:] > 1.0) & (d[1:] < derive(P).D_f)
+    assert mid.any() and (rate[mid] >= P.eps_s - 0.1).all()
+    assert tr.t_s[np.argmax(d >= derive(P).D_f)] < 4.0 and d.max() >= derive(P).D_f
+    assert res.guard_ticks["safety_project"] + res.guard_ticks["safety_infeasible"] > 0
