@@ -26,6 +26,7 @@ CORE = (
     "mapping",  # paper plant to autopilot setpoint (docs/spec.md section 12)
     "geo",  # flat-earth frames
     "safety",  # the safety filter D18, closing deadband D19, the product's conditions
+    "liveness",  # no-progress detection and escape D21
 )
 # Modules of guidance/ outside the core, and why they may import more.
 SHELL = {
