@@ -376,6 +376,7 @@ def test_a_head_on_pair_inside_d_s_separates_at_full_acceleration() -> None:
     d = np.hypot(*rel.T)
     assert (np.diff(d) >= -1e-9).all() and res.min_sep_aa_m >= 10.0 - 1e-9
     early = tr.t_s < 0.1
+    assert tr.accel_mps2 is not None
     acc = tr.accel_mps2[early, 0]
     assert np.allclose(np.hypot(*acc.T), P.accel_max)  # saturated: as fast as the limit allows
     assert ((acc * rel[early] / d[early, None]).sum(-1) > 0.8 * P.accel_max).all()  # a flees b
