@@ -31,7 +31,8 @@ State columns (``state[i, COL]``):
 - ``ESCAPE_UNTIL_S``: end of the current escape (-inf: not escaping);
 - ``ESCAPE_SIDE``: +1 / -1, sense of the current escape's rotation (0: none yet);
 - ``ESCAPES``: escapes started (cumulative);
-- ``BLOCKED``: 1.0 if a resting neighbour sits at the goal this tick (no stall is counted);
+- ``BLOCKED``: 1.0 if a resting neighbour sits at the goal this tick, 2.0 if a neighbour in
+  range moves (traffic); either way no stall is counted and an escape under way ends;
 - ``GOAL_X``, ``GOAL_Y``: the goal of this episode (a new goal starts a new episode);
 - ``RUN_ESCAPES``: escapes since the last new best (sets the side and the length of the next).
 
@@ -39,7 +40,9 @@ Rules per agent (each tick): within ``liveness_progress_m`` of the goal, or ``li
 non-finite input: no detection, ``o_goal = goal``, the episode resets. A new best (closer by
 ``liveness_progress_m`` than the last best) clears ``STALLED`` and restarts the window. A
 neighbour with sensed speed <= ``liveness_rest_mps`` within ``liveness_block_m`` of the goal
-blocks it: the window restarts (waiting for an occupied goal is not a stall). When the window
+blocks it: the window restarts (waiting for an occupied goal is not a stall); so does any
+neighbour in range moving faster than that (traffic: the paper's law is resolving a live
+encounter, and an escape there only delays it or hands the agent to a herding body). When the window
 runs out: ``STALLED`` = 1 and an escape starts for ``liveness_escape_s``: the goal direction is
 rotated by ``liveness_escape_rad`` about the agent, o_goal = r_hat + R(side theta)(goal - r_hat)
 (same distance, so the nominal speed of eq. 14a is unchanged), the side away from the
@@ -151,6 +154,7 @@ def liveness_step(
             state[i, RUN_ESCAPES] = 0.0
         # a resting neighbour at the goal blocks it: waiting is not a stall
         blocked = False
+        traffic = False
         mx, my = 0.0, 0.0  # sum of unit bearings to the neighbours in range
         for k in range(K):
             if not nbr_mask[i, k]:
@@ -161,18 +165,18 @@ def liveness_step(
                 math.isfinite(px) and math.isfinite(py) and math.isfinite(vx) and math.isfinite(vy)
             ):
                 continue
-            if (
-                math.hypot(px - gx, py - gy) <= c.liveness_block_m
-                and math.hypot(vx, vy) <= c.liveness_rest_mps
-            ):
+            resting = math.hypot(vx, vy) <= c.liveness_rest_mps
+            if resting and math.hypot(px - gx, py - gy) <= c.liveness_block_m:
                 blocked = True
             bx, by = px - rx, py - ry
             d = math.sqrt(bx * bx + by * by)
+            if d <= c.R_c and not resting:
+                traffic = True
             if 1e-9 < d <= c.R_c:
                 mx += bx / d
                 my += by / d
-        state[i, BLOCKED] = 1.0 if blocked else 0.0
-        if blocked:
+        state[i, BLOCKED] = 1.0 if blocked else (2.0 if traffic else 0.0)
+        if blocked or traffic:
             state[i, T_BEST_S] = t_s
             state[i, STALLED] = 0.0
             state[i, ESCAPE_UNTIL_S] = -math.inf

@@ -93,8 +93,8 @@ def test_a_second_escape_takes_the_other_side_and_lasts_longer() -> None:
 def test_escape_turns_away_from_the_neighbours() -> None:
     live = Liveness(LAW, 1)
     r, g = np.array([[0.0, 0.0]]), np.array([[800.0, 0.0]])
-    pos = np.array([[[30.0, 40.0]]])  # a neighbour ahead-left (east > 0), moving
-    vel = np.array([[[8.0, 0.0]]])
+    pos = np.array([[[30.0, 40.0]]])  # a neighbour ahead-left (east > 0), resting (a bias)
+    vel = np.array([[[3.0, 0.0]]])
     mask = np.ones((1, 1), bool)
     t = 0.0
     o = g
@@ -102,6 +102,37 @@ def test_escape_turns_away_from_the_neighbours() -> None:
         o = live.goal(r, g, pos, vel, mask, t, DT)
         t += DT
     assert live.stalled[0] and o[0, 1] < 0.0  # the escape turns east-negative, away from it
+
+
+def test_traffic_in_range_is_not_a_stall() -> None:
+    """A neighbour in range moving faster than liveness_rest_mps: the paper's law is resolving
+    a live encounter (or a body herds the agent): no stall is counted, no escape (random seed
+    269: an escape while a class-B body herded the agent left it 56 m short)."""
+    live = Liveness(LAW, 1)
+    r, g = np.array([[0.0, 0.0]]), np.array([[800.0, 0.0]])
+    pos = np.array([[[50.0, 30.0]]])
+    vel = np.array([[[0.0, P.liveness_rest_mps + 0.5]]])
+    mask = np.ones((1, 1), bool)
+    t = 0.0
+    for _ in range(round(3 * P.liveness_window_s / DT)):
+        o = live.goal(r, g, pos, vel, mask, t, DT)
+        t += DT
+        assert np.array_equal(o, g)
+    assert not live.stalled[0] and live.state[0, BLOCKED] == 2.0 and live.escapes[0] == 0
+
+
+@pytest.mark.slow
+def test_herded_agent_is_not_sent_away_by_an_escape() -> None:
+    """Random seed 269 (15 agents, a class-B body, accepted by the check): with a first version
+    that counted stalls in traffic, agent a7, pushed 450 -> 870 m from its goal by the body,
+    was sent on escapes of growing length and ended 56 m short; now every agent arrives (at
+    320 s, as with liveness off)."""
+    from sim_bridge.search import make_scenario
+
+    sc = make_scenario("random", 269)
+    assert check_assumptions(sc) == []
+    res = run_scenario(sc)
+    assert res.reached.all() and min(res.min_sep_aa_m, res.min_sep_ab_m) >= sc.law.d_m
 
 
 def test_a_resting_neighbour_at_the_goal_blocks_and_is_not_a_stall() -> None:
