@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from guidance.errors import ConfigError
 from guidance.law import FLAG_NAMES, ControlMemory, Law, make_law, warm_up
+from guidance.liveness import Liveness
 from guidance.mapping import setpoint_from_state
 from guidance.neighbours import find_neighbours, gather
 from guidance.observer import ObserverState
@@ -66,6 +67,8 @@ class RunResult:
     agent_steps: int
     guard_ticks: dict[str, int]
     violations: list[Violation] = field(default_factory=list)
+    stalled: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))  # D21, at end
+    stall_time_s: F64 = field(default_factory=lambda: np.zeros(0))  # D21, total per agent
 
 
 def _goals_clear(pos_b: F64, goals: F64, radius_m: float) -> bool:
@@ -134,6 +137,7 @@ class _Setup:
     tol: float
     flag_bits: NDArray[np.int64]
     flag_hist: NDArray[np.int64]
+    live: Liveness  # no-progress detection and escape (D21), state shared by both engines
 
 
 def _setup(sc: Scenario, seed: int | None, record_every_s: float | None) -> _Setup:
@@ -180,6 +184,7 @@ def _setup(sc: Scenario, seed: int | None, record_every_s: float | None) -> _Set
         flag_bits=flag_bits,
         # ticks per flags value, decoded at the end
         flag_hist=np.zeros(2 * int(flag_bits.max()), np.int64),
+        live=Liveness(law, n),
     )
 
 
@@ -253,6 +258,8 @@ def run_scenario(
             name: int(c) for name, c in zip(FLAG_NAMES.values(), guard_counts, strict=True)
         },
         violations=check_assumptions(sc) if check else [],
+        stalled=su.live.stalled,
+        stall_time_s=su.live.stall_time_s,
     )
 
 
@@ -290,8 +297,8 @@ def _run_reference(su: _Setup, progress: Callable[[float], None] | None) -> _Run
         dpos, dvel = sens.draw(everyone, np.where(found, idx, 0), mask=found, tick=k)
         nb.pos_m[...] += dpos
         nb.vel_mps[...] += dvel
-        # liveness: goal_eff from liveness_step (lead plugs in at merge)
-        goal_eff = goals
+        # liveness (D21): the goal the law is given this tick
+        goal_eff = su.live.goal(obs.r_hat_m, goals, nb.pos_m, nb.vel_mps, nb.mask, t, dt)
         out, mem = law(obs.r_hat_m, obs.u_hat_mps, obs.e_m, goal_eff, nb, dt, mem)
         su.flag_hist += np.bincount(out.flags, minlength=su.flag_hist.size)[: su.flag_hist.size]
         obs = obs.with_command(out.accel_mps2)
@@ -415,7 +422,7 @@ def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunO
         k, stopped, n_rec, st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask = tick.run_chunk(
             law.c_array, fp, ip, k0, k1,
             st.pos, st.vel, st.last_wind, st.r_hat, st.u_hat, st.e, st.a,
-            st.u_id_prev, st.u_id_dot, st.has_prev, goals, st.goal_eff,
+            st.u_id_prev, st.u_id_dot, st.has_prev, goals, st.goal_eff, su.live.state,
             st.r_new, st.u_new, st.pos_all, st.vel_all, st.wbuf, st.last_out,
             st.speed, st.direction, st.u_id, st.udot, st.acc, st.flags, st.nearest,
             st.count, st.ok, st.counts,
@@ -456,6 +463,8 @@ def result_metrics(res: RunResult) -> dict[str, Any]:
         wall_time_s=res.wall_time_s,
         agent_steps=res.agent_steps,
         violations=[str(v) for v in res.violations],
+        stalled=res.stalled,
+        stall_time_s=res.stall_time_s,
         extra={"guard_ticks": res.guard_ticks, "plant": sc.plant, "seed": sc.seed},
     )
 

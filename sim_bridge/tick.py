@@ -9,7 +9,8 @@ Per control tick k (t = k dt), in the order of the reference path (``sim_bridge.
    ``query_cells``: the same search and order as ``find_neighbours``), then the gather;
 3. ``sensing``: the bounded error (``guidance.sensing.sensing_error``, the counter-based
    generator keyed by (seed, tick, observer, target)) drawn only for the neighbours found;
-4. ``law``: ``guidance.law._law_kernel``, THE law (no copy), with the goal ``goal_eff``;
+4. ``law``: ``guidance.law._law_kernel``, THE law (no copy), with the goal ``goal_eff`` that
+   ``guidance.liveness.liveness_step`` (D21) hands it;
 5. ``truth``: ground-truth minima over the pairs found at the tick (``pair_minima``'s
    semantics: the tick's positions, then every plant substep until the next tick), goal errors;
 6. ``plant``: ``sub`` substeps of the plant (eq. 1 or the autopilot model,
@@ -29,6 +30,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from guidance.law import _law_kernel
+from guidance.liveness import liveness_step
 from guidance.neighbours import build_cells, query_cells
 from guidance.observer import _observer_kernel
 from guidance.sensing import STREAM_POS, STREAM_VEL, sensing_error
@@ -236,7 +238,7 @@ def stage_plant(
 def run_chunk(
     carr: NDArray[np.void], fp: F64, ip: I64, k0: int, k1: int,
     pos: F64, vel: F64, last_wind: F64, r_hat: F64, u_hat: F64, e: F64, a: F64,
-    u_id_prev: F64, u_id_dot: F64, has_prev: B1, goals: F64, goal_eff: F64,
+    u_id_prev: F64, u_id_dot: F64, has_prev: B1, goals: F64, goal_eff: F64, live_state: F64,
     r_new: F64, u_new: F64, pos_all: F64, vel_all: F64, wbuf: F64, last_out: F64,
     speed: F64, direction: F64, u_id: F64, udot: F64, acc: F64, flags: I64, nearest: F64,
     count: I64, ok: B1, counts: I64,
@@ -282,9 +284,8 @@ def run_chunk(
             fp[FP_VEL_BOUND], walk_p, walk_v, fp[FP_WALK_STEP], nbr_pos, nbr_vel, nbr_mask,
         )  # fmt: skip
         # 4. the law (one implementation: guidance.law)
-        # liveness: goal_eff from liveness_step (lead plugs in at merge)
-        for i in range(n):
-            goal_eff[i, 0], goal_eff[i, 1] = goals[i, 0], goals[i, 1]
+        # liveness (D21, guidance.liveness): the goal the law is given this tick
+        liveness_step(carr, r_hat, goals, nbr_pos, nbr_vel, nbr_mask, t, dt, live_state, goal_eff)
         _law_kernel(
             carr, r_hat, u_hat, e, goal_eff, nbr_pos, nbr_vel, nbr_mask, dt if math.isfinite(dt) else 0.0,
             u_id_prev, u_id_dot, has_prev, speed, direction, u_id, udot, acc, flags, nearest,

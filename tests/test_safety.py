@@ -32,7 +32,7 @@ from guidance.safety import (
 )
 from sim_bridge.batch import run_scenario
 from sim_bridge.scenario import check_assumptions, load_scenario
-from sim_bridge.search import make_scenario
+from sim_bridge.search import make_scenario, paper_law
 
 SAFETY_BITS = FLAG_SAFETY_BRAKE | FLAG_SAFETY_PROJECT | FLAG_SAFETY_INFEASIBLE
 P = LawParams()
@@ -207,9 +207,7 @@ def test_dense_lattice_collides_with_the_papers_law_and_not_with_the_filter() ->
     lattice, d_s = 29, goals 2 R_c apart, constant-bias sensing, mild spatial wind)."""
     sc = make_scenario("lattice", 3)
     assert len(sc.agents) == 14
-    paper = run_scenario(
-        replace(sc, law=replace(sc.law, safety_filter=False, closing_deadband_mps=0.0))
-    )
+    paper = run_scenario(replace(sc, law=paper_law(sc.law)))
     safe = run_scenario(sc)
     assert min(paper.min_sep_aa_m, paper.min_sep_ab_m) < P.d_m
     assert min(safe.min_sep_aa_m, safe.min_sep_ab_m) >= P.d_m
@@ -298,7 +296,9 @@ def test_the_config_check_warns_when_the_filter_is_off() -> None:
     assert "law.safety_filter" in w and "S6" in w
 
 
-def _passing_a_resting_agent(seed: int, band_mps: float) -> tuple[int, float]:
+def _passing_a_resting_agent(
+    seed: int, band_mps: float, liveness: bool = True
+) -> tuple[int, float]:
     from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec, WindSpec
 
     sc = Scenario(
@@ -309,7 +309,7 @@ def _passing_a_resting_agent(seed: int, band_mps: float) -> tuple[int, float]:
             AgentSpec("a", (0.0, 0.0), (0.0, 0.0)),  # resting at its goal
             AgentSpec("b", (-250.0, 50.0), (250.0, 50.0), 32.0),  # passes it 50 m off
         ),
-        law=replace(P, closing_deadband_mps=band_mps),
+        law=replace(P, closing_deadband_mps=band_mps, liveness=liveness),
         sensing=SensingSpec(model="bias"),
         wind=WindSpec(kind="constant"),
         record_rate_hz=1.0,
@@ -322,9 +322,13 @@ def _passing_a_resting_agent(seed: int, band_mps: float) -> tuple[int, float]:
 def test_bias_standstill_scenario_arrives_with_the_deadband() -> None:
     """Scenario-level C2: agent b passes agent a resting at its goal; constant-bias sensing. With
     eq. (41) as printed, b stops about 300 m short for good in 4 of seeds 0-9 (0, 1, 3, 9 with
-    the counter-based sensing generator of issue 14; seed 0 here); with D19 all 10 arrive."""
-    reached, err = _passing_a_resting_agent(0, 0.0)
+    the counter-based sensing generator of issue 14; seed 0 here); with D19 all 10 arrive.
+    Liveness (D21) off for the first: with it on, the standstill is detected and escaped even
+    without D19."""
+    reached, err = _passing_a_resting_agent(0, 0.0, liveness=False)
     assert reached == 1 and err > 250.0
+    reached, err = _passing_a_resting_agent(0, 0.0, liveness=True)
+    assert reached == 2 and err < P.Delta_e
     reached, err = _passing_a_resting_agent(0, P.closing_deadband_mps)
     assert reached == 2 and err < P.Delta_e
 
@@ -339,3 +343,47 @@ def test_bias_chatter_beside_a_resting_neighbour_arrives() -> None:
     res = run_scenario(sc)
     assert res.reached.all(), res.final_goal_error_m
     assert min(res.min_sep_aa_m, res.min_sep_ab_m) >= sc.law.d_m
+
+
+def test_a_head_on_pair_inside_d_s_separates_at_full_acceleration() -> None:
+    """Outside the conditions (deliverable 5): two agents 10 m apart at rest, each goal beyond
+    the other (the worst case: the paper's field pulls them through each other). The run says
+    the guarantee does not apply (Assumption 3, S3 with the numbers); the filter pushes them
+    apart at accel_max (saturated, mostly along the line of centres) from the first tick, the
+    distance never shrinks, the pair separates at the barrier's rate and D_f is regained within
+    4 s (2.9 s measured)."""
+    from sim_bridge.batch import result_metrics
+    from sim_bridge.scenario import AgentSpec, Scenario, SensingSpec, WindSpec
+
+    sc = Scenario(
+        name="inside-head-on",
+        duration_s=10.0,
+        seed=0,
+        agents=(
+            AgentSpec("a", (0.0, 0.0), (600.0, 0.0)),
+            AgentSpec("b", (10.0, 0.0), (-600.0, 0.0), 32.0),
+        ),
+        law=P,
+        sensing=SensingSpec(model="none"),
+        wind=WindSpec(kind="constant"),
+        record_rate_hz=50.0,
+    )
+    res = run_scenario(sc)
+    m = result_metrics(res)
+    assert m["guarantee"].startswith("does not apply: Assumption 3 (starts): a and b start 10.0 m")
+    assert "Product S3 (start distance)" in m["guarantee"] and "short by 31.18 m" in m["guarantee"]
+    tr = res.trajectory
+    rel = tr.pos_a_m[:, 0] - tr.pos_a_m[:, 1]
+    d = np.hypot(*rel.T)
+    assert (np.diff(d) >= -1e-9).all() and res.min_sep_aa_m >= 10.0 - 1e-9
+    early = tr.t_s < 0.1
+    assert tr.accel_mps2 is not None
+    acc = tr.accel_mps2[early, 0]
+    assert np.allclose(np.hypot(*acc.T), P.accel_max)  # saturated: as fast as the limit allows
+    assert ((acc * rel[early] / d[early, None]).sum(-1) > 0.8 * P.accel_max).all()  # a flees b
+    # then apart at the barrier's separating rate (>= eps_s = 5 m/s between the two) until D_f
+    rate = np.diff(d) / np.diff(tr.t_s)
+    mid = (tr.t_s[1:] > 1.0) & (d[1:] < derive(P).D_f)
+    assert mid.any() and (rate[mid] >= P.eps_s - 0.1).all()
+    assert tr.t_s[np.argmax(d >= derive(P).D_f)] < 4.0 and d.max() >= derive(P).D_f
+    assert res.guard_ticks["safety_project"] + res.guard_ticks["safety_infeasible"] > 0

@@ -51,8 +51,10 @@ from ..law import (
     Law,
     Neighbours,
 )
+from ..liveness import Liveness
 from ..mapping import setpoint_from_state
 from ..observer import ObserverState
+from ..safety import GuaranteeMonitor
 from .link import BRAKE, TYPE_MASK_VEL_ACCEL, TYPE_MASK_VEL_ONLY, LocalSetpoint, PositionSample
 
 F64 = NDArray[np.float64]
@@ -90,6 +92,9 @@ class TickResult:
     n_neighbours: int
     nearest_m: float
     dt_s: float
+    stalled: bool = False  # no progress to the goal for a window (D21)
+    stall_time_s: float = 0.0  # total time stalled (D21)
+    guarantee: str = "applies"  # separation guarantee: "applies" / "does not apply: ..."
 
 
 @dataclass(frozen=True)
@@ -172,6 +177,8 @@ class Controller:
         self._a_meas = (0.0, 0.0)  # low-passed measured acceleration [m/s^2]
         self._a_prev = (0.0, 0.0)  # acceleration commanded at the previous tick
         self._ramping = True  # A5: ramp the acceleration in at the next engage
+        self.liveness = Liveness(law, 1)  # D21
+        self.guarantee = GuaranteeMonitor(law.params)
 
     def to_fleet(self, s: PositionSample) -> tuple[float, float, float]:
         if self.frame is not None:
@@ -381,9 +388,17 @@ class Controller:
         neighbours, lost_near = neighbours_at(_t2(ob.r_hat_m[0]))
         brake = brake or lost_near
         nb = _BRAKE_NEIGHBOURS if (brake and active) else neighbours
-        goal, f_app = self._approach_goal(ob.r_hat_m[0])
-        flags |= f_app
+        goal_true = np.array([self.goal_m], dtype=np.float64)
+        live = active and not brake and dt > 0.0
+        goal = self.liveness.goal_for(live, ob.r_hat_m, goal_true, neighbours,
+                                      s.time_boot_ms / 1e3, dt)  # fmt: skip
+        if np.array_equal(goal, goal_true):
+            goal, f_app = self._approach_goal(ob.r_hat_m[0])  # A2
+            flags |= f_app
+        # else: a D21 escape, a rotated goal at the same distance (far from the goal, where the
+        # A2 braking profile does not bind)
         out, mem = self.law(ob.r_hat_m, ob.u_hat_mps, ob.e_m, goal, nb, dt, self.memory)
+        self.guarantee.update(active, float(out.nearest_m[0]), s.time_boot_ms / 1e3)
         self.memory = mem
         flags |= int(out.flags[0])
         if brake:
@@ -433,4 +448,7 @@ class Controller:
             n_neighbours=int(out.in_range[0]) if not brake else 0,
             nearest_m=float(out.nearest_m[0]),
             dt_s=dt,
+            stalled=bool(self.liveness.stalled[0]),
+            stall_time_s=float(self.liveness.stall_time_s[0]),
+            guarantee=self.guarantee.text,
         )
