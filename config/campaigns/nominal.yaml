@@ -21,14 +21,15 @@ families:
     accept: product
   - name: obstacles
     description: 2-4 class-A agents among 1-2 class-B bodies (straight, circling, a small swarm)
-    weight: 2
+    weight: 1.5
     class_a: {min: 2, max: 4}
     layouts: [random, crossing, grid]
     travel_m: {min: 80, max: 200}
+    duration_factor: 2.0
     class_b:
       count: {min: 1, max: 2}
       motions: [straight, straight, circling, swarm]
-      speed_mps: {min: 1.0, max: 5.0}
+      speed_mps: {min: 3.0, max: 7.0}
       circle_radius_m: {min: 60, max: 150}
       swarm_size: {min: 2, max: 3}
     wind: {kinds: [constant, spatial, spatiotemporal], amplitude: {min: 0.0, max: 1.0}}
@@ -41,7 +42,8 @@ families:
     class_a: {min: 2, max: 4}
     layouts: [random, grid]
     travel_m: {min: 80, max: 200}
-    class_b: {count: 1, motions: [waypoints], speed_mps: {min: 1.0, max: 4.0}}
+    duration_factor: 2.0
+    class_b: {count: 1, motions: [waypoints], speed_mps: {min: 2.0, max: 5.0}}
     wind: {kinds: [spatial, spatiotemporal], amplitude: {min: 0.3, max: 1.0}}
     sensing: {models: [uniform, bias]}
     accept: paper

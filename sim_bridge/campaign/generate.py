@@ -175,11 +175,11 @@ def _body(
             count=round(_draw(rng, b.swarm_size)),
             spacing_m=_draw(rng, b.swarm_spacing_m),
         )
-    else:  # straight: crosses the point p after 20-80 s
+    else:  # straight: crosses the point p after 10-40 s (then leaves: the run ends sooner)
         spec = ObstacleSpec(
             id=bid,
             motion="constant",
-            start=_pt(p - v * float(rng.uniform(20.0, 80.0))),
+            start=_pt(p - v * float(rng.uniform(10.0, 40.0))),
             velocity=_pt(v),
         )
     return spec, speed
