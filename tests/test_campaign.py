@@ -215,6 +215,10 @@ def test_flatten_metrics_takes_any_new_metric() -> None:
     assert flat["m_reached__n_true"] == 1 and flat["m_time_to_goal_s__n_null"] == 1
     assert flat["m_guard_ticks__safety_brake"] == 2 and flat["m_stall_time_s"] == 1.5
     assert flat["m_guarantee__holds"] == 1 and json.loads(flat["m_reached"]) == [True, False]
+    assert flatten_metrics({"min_separation_m": math.inf})["m_min_separation_m"] is None
+    for bad in ({"x": math.nan}, {"x": [1.0, math.nan]}):
+        with pytest.raises(ValueError):  # a NaN becomes an exception row, never a stored value
+            flatten_metrics(bad)
 
 
 # ---------------------------------------------------------------------------------------------

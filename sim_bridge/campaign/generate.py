@@ -115,7 +115,8 @@ def _layout(
         sp = max(s_start, g_sep) * 1.001
         w1 = (np.arange(n1) - (n1 - 1) / 2.0) * sp
         w2 = (np.arange(n2) - (n2 - 1) / 2.0) * sp
-        half = max(travel / 2.0, max(n1, n2) * sp / 2.0 + sp)
+        # the nearest start (goal) pair across the streams is sqrt(2) (half - W/2) apart
+        half = max(travel / 2.0, (max(n1, n2) - 1) * sp / 2.0 + 0.75 * sp)
         starts = np.vstack(
             [np.stack([w1, np.full(n1, -half)], 1), np.stack([np.full(n2, -half), w2], 1)]
         )

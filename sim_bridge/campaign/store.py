@@ -60,7 +60,7 @@ def flatten_metrics(m: Mapping[str, Any], prefix: str = "m_") -> dict[str, Any]:
         if isinstance(v, Mapping):
             out.update(flatten_metrics(v, f"{col}__"))
         elif isinstance(v, (list, tuple)):
-            out[col] = json.dumps(v)
+            out[col] = json.dumps(v, allow_nan=False)  # a NaN is an error, never stored
             if v and all(isinstance(x, bool) for x in v):
                 out[f"{col}__n_true"] = sum(bool(x) for x in v)
             elif any(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
@@ -68,14 +68,16 @@ def flatten_metrics(m: Mapping[str, Any], prefix: str = "m_") -> dict[str, Any]:
                 out[f"{col}__max"] = max(nums)
                 out[f"{col}__min"] = min(nums)
                 out[f"{col}__n_null"] = sum(x is None for x in v)
-        elif isinstance(v, float) and not math.isfinite(v):
-            out[col] = None
+        elif isinstance(v, float) and math.isnan(v):
+            raise ValueError(f"metric {key} is NaN")  # an error row, never a stored NaN
+        elif isinstance(v, float) and math.isinf(v):
+            out[col] = None  # as metrics.json: never measured
         elif isinstance(v, bool):
             out[col] = int(v)
         elif v is None or isinstance(v, (int, float, str)):
             out[col] = v
         else:
-            out[col] = json.dumps(v, default=str)
+            out[col] = json.dumps(v, default=str, allow_nan=False)
     return out
 
 
