@@ -24,7 +24,7 @@ families:
     weight: 1.5
     class_a: {min: 2, max: 4}
     layouts: [random, crossing, grid]
-    travel_m: {min: 80, max: 200}
+    travel_m: {min: 60, max: 150}
     duration_factor: 2.0
     class_b:
       count: {min: 1, max: 2}
