@@ -115,7 +115,8 @@ def _layout(
         sp = max(s_start, g_sep) * 1.001
         w1 = (np.arange(n1) - (n1 - 1) / 2.0) * sp
         w2 = (np.arange(n2) - (n2 - 1) / 2.0) * sp
-        half = max(travel / 2.0, max(n1, n2) * sp / 2.0 + sp)
+        # the nearest start (goal) pair across the streams is sqrt(2) (half - W/2) apart
+        half = max(travel / 2.0, (max(n1, n2) - 1) * sp / 2.0 + 0.75 * sp)
         starts = np.vstack(
             [np.stack([w1, np.full(n1, -half)], 1), np.stack([np.full(n2, -half), w2], 1)]
         )
@@ -175,11 +176,11 @@ def _body(
             count=round(_draw(rng, b.swarm_size)),
             spacing_m=_draw(rng, b.swarm_spacing_m),
         )
-    else:  # straight: crosses the point p after 20-80 s
+    else:  # straight: crosses the point p after 10-40 s (then leaves: the run ends sooner)
         spec = ObstacleSpec(
             id=bid,
             motion="constant",
-            start=_pt(p - v * float(rng.uniform(20.0, 80.0))),
+            start=_pt(p - v * float(rng.uniform(10.0, 40.0))),
             velocity=_pt(v),
         )
     return spec, speed
