@@ -25,7 +25,7 @@ families:
     class_a: {min: 2, max: 4}
     layouts: [random, crossing, grid]
     travel_m: {min: 60, max: 150}
-    duration_factor: 2.0
+    duration_factor: 2.5  # 2.0 left 7 of 1,000 short by timing out after a detour
     class_b:
       count: {min: 1, max: 2}
       motions: [straight, straight, circling, swarm]
@@ -42,7 +42,7 @@ families:
     class_a: {min: 2, max: 4}
     layouts: [random, grid]
     travel_m: {min: 80, max: 200}
-    duration_factor: 2.0
+    duration_factor: 2.5
     class_b: {count: 1, motions: [waypoints], speed_mps: {min: 2.0, max: 5.0}}
     wind: {kinds: [spatial, spatiotemporal], amplitude: {min: 0.3, max: 1.0}}
     sensing: {models: [uniform, bias]}
