@@ -24,7 +24,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from guidance.geo import GeoPoint, geodetic_to_ned, ned_to_geodetic
 
-from .config import parse_version
+from .config import SimConfig, parse_version
 from .vehicle import (
     ACCEPTED,
     BRAKE,
@@ -43,6 +43,7 @@ from .vehicle import (
     Command,
     Setpoint,
     VehicleBase,
+    ideal_limits,
     sw_version,
 )
 
@@ -97,6 +98,28 @@ def ap_ne(home: GeoPoint, lat_deg: float, lon_deg: float) -> tuple[float, float]
     return n, math.radians(lon_deg - home.lon_deg) * AP_RADIUS_M * scale
 
 
+# ArduCopter defaults of the limits the service reads (AC_WPNav.cpp, AC_PosControl.cpp,
+# Parameters.cpp), with their AP_Param types: what ``dynamics: firmware`` serves (its loop,
+# sim_bridge.mavsim.dynamics.AP_COPTER, shapes at the same 250 cm/s^2, 5 m/s^3, 30 deg).
+AP_COPTER_PARAMS: dict[str, tuple[float, int]] = {
+    "WPNAV_SPEED": (1000.0, mavlink.MAV_PARAM_TYPE_REAL32),  # cm/s
+    "WPNAV_ACCEL": (250.0, mavlink.MAV_PARAM_TYPE_REAL32),  # cm/s^2
+    "ANGLE_MAX": (3000.0, mavlink.MAV_PARAM_TYPE_INT16),  # cdeg
+    "PSC_JERK_XY": (5.0, mavlink.MAV_PARAM_TYPE_REAL32),  # m/s^3
+}
+
+
+def ap_ideal_params(cfg: SimConfig) -> dict[str, tuple[float, int]]:
+    """The same limits for the ideal plant (``dynamics: ideal``; docs/mavsim.md "Parameters")."""
+    lim = ideal_limits(cfg)
+    return {
+        "WPNAV_SPEED": (round(lim.speed_mps * 100.0), mavlink.MAV_PARAM_TYPE_REAL32),
+        "WPNAV_ACCEL": (round(lim.accel_mps2 * 100.0), mavlink.MAV_PARAM_TYPE_REAL32),
+        "ANGLE_MAX": (8000.0, mavlink.MAV_PARAM_TYPE_INT16),  # the parameter's maximum
+        "PSC_JERK_XY": (lim.jerk_mps3, mavlink.MAV_PARAM_TYPE_REAL32),
+    }
+
+
 class ArduCopterVehicle(VehicleBase):
     autopilot = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
     dialect = "ardupilot"
@@ -109,6 +132,19 @@ class ArduCopterVehicle(VehicleBase):
         self._origin_announced = False
         self.no_rc_descent = False
         self._handlers["REQUEST_DATA_STREAM"] = self._on_request_data_stream
+
+    # --- parameters (GCS_Param.cpp; docs/mavsim.md "Parameters"): values sent as floats ---
+    def param_table(self) -> dict[str, tuple[float, int]]:
+        table: dict[str, tuple[float, int]] = {
+            # mode_guided.cpp's timeout: modelled (failsafes below reads it).
+            "GUID_TIMEOUT": (self.cfg.guid_timeout_s, mavlink.MAV_PARAM_TYPE_REAL32),
+            # Ground-station failsafe, default 0 (off): not modelled (no GCS-loss failsafe here).
+            "FS_GCS_ENABLE": (0.0, mavlink.MAV_PARAM_TYPE_INT8),
+        }
+        table.update(
+            AP_COPTER_PARAMS if self.options.dynamics == "firmware" else ap_ideal_params(self.cfg)
+        )
+        return table
 
     def _on_request_data_stream(self, msg: Any, link: Any, t_s: float) -> None:
         """Legacy stream groups (MAVProxy, QGC on ArduPilot): set the SRn_* rate of a group."""
@@ -234,7 +270,7 @@ class ArduCopterVehicle(VehicleBase):
             self.mode == "GUIDED"
             and self.behaviour == TRACK
             and self.velaccel_target
-            and t_s - self.sp_time_s > self.cfg.guid_timeout_s
+            and t_s - self.sp_time_s > self.param("GUID_TIMEOUT")
         ):
             self.stats["guid_timeout"] += 1
             self.velaccel_target = False

@@ -24,7 +24,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from guidance.geo import GeoPoint, geodetic_to_ned, ned_to_geodetic
 
-from .config import parse_version
+from .config import SimConfig, parse_version
 from .vehicle import (
     ACCEPTED,
     GROUND,
@@ -49,6 +49,7 @@ from .vehicle import (
     Command,
     Setpoint,
     VehicleBase,
+    ideal_limits,
     sw_version,
 )
 
@@ -124,6 +125,31 @@ def encode_custom_mode(mode: str) -> int:
 OBL_ACTIONS = {"rtl": 3, "land": 4, "hold": 5}
 
 
+# PX4 main defaults of the multicopter limits the service reads (mc_pos_control_params.c,
+# multicopter_autonomous_params.c; the SIH airframe keeps them): what ``dynamics: firmware``
+# serves (its velocity loop, sim_bridge.mavsim.dynamics.PX4_SIH, flies the same 45 deg, 12 m/s).
+PX4_SIH_PARAMS: dict[str, float] = {
+    "MPC_XY_VEL_MAX": 12.0,  # m/s
+    "MPC_ACC_HOR": 3.0,  # m/s^2, auto modes
+    "MPC_ACC_HOR_MAX": 5.0,  # m/s^2
+    "MPC_TILTMAX_AIR": 45.0,  # deg
+    "MPC_JERK_AUTO": 4.0,  # m/s^3
+}
+
+
+def px4_ideal_params(cfg: SimConfig) -> dict[str, float]:
+    """The same limits for the ideal plant (``dynamics: ideal``), from what it tracks
+    (``ideal_limits``; docs/mavsim.md "Parameters")."""
+    lim = ideal_limits(cfg)
+    return {
+        "MPC_XY_VEL_MAX": lim.speed_mps,
+        "MPC_ACC_HOR": cfg.accel_max_mps2,
+        "MPC_ACC_HOR_MAX": lim.accel_mps2,
+        "MPC_TILTMAX_AIR": 89.0,  # the parameter's maximum: no lean limit
+        "MPC_JERK_AUTO": lim.jerk_mps3,
+    }
+
+
 def _param_float(value: int) -> float:
     """PX4 encodes INT32 parameters bytewise in PARAM_VALUE's float (PARAM_ENCODE_BYTEWISE)."""
     return float(struct.unpack("<f", struct.pack("<i", value))[0])
@@ -171,49 +197,28 @@ class Px4Vehicle(VehicleBase):
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        # The parameters the offboard failsafe reads, served over the parameter protocol.
-        self.params: dict[str, tuple[float, int]] = {
-            "COM_OBL_RC_ACT": (
-                float(OBL_ACTIONS[self.cfg.px4_offboard_loss_action]),
-                mavlink.MAV_PARAM_TYPE_INT32,
-            ),
-            "COM_OF_LOSS_T": (self.cfg.px4_offboard_loss_s, mavlink.MAV_PARAM_TYPE_REAL32),
-        }
-        self._handlers["PARAM_REQUEST_READ"] = self._on_param_request_read
-        self._handlers["PARAM_SET"] = self._on_param_set
         self._origin_announced = False
 
-    def _param_value(self, name: str, link: Any, t_s: float) -> None:
-        value, ptype = self.params[name]
-        wire = _param_float(int(value)) if ptype == mavlink.MAV_PARAM_TYPE_INT32 else value
-        index = list(self.params).index(name)
-        link.send_msg(
-            mavlink.MAVLink_param_value_message(
-                name.encode(), wire, ptype, len(self.params), index
-            ),
-            t_s,
+    # --- parameters (mavlink_parameters.cpp; docs/mavsim.md "Parameters") ---
+    def param_table(self) -> dict[str, tuple[float, int]]:
+        real, int32 = mavlink.MAV_PARAM_TYPE_REAL32, mavlink.MAV_PARAM_TYPE_INT32
+        table: dict[str, tuple[float, int]] = {
+            # Commander's offboard loss: modelled (failsafes below reads them).
+            "COM_OBL_RC_ACT": (float(OBL_ACTIONS[self.cfg.px4_offboard_loss_action]), int32),
+            "COM_OF_LOSS_T": (self.cfg.px4_offboard_loss_s, real),
+        }
+        limits = (
+            PX4_SIH_PARAMS if self.options.dynamics == "firmware" else px4_ideal_params(self.cfg)
         )
+        table.update({k: (v, real) for k, v in limits.items()})
+        return table
 
-    def _on_param_request_read(self, msg: Any, link: Any, t_s: float) -> None:
-        name = str(msg.param_id).rstrip("\x00")
-        if msg.param_index >= 0 and msg.param_index < len(self.params):
-            name = list(self.params)[msg.param_index]
-        if name in self.params:
-            self._param_value(name, link, t_s)
-        else:
-            self.stats["param_unknown"] += 1
+    def param_wire(self, value: float, ptype: int) -> float:
+        return _param_float(int(value)) if ptype == mavlink.MAV_PARAM_TYPE_INT32 else float(value)
 
-    def _on_param_set(self, msg: Any, link: Any, t_s: float) -> None:
-        name = str(msg.param_id).rstrip("\x00")
-        if name not in self.params:
-            self.stats["param_unknown"] += 1
-            return
-        _, ptype = self.params[name]
-        value = float(_param_int(msg.param_value)) if ptype == mavlink.MAV_PARAM_TYPE_INT32 else (
-            float(msg.param_value))  # fmt: skip
-        self.params[name] = (value, ptype)
-        self.stats["param_set"] += 1
-        self._param_value(name, link, t_s)
+    def param_from_wire(self, wire: float, ptype: int) -> float:
+        # PX4 reads the float field as the parameter's own type (bytewise for INT32).
+        return float(_param_int(wire)) if ptype == mavlink.MAV_PARAM_TYPE_INT32 else float(wire)
 
     def to_firmware_frame(self, n: float, e: float) -> tuple[float, float]:
         # The truth (WGS-84 tangent plane at home) as PX4's EKF reports it: its map projection.
@@ -378,9 +383,9 @@ class Px4Vehicle(VehicleBase):
         if self.mode == "TAKEOFF" and self.armed and self.behaviour == GROUND:
             self.behaviour = TAKEOFF
         if self.mode == "OFFBOARD" and self.armed and self.behaviour in (GROUND, HOLD, TRACK):
-            if t_s - self.sp_time_s > self.params["COM_OF_LOSS_T"][0]:
+            if t_s - self.sp_time_s > self.param("COM_OF_LOSS_T"):
                 self.stats["offboard_lost"] += 1
-                action = int(self.params["COM_OBL_RC_ACT"][0])
+                action = int(self.param("COM_OBL_RC_ACT"))
                 mode = {3: "RTL", 4: "LAND"}.get(action, "LOITER")
                 self.mode = "OFFBOARD"  # set_mode from OFFBOARD to the failsafe mode
                 self.set_mode(mode, t_s)

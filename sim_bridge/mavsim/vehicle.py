@@ -33,6 +33,14 @@ log = logging.getLogger(__name__)
 
 NAN = float("nan")
 COMPID: int = int(mavlink.MAV_COMP_ID_AUTOPILOT1)
+PARAM_INT_TYPES = (
+    mavlink.MAV_PARAM_TYPE_UINT8,
+    mavlink.MAV_PARAM_TYPE_INT8,
+    mavlink.MAV_PARAM_TYPE_UINT16,
+    mavlink.MAV_PARAM_TYPE_INT16,
+    mavlink.MAV_PARAM_TYPE_UINT32,
+    mavlink.MAV_PARAM_TYPE_INT32,
+)
 
 # Behaviours (what the position controller is doing; modes map onto these).
 GROUND, HOLD, TAKEOFF, LAND, RTL, TRACK, BRAKE = (
@@ -214,8 +222,10 @@ class VehicleBase:
             # Explicit no-ops: seen from every GCS / SDK, nothing to do.
             "HEARTBEAT": _noop,
             "SYSTEM_TIME": _noop,
-            "PARAM_REQUEST_LIST": _noop,
-            "PARAM_REQUEST_READ": _noop,
+            # The parameter protocol (docs/mavsim.md "Parameters"): the dialect's table.
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
+            "PARAM_SET": self._on_param_set,
             "MISSION_REQUEST_LIST": _noop,
             "REQUEST_DATA_STREAM": _noop,
             "MANUAL_CONTROL": _noop,
@@ -235,6 +245,8 @@ class VehicleBase:
         }
         self._tick_cache: dict[str, Any] = {}
         self._after_ack: list[Any] = []
+        # Parameters served over the parameter protocol (name -> (value, MAV_PARAM_TYPE)).
+        self.params: dict[str, tuple[float, int]] = self.param_table()
 
     # ------------------------------------------------------------------ dialect hooks
     def custom_mode(self) -> int:
@@ -329,6 +341,69 @@ class VehicleBase:
             log.info("%s: disarmed (%s)", self.id, reason)
         self.armed = False
         self.has_flown = False
+
+    # ------------------------------------------------------------------ parameters
+    def param_table(self) -> dict[str, tuple[float, int]]:
+        """The dialect's parameters, name -> (value, MAV_PARAM_TYPE), in index order."""
+        return {}
+
+    def param_wire(self, value: float, ptype: int) -> float:
+        """PARAM_VALUE.param_value of a parameter (ArduPilot: the value as a float)."""
+        return float(value)
+
+    def param_from_wire(self, wire: float, ptype: int) -> float:
+        """A PARAM_SET value as the parameter's own type stores it (ArduPilot rounds integers)."""
+        return float(round(wire)) if ptype in PARAM_INT_TYPES else float(wire)
+
+    def param(self, name: str) -> float:
+        return self.params[name][0]
+
+    def _param_value_msg(self, name: str) -> Any:
+        value, ptype = self.params[name]
+        return mavlink.MAVLink_param_value_message(
+            name.encode(),
+            self.param_wire(value, ptype),
+            ptype,
+            len(self.params),
+            list(self.params).index(name),
+        )
+
+    def _on_param_request_read(self, msg: Any, link: LinkBase, t_s: float) -> None:
+        # PX4 MavlinkParametersManager / ArduPilot GCS_Param: a negative param_index looks the name up,
+        # any other index is the parameter at that index; an unknown one is not answered.
+        names = list(self.params)
+        idx = int(msg.param_index)
+        name = str(msg.param_id).rstrip("\x00") if idx < 0 else (
+            names[idx] if 0 <= idx < len(names) else "")  # fmt: skip
+        if name not in self.params:
+            self.stats["param_unknown"] += 1
+            return
+        self.stats["param_read"] += 1
+        link.send_msg(self._param_value_msg(name), t_s)
+
+    def _on_param_request_list(self, msg: Any, link: LinkBase, t_s: float) -> None:
+        self.stats["param_list"] += 1
+        for name in self.params:
+            link.send_msg(self._param_value_msg(name), t_s)
+
+    def _on_param_set(self, msg: Any, link: LinkBase, t_s: float) -> None:
+        # Both firmwares: an unknown name or a non-finite value changes nothing and is not
+        # answered; a set is echoed as PARAM_VALUE on every link (param-change notification).
+        name = str(msg.param_id).rstrip("\x00")
+        if name not in self.params:
+            self.stats["param_unknown"] += 1
+            return
+        _, ptype = self.params[name]
+        value = self.param_from_wire(float(msg.param_value), ptype)
+        if not math.isfinite(value):
+            self.stats["param_rejected"] += 1
+            return
+        self.params[name] = (value, ptype)
+        self.stats["param_set"] += 1
+        log.info("%s: parameter %s = %g", self.id, name, value)
+        m = self._param_value_msg(name)
+        for lk in self.links or [link]:
+            lk.send_msg(m, t_s)
 
     # ------------------------------------------------------------------ inbound
     def handle(self, msg: Any, link: LinkBase, t_s: float) -> None:
@@ -917,6 +992,34 @@ class VehicleBase:
             0,
             1000 + self.sysid,
         )
+
+
+# guidance.service.airframe.AirframeOptions.accel_fraction's default: the service gives the law
+# this share of the autopilot's acceleration (a margin for a velocity loop's error).
+SERVICE_ACCEL_FRACTION = 0.9
+
+
+@dataclass(frozen=True)
+class IdealLimits:
+    """The horizontal limits the ideal plant (``dynamics: ideal``) serves as parameters."""
+
+    speed_mps: float
+    accel_mps2: float
+    jerk_mps3: float
+
+
+def ideal_limits(cfg: SimConfig) -> IdealLimits:
+    """What the ideal plant follows, as the limits the service reads (docs/mavsim.md
+    "Parameters"): it tracks every acceleration up to ``sim.accel_max_mps2`` exactly, so the
+    acceleration is that over the service's loop margin (rounded up to 0.01 m/s^2: the law keeps
+    all of it); it integrates the acceleration with no speed limit of its own (``sim.speed_max_mps``
+    clips velocity setpoints only), so twice that (the service takes the wind off it); the jerk
+    is the service's own default ramp, accel_max / 0.5 s."""
+    return IdealLimits(
+        speed_mps=2.0 * cfg.speed_max_mps,
+        accel_mps2=math.ceil(cfg.accel_max_mps2 / SERVICE_ACCEL_FRACTION * 100.0) / 100.0,
+        jerk_mps3=cfg.accel_max_mps2 / 0.5,
+    )
 
 
 def _noop(msg: Any, link: LinkBase, t_s: float) -> None:
