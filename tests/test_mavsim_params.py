@@ -85,7 +85,9 @@ def test_read_by_name_index_list_and_set_with_echo(dialect: str) -> None:
             # By name and by index: the same parameter.
             for pid, m in table.items():
                 assert name(read(c, 1, "", m.param_index)) == pid
-                assert read(c, 1, pid).param_index == m.param_index
+                # A read by name: PX4 replies with the index, ArduPilot with the -1 asked for.
+                by_name = m.param_index if dialect == "px4" else 0xFFFF
+                assert read(c, 1, pid).param_index == by_name
             # The encodings: PX4 sends an INT32 bytewise in the float, ArduPilot the value.
             if dialect == "px4":
                 act = table["COM_OBL_RC_ACT"]
@@ -109,6 +111,7 @@ def test_read_by_name_index_list_and_set_with_echo(dialect: str) -> None:
             c.mav.param_set_send(1, 1, pid.encode(), wire, ptype)
             echo = wait_msg(c, "PARAM_VALUE", 3.0, lambda m: name(m) == pid)
             assert decode(dialect, echo) == new and echo.param_type == ptype
+            assert echo.param_index == (table[pid].param_index if dialect == "px4" else 0xFFFF)
             assert decode(dialect, read(c, 1, pid)) == new
             assert sim.vehicles[0].param(pid) == new
             # PARAM_SET of an unknown name: nothing changes, no answer.

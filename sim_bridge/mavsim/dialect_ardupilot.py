@@ -146,6 +146,13 @@ class ArduCopterVehicle(VehicleBase):
         )
         return table
 
+    def param_reply_index(self, name: str, requested: int | None) -> int:
+        # GCS_Param.cpp: a read's reply carries the index asked for (-1, 65535 on the wire, for a
+        # read by name); a set's echo (GCS::send_parameter_value) carries -1.
+        if requested is None or requested < 0:
+            return 0xFFFF
+        return requested
+
     def _on_request_data_stream(self, msg: Any, link: Any, t_s: float) -> None:
         """Legacy stream groups (MAVProxy, QGC on ArduPilot): set the SRn_* rate of a group."""
         sid = int(msg.req_stream_id)

@@ -358,14 +358,19 @@ class VehicleBase:
     def param(self, name: str) -> float:
         return self.params[name][0]
 
-    def _param_value_msg(self, name: str) -> Any:
+    def param_reply_index(self, name: str, requested: int | None) -> int:
+        """PARAM_VALUE.param_index of a reply to a read by ``requested`` (None: a set's echo or
+        the list). PX4: the parameter's index, always."""
+        return list(self.params).index(name)
+
+    def _param_value_msg(self, name: str, requested: int | None = None) -> Any:
         value, ptype = self.params[name]
         return mavlink.MAVLink_param_value_message(
             name.encode(),
             self.param_wire(value, ptype),
             ptype,
             len(self.params),
-            list(self.params).index(name),
+            self.param_reply_index(name, requested),
         )
 
     def _on_param_request_read(self, msg: Any, link: LinkBase, t_s: float) -> None:
@@ -379,12 +384,12 @@ class VehicleBase:
             self.stats["param_unknown"] += 1
             return
         self.stats["param_read"] += 1
-        link.send_msg(self._param_value_msg(name), t_s)
+        link.send_msg(self._param_value_msg(name, idx), t_s)
 
     def _on_param_request_list(self, msg: Any, link: LinkBase, t_s: float) -> None:
         self.stats["param_list"] += 1
         for name in self.params:
-            link.send_msg(self._param_value_msg(name), t_s)
+            link.send_msg(self._param_value_msg(name, list(self.params).index(name)), t_s)
 
     def _on_param_set(self, msg: Any, link: LinkBase, t_s: float) -> None:
         # Both firmwares: an unknown name or a non-finite value changes nothing and is not
