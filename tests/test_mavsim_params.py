@@ -31,6 +31,11 @@ FAILSAFE = {
 }
 LIMITS = {"px4": PX4_PARAMS, "ardupilot": ARDUPILOT_PARAMS}
 INT32 = mavlink.MAV_PARAM_TYPE_INT32
+ENCODING = {
+    "px4": mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
+    "ardupilot": mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
+}
+OTHER = {"px4": "ardupilot", "ardupilot": "px4"}
 
 
 def bytewise(i: int) -> float:
@@ -88,7 +93,11 @@ def test_read_by_name_index_list_and_set_with_echo(dialect: str) -> None:
                 # A read by name: PX4 replies with the index, ArduPilot with the -1 asked for.
                 by_name = m.param_index if dialect == "px4" else 0xFFFF
                 assert read(c, 1, pid).param_index == by_name
-            # The encodings: PX4 sends an INT32 bytewise in the float, ArduPilot the value.
+            # The encodings, as AUTOPILOT_VERSION announces them: PX4 sends an INT32 bytewise
+            # in the float, ArduPilot the value as a float (C cast).
+            c.mav.command_long_send(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0)
+            caps = wait_msg(c, "AUTOPILOT_VERSION").capabilities
+            assert caps & ENCODING[dialect] and not caps & ENCODING[OTHER[dialect]]
             if dialect == "px4":
                 act = table["COM_OBL_RC_ACT"]
                 assert act.param_type == INT32 and act.param_value == bytewise(3)  # RTL

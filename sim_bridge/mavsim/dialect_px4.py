@@ -194,6 +194,7 @@ class Px4Vehicle(VehicleBase):
     autopilot = mavlink.MAV_AUTOPILOT_PX4
     dialect = "px4"
     boot_mode = "LOITER"
+    param_encoding = mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)

@@ -343,6 +343,10 @@ class VehicleBase:
         self.has_flown = False
 
     # ------------------------------------------------------------------ parameters
+    # AUTOPILOT_VERSION's parameter encoding: ArduPilot C-cast (the value as a float); PX4
+    # overrides it with bytewise.
+    param_encoding: int = mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+
     def param_table(self) -> dict[str, tuple[float, int]]:
         """The dialect's parameters, name -> (value, MAV_PARAM_TYPE), in index order."""
         return {}
@@ -983,6 +987,7 @@ class VehicleBase:
             mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
             | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
             | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | self.param_encoding
         )
         return mavlink.MAVLink_autopilot_version_message(
             caps,
