@@ -30,6 +30,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from guidance.law import _law_kernel, make_law, warm_up
+from guidance.liveness import initial_state
 from guidance.params import LawParams
 from guidance.sensing import MODEL_CODES
 
@@ -54,6 +55,7 @@ class _Fleet:
         side = 1000.0 * math.sqrt(n / 48.0)
         self.n = n
         self.st = tick.TickState(n, 0)
+        self.live = initial_state(n)  # liveness (D21), as batch.run_scenario's
         self.st.pos[:] = rng.uniform(-side / 2, side / 2, (n, 2))
         self.st.r_hat[:] = self.st.pos
         self.goals = rng.uniform(-side / 2, side / 2, (n, 2))
@@ -89,7 +91,7 @@ class _Fleet:
         _, _, _, st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask = tick.run_chunk(
             self.law.c_array, self.fp, self.ip, self.k, self.k + ticks,
             st.pos, st.vel, st.last_wind, st.r_hat, st.u_hat, st.e, st.a,
-            st.u_id_prev, st.u_id_dot, st.has_prev, self.goals, st.goal_eff,
+            st.u_id_prev, st.u_id_dot, st.has_prev, self.goals, st.goal_eff, self.live,
             st.r_new, st.u_new, st.pos_all, st.vel_all, st.wbuf, st.last_out,
             st.speed, st.direction, st.u_id, st.udot, st.acc, st.flags, st.nearest,
             st.count, st.ok, st.counts, st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask,
