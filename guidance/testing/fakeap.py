@@ -57,6 +57,14 @@ class MiniAutopilot:
         self.params: dict[str, int] = {"COM_OBL_RC_ACT": 5, "FS_GCS_ENABLE": 0}  # Hold; none
         # REAL32 parameters: the offboard / guided loss timeouts
         self.float_params: dict[str, float] = {"COM_OF_LOSS_T": 1.0, "GUID_TIMEOUT": 3.0}
+        # the airframe's limits (guidance.service.airframe), answered like an autopilot does, so
+        # a setup never waits airframe.param_s: values that lower none of the default law's
+        # limits (this peer follows any setpoint; the same choice as fts-sim's ideal dynamics)
+        self.float_params.update(
+            {"MPC_XY_VEL_MAX": 40.0, "MPC_ACC_HOR": 12.0, "MPC_ACC_HOR_MAX": 13.34,
+             "MPC_TILTMAX_AIR": 89.0, "MPC_JERK_AUTO": 24.0, "WPNAV_SPEED": 4000.0,
+             "WPNAV_ACCEL": 1334.0, "ANGLE_MAX": 8000.0, "PSC_JERK_XY": 24.0}
+        )  # fmt: skip
         self.autopilot = autopilot
         self.origin = origin
         self.pos = list(pos_ned_m)
