@@ -95,7 +95,9 @@ def test_shipped_specs_load(path: Path) -> None:
 
 
 def test_shipped_specs_are_the_three_the_issue_names() -> None:
-    assert {p.name for p in SHIPPED} == {"nominal.yaml", "adversarial.yaml", "paper-sweep.yaml"}
+    # the three issue 15 names, and issue 10's search as a campaign (guarantee.yaml)
+    names = {"nominal.yaml", "adversarial.yaml", "paper-sweep.yaml", "guarantee.yaml"}
+    assert {p.name for p in SHIPPED} == names
 
 
 @pytest.mark.parametrize(

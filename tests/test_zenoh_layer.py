@@ -223,7 +223,7 @@ def test_bench_dispatches_from_tools() -> None:
     """The dispatcher lives above what it times (the layers: tests/test_architecture.py)."""
     from tools.bench import SUITES, main
 
-    assert set(SUITES) == {"core", "tick", "scenario", "sim", "loop"}
+    assert set(SUITES) == {"core", "tick", "scenario", "sim", "loop", "service-start"}
     with pytest.raises(SystemExit) as exc:
         main(["no-such-suite"])
     assert exc.value.code == 2

@@ -60,6 +60,9 @@ STALL_WITHIN_S = 5.0  # a stall that ended this recently explains a failsafe mod
 MODE_TRIES = 3  # DO_SET_MODE sent this many times within timeouts.mode_ack_s
 
 
+ORIGIN_PREFER_S = 0.5  # after HOME_POSITION, wait this long for GPS_GLOBAL_ORIGIN [s]
+
+
 class State(enum.Enum):
     """What the service is doing with its vehicle. Transitions (docs/service.md):
 
@@ -322,6 +325,16 @@ class AutopilotSession:
                     f"{self.id} to fly without one"
                 )
             assert self.origin is not None
+            if self.origin.source != "GPS_GLOBAL_ORIGIN":
+                # HOME_POSITION came first: the EKF origin itself is better (PX4's home is
+                # where the vehicle booted, its altitude a GPS fix off the EKF's reference;
+                # seen in SITL 0.8 m off). Both were requested; give the origin a moment.
+                self.link.request_message(mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+                self.wait(lambda: self.origin is not None and
+                          self.origin.source == "GPS_GLOBAL_ORIGIN", ORIGIN_PREFER_S)  # fmt: skip
+                if self.origin.source == "GPS_GLOBAL_ORIGIN":
+                    log.info("%s local origin from GPS_GLOBAL_ORIGIN: %s", self.id,
+                             self.origin.point)  # fmt: skip
             # the autopilot's own projection about its EKF origin (docs/service.md, "Frames")
             self.frame = LocalFrame(self.origin.point, fleet_origin, projection_for(self.autopilot))
             offset = self.frame.offset_m

@@ -298,7 +298,14 @@ class Px4Vehicle(VehicleBase):
             if self.sp is not None and self.armed:
                 self.behaviour = TRACK
             return ACCEPTED
-        if mode == "LOITER" and self.mode != "OFFBOARD":
+        if mode == "LOITER" and (
+            self.mode != "OFFBOARD" or (self.sp is not None and self.sp.yaw_rad is not None)
+        ):
+            # the heading now: entering from another mode, or from OFFBOARD setpoints that
+            # carried an absolute yaw (measured on SIH: with the service's yaw in every
+            # setpoint, LOITER keeps the engage heading within 1.1-1.9 deg, docs/sitl.md);
+            # only after yaw-free OFFBOARD setpoints does LOITER turn back to the navigator's
+            # last yaw (the "re-yaws on entering LOITER")
             self.nav_yaw_rad = self.heading_rad
         self.mode = mode
         if mode in _HOLD_LIKE:
