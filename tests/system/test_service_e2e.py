@@ -151,6 +151,22 @@ class Fleet:
         return True
 
 
+def _restart_v3_and_arrive(f: Fleet) -> Any:
+    """Restart v3's killed service; every vehicle reaches its goal, separation kept, every
+    service exits 0 (the simulator's truth). Returns the truth record."""
+    f.spawn("v3", arm=False)
+    wait_for(lambda: bool(f.status("v3").get("active")), 40.0, "v3 re-engaged")
+    wait_for(lambda: f.all_near_goals(0.5), 90.0, "every vehicle at its goal")
+    rcs = f.stop()
+    assert set(rcs.values()) == {0}, rcs
+    metrics, tr = truth(f)
+    assert metrics["min_separation_m"] >= LAW["d_m"], metrics
+    pos = tr["pos_a_m"][-1]
+    for i, a in enumerate(f.agents):
+        assert np.hypot(*(pos[i] - np.array(a["goal"]))) < 1.0
+    return tr
+
+
 @pytest.fixture
 def fleet_factory(live_fleet: Callable[[str], LiveFleet]) -> Iterator[Callable[..., Fleet]]:
     made: list[Fleet] = []
@@ -250,16 +266,7 @@ def test_ardupilot_paper_plant_wind_kill_restart(fleet_factory: Callable[..., Fl
     assert st["autopilot"] == "ardupilot" and st["mode"] == "GUIDED"
     wait_for(lambda: (f.status("v3").get("distance_to_goal_m") or 999) < 64.0, 20.0, "v3 moving")
     f.kill("v3")  # mid-run: GUID_TIMEOUT (3 s) brakes the vehicle, still GUIDED
-    f.spawn("v3", arm=False)
-    wait_for(lambda: bool(f.status("v3").get("active")), 40.0, "v3 re-engaged")
-    wait_for(lambda: f.all_near_goals(0.5), 90.0, "every vehicle at its goal")
-    rcs = f.stop()
-    assert set(rcs.values()) == {0}, rcs
-    metrics, tr = truth(f)
-    assert metrics["min_separation_m"] >= LAW["d_m"], metrics
-    pos = tr["pos_a_m"][-1]
-    for i, a in enumerate(f.agents):
-        assert np.hypot(*(pos[i] - np.array(a["goal"]))) < 1.0
+    tr = _restart_v3_and_arrive(f)
     assert (tr["custom_mode"][-1] == 17).all()  # BRAKE after the clean shutdown
     _no_jump(f.live.record_path("v3", 1))
 
@@ -282,16 +289,7 @@ def test_ardupilot_rejoin_while_moving_has_no_setpoint_step(
 
     wait_for(fast, 30.0, "v3 flying > 3 m/s")
     f.kill("v3")  # the vehicle flies on at its last setpoint (GUID_TIMEOUT 30 s)
-    f.spawn("v3", arm=False)
-    wait_for(lambda: bool(f.status("v3").get("active")), 40.0, "v3 re-engaged")
-    wait_for(lambda: f.all_near_goals(0.5), 90.0, "every vehicle at its goal")
-    rcs = f.stop()
-    assert set(rcs.values()) == {0}, rcs
-    metrics, tr = truth(f)
-    assert metrics["min_separation_m"] >= LAW["d_m"], metrics
-    pos = tr["pos_a_m"][-1]
-    for i, a in enumerate(f.agents):
-        assert np.hypot(*(pos[i] - np.array(a["goal"]))) < 1.0
+    _restart_v3_and_arrive(f)
     rec = load(f.live.record_path("v3", 1))
     k = int(np.argmax(rec["active"] > 0.5))
     t, yn, ye = rec["t_s"], rec["y_n_m"], rec["y_e_m"]
