@@ -247,8 +247,10 @@ def kill_restart(run: Run, victim: str, failsafe_modes: set[int], after: str) ->
     run.state["restarted_goal"] = st.get("goal")
     run.state["runtime_goal"] = {"north_m": goals[victim][0], "east_m": goals[victim][1]}
     # the runtime goal is resumed from the service's state dir (issue 13 6b): not sent again
-    run.state["rejoin"] = rejoin_step(run.svc.records[victim][-1], truth, LAW["accel_max"])
     run.legs["kill_restart"] = fly_leg(run.fleet, run.svc, leg, LAW, 150.0)
+    # after the leg: the record is streamed, and right at engage it holds only the first few
+    # ticks (CI once checked 14 of the 250)
+    run.state["rejoin"] = rejoin_step(run.svc.records[victim][-1], truth, LAW["accel_max"])
     fig = figures(run, run.legs["kill_restart"])
     fig["rejoin"] = run.state["rejoin"]
     fig["failsafe_modes"] = run.state["failsafe_modes"]
