@@ -41,8 +41,11 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
+# two workers (tests/conftest.py: one group per module, real SITL in one group); the slowest
+# tests listed at the end
+PYTEST_WORKERS ?= 2
 test: lint typecheck
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --durations=25
 
 bench: $(STAMP)
 	$(BIN)/fts-bench
