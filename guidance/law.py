@@ -28,8 +28,9 @@ Every singular point of docs/spec.md section 7 is decided where it is coded; ``d
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar, cast
 
 import numpy as np
 from numba import njit
@@ -57,6 +58,19 @@ from .safety import (
 
 F64 = NDArray[np.float64]
 B1 = NDArray[np.bool_]
+
+_Fn = TypeVar("_Fn", bound=Callable[..., Any])
+
+
+def njit_no_refcount(fn: _Fn) -> _Fn:
+    """``@njit(cache=True)`` without numba's runtime (``_nrt=False``): no allocation inside, and
+    no atomic reference counting of the arrays handed from function to function, which in a loop
+    over agents was ~40 % of the law step and a quarter of the batch tick (perf: NRT_incref /
+    NRT_decref). ``_nrt`` is numba's own (underscored) target option; a function that allocates
+    fails to compile with it, loudly. For the hot loops, with the allocation in a caller."""
+    jit: Any = njit
+    return cast("_Fn", jit(cache=True, _nrt=False)(fn))
+
 
 # Status bits (LawOutput.flags). OK is 0.
 FLAG_NONFINITE_SELF = 1  # own estimate/error/goal not finite: brake (D8)
@@ -178,6 +192,7 @@ def input_flags(
     pos: F64,
     vel: F64,
     mask: B1,
+    i: int,
 ) -> int:
     """D8: FLAG_NONFINITE_SELF if the own estimate, error or goal is not finite, else
     FLAG_NONFINITE_NEIGHBOUR if a valid neighbour slot is not finite (it is not dropped: it
@@ -194,11 +209,11 @@ def input_flags(
     )
     if not self_ok:
         return FLAG_NONFINITE_SELF
-    for k in range(pos.shape[0]):
-        if not mask[k]:
+    for k in range(pos.shape[1]):
+        if not mask[i, k]:
             continue
-        px, py = pos[k, 0], pos[k, 1]
-        vx, vy = vel[k, 0], vel[k, 1]
+        px, py = pos[i, k, 0], pos[i, k, 1]
+        vx, vy = vel[i, k, 0], vel[i, k, 1]
         if not (
             math.isfinite(px) and math.isfinite(py) and math.isfinite(vx) and math.isfinite(vy)
         ):
@@ -249,6 +264,7 @@ def blended_field(
     fgy: float,
     pos: F64,
     mask: B1,
+    i: int,
 ) -> tuple[float, float, float, int, int]:
     """F of eq. (6): sum_j sigma_ij F_ij + prod_j (1 - sigma_ij) F_g, with F_ij of eq. (4) and
     sigma of eq. (5), over the valid neighbours with d_hat <= R_c (D10: at R_c counts).
@@ -262,10 +278,10 @@ def blended_field(
     nearest = math.inf
     count = 0
     flags = 0
-    for k in range(pos.shape[0]):
-        if not mask[k]:
+    for k in range(pos.shape[1]):
+        if not mask[i, k]:
             continue
-        jx, jy = rx - pos[k, 0], ry - pos[k, 1]
+        jx, jy = rx - pos[i, k, 0], ry - pos[i, k, 1]
         d = math.sqrt(jx * jx + jy * jy)
         if d < nearest:
             nearest = d
@@ -309,7 +325,7 @@ def heading(
 
 @njit(cache=True, inline="always")
 def direction_step(
-    c: KernelConstants, rx: float, ry: float, gx: float, gy: float, pos: F64, mask: B1
+    c: KernelConstants, rx: float, ry: float, gx: float, gy: float, pos: F64, mask: B1, i: int
 ) -> tuple[float, float, float, float, int, int]:
     """Step 1 (eqs. 3-7) at the estimate r_hat = (rx, ry) with goal (gx, gy).
 
@@ -319,7 +335,7 @@ def direction_step(
     dist_g = math.sqrt(dgx * dgx + dgy * dgy)
     fgx, fgy, flags = goal_field(c, dgx, dgy, dist_g)
     fx, fy, nearest, count, f_blend = blended_field(
-        c, rx, ry, dgx, dgy, dist_g, fgx, fgy, pos, mask
+        c, rx, ry, dgx, dgy, dist_g, fgx, fgy, pos, mask, i
     )
     nx, ny, f_head = heading(c, fx, fy, dgx, dgy, dist_g)
     return nx, ny, dist_g, nearest, count, flags | f_blend | f_head
@@ -387,6 +403,7 @@ def speed_eq39(
     pos: F64,
     vel: F64,
     mask: B1,
+    i: int,
 ) -> tuple[float, int]:
     """s_i of eq. (39), the robust law (obstacles cannot be told from agents; the default).
 
@@ -398,14 +415,14 @@ def speed_eq39(
     flags = 0
     in_ds_m, in_ds_acc = math.inf, 0.0  # soft-min state over neighbours with d_hat <= d_s
     all_m, all_acc = math.inf, 0.0  # soft-min state over every neighbour in range
-    for k in range(pos.shape[0]):
-        if not mask[k]:
+    for k in range(pos.shape[1]):
+        if not mask[i, k]:
             continue
-        jx, jy = rx - pos[k, 0], ry - pos[k, 1]
+        jx, jy = rx - pos[i, k, 0], ry - pos[i, k, 1]
         d = math.sqrt(jx * jx + jy * jy)
         if d > c.R_c:
             continue
-        den, raw_den, J, f = closing_terms(c, jx, jy, nx, ny, vel[k, 0], vel[k, 1])
+        den, raw_den, J, f = closing_terms(c, jx, jy, nx, ny, vel[i, k, 0], vel[i, k, 1])
         flags |= f
         # D19 (guidance/safety.py): beyond d_s (ramped in up to d_r) a sensed closing speed
         # within the sensing bound may be the velocity bias of a resting neighbour.
@@ -435,6 +452,7 @@ def speed_eq24(
     pos: F64,
     vel: F64,
     mask: B1,
+    i: int,
 ) -> tuple[float, int]:
     """s_i of eq. (24), the cooperative law (option ``speed_law: eq24``; s_i >= 0).
 
@@ -446,16 +464,16 @@ def speed_eq24(
     flags = 0
     in_ds_m, in_ds_acc = math.inf, 0.0  # soft-min state over neighbours with d_hat <= d_s
     ii_m, ii_acc = math.inf, 0.0  # soft-min state over I_i
-    for k in range(pos.shape[0]):
-        if not mask[k]:
+    for k in range(pos.shape[1]):
+        if not mask[i, k]:
             continue
-        jx, jy = rx - pos[k, 0], ry - pos[k, 1]
+        jx, jy = rx - pos[i, k, 0], ry - pos[i, k, 1]
         d = math.sqrt(jx * jx + jy * jy)
         if d > c.R_c:
             continue
-        den, raw_den, J, f = closing_terms(c, jx, jy, nx, ny, vel[k, 0], vel[k, 1])
+        den, raw_den, J, f = closing_terms(c, jx, jy, nx, ny, vel[i, k, 0], vel[i, k, 1])
         flags |= f
-        v = speed_eq26(c, J, den, vel[k, 0], vel[k, 1])
+        v = speed_eq26(c, J, den, vel[i, k, 0], vel[i, k, 1])
         if abs(v) > c.speed_max:  # D1, before the soft-min so no inf reaches it
             flags |= FLAG_SPEED_SATURATED
             v = c.speed_max if v > 0.0 else -c.speed_max
@@ -481,15 +499,16 @@ def speed_step(
     pos: F64,
     vel: F64,
     mask: B1,
+    i: int,
 ) -> tuple[float, int]:
     """Step 2: s_i from the nominal speed u_ic (eq. 14a) and the speed law (eq. 39 by default,
     eq. 24 with ``cooperative``); 0 when there is no direction (D6); clipped to speed_max (D1).
     Returns (s_i, flags). The place for a further filter on s_i is the end of this function."""
     u_ic = nominal_speed(dist_g, c)
     if c.cooperative:
-        s, flags = speed_eq24(c, rx, ry, nx, ny, u_ic, pos, vel, mask)
+        s, flags = speed_eq24(c, rx, ry, nx, ny, u_ic, pos, vel, mask, i)
     else:
-        s, flags = speed_eq39(c, rx, ry, nx, ny, u_ic, pos, vel, mask)
+        s, flags = speed_eq39(c, rx, ry, nx, ny, u_ic, pos, vel, mask, i)
     if nx == 0.0 and ny == 0.0:
         s = 0.0
     if abs(s) > c.speed_max:  # D1
@@ -586,7 +605,9 @@ def safety_step(
     nbr_mask: B1,
     i: int,
     dt: float,
-    scratch: F64,
+    scratch_px: F64,
+    scratch_py: F64,
+    scratch_b: F64,
 ) -> tuple[float, float, int, int]:
     """D18, the last-resort safety filter (``guidance.safety.safety_filter``), after eq. (22).
 
@@ -599,7 +620,7 @@ def safety_step(
         rx, ry, uidx + c0x, uidy + c0y, ux + c0x, uy + c0y, c0x, c0y,
         nbr_pos, nbr_vel, nbr_mask, i,
         c.D_f, c.brake_fraction * c.accel_max, c.accel_max, c.eps_s, c.velocity_max, c.R_c, dt,
-        scratch[0], scratch[1], scratch[2],
+        scratch_px, scratch_py, scratch_b,
     )  # fmt: skip
     flags = 0
     if mode == MODE_BRAKE:
@@ -635,7 +656,9 @@ def acceleration_step(
     nbr_vel: F64,
     nbr_mask: B1,
     i: int,
-    scratch: F64,
+    scratch_px: F64,
+    scratch_py: F64,
+    scratch_b: F64,
 ) -> tuple[float, float, float, float, float, float, int]:
     """Step 3: u_hat_id (eq. 22), the safety filter (D18), its rate (D2) and a_i (eq. 27) from
     s_i n_i, the estimate u_hat = (ux, uy), the output error e = (ex, ey) and the previous
@@ -645,7 +668,23 @@ def acceleration_step(
     mode = MODE_NONE
     if c.safety_filter and dt > 0.0:
         uidx, uidy, mode, f_safe = safety_step(
-            c, rx, ry, uidx, uidy, ux, uy, ex, ey, nbr_pos, nbr_vel, nbr_mask, i, dt, scratch
+            c,
+            rx,
+            ry,
+            uidx,
+            uidy,
+            ux,
+            uy,
+            ex,
+            ey,
+            nbr_pos,
+            nbr_vel,
+            nbr_mask,
+            i,
+            dt,
+            scratch_px,
+            scratch_py,
+            scratch_b,
         )
         flags |= f_safe
     dux, duy = desired_velocity_rate(
@@ -690,30 +729,69 @@ def _law_kernel(
     ``(N, K, 2)``, ``(N, K)``, dt [s] and the ``ControlMemory`` arrays; out: the ``LawOutput``
     arrays in field order and the next ``ControlMemory.has_prev``, written here. Flat
     arguments because packed in tuples they cost ~0.4 us more per call to unbox (3 % of a
-    vehicle step)."""
+    vehicle step). The rows are ``_law_rows``; this checks the shapes and allocates the safety
+    filter's work arrays (D18), once per call."""
     if not (
         u_id_prev.shape == r_hat.shape
         and u_id_dot_prev.shape == r_hat.shape
         and has_prev.shape[0] == r_hat.shape[0]
     ):
         raise ValueError("law: memory (ControlMemory) must hold (N, 2), (N, 2), (N,) arrays")
+    kk = max(nbr_pos.shape[1], 1)
+    _law_rows(
+        carr, r_hat, u_hat, e, goal, nbr_pos, nbr_vel, nbr_mask, dt, u_id_prev, u_id_dot_prev,
+        has_prev, o_speed, o_dir, o_u_id, o_udot, o_a, o_flags, o_nearest, o_count, o_has_prev,
+        np.empty(kk), np.empty(kk), np.empty(kk),
+    )  # fmt: skip
+
+
+@njit_no_refcount
+def _law_rows(
+    carr: ConstantsArray,
+    r_hat: F64,
+    u_hat: F64,
+    e: F64,
+    goal: F64,
+    nbr_pos: F64,
+    nbr_vel: F64,
+    nbr_mask: B1,
+    dt: float,
+    u_id_prev: F64,
+    u_id_dot_prev: F64,
+    has_prev: B1,
+    o_speed: F64,
+    o_dir: F64,
+    o_u_id: F64,
+    o_udot: F64,
+    o_a: F64,
+    o_flags: NDArray[np.int64],
+    o_nearest: F64,
+    o_count: NDArray[np.int64],
+    o_has_prev: B1,
+    scratch_px: F64,
+    scratch_py: F64,
+    scratch_b: F64,
+) -> None:
+    """``_law_kernel``'s loop over the agents, compiled without numba's reference counting
+    (``_nrt=False``: it allocates nothing): every array handed to a helper, inlined or called
+    (the safety filter), otherwise costs an atomic increment and decrement per agent, which
+    was ~40 % of the law step (measured with perf: NRT_incref / NRT_decref)."""
     c = load_constants(carr[0])
-    scratch = np.empty((3, max(nbr_pos.shape[1], 1)))  # the safety filter's work rows (D18)
     for i in range(r_hat.shape[0]):
         rx, ry = r_hat[i, 0], r_hat[i, 1]
         ux, uy = u_hat[i, 0], u_hat[i, 1]
         ex, ey = e[i, 0], e[i, 1]
         gx, gy = goal[i, 0], goal[i, 1]
-        pos, vel, mask = nbr_pos[i], nbr_vel[i], nbr_mask[i]
+        pos, vel, mask = nbr_pos, nbr_vel, nbr_mask  # row i of each: no views
 
-        flags = input_flags(rx, ry, ux, uy, ex, ey, gx, gy, pos, vel, mask)
+        flags = input_flags(rx, ry, ux, uy, ex, ey, gx, gy, pos, vel, mask, i)
         if flags & FLAG_BRAKE:
             uidx, uidy, ax, ay = brake(c, flags, ux, uy)
             s, nx, ny, dux, duy, count = 0.0, 0.0, 0.0, 0.0, 0.0, 0
             nearest = math.nan if flags & FLAG_NONFINITE_SELF else math.inf
         else:
-            nx, ny, dist_g, nearest, count, f_dir = direction_step(c, rx, ry, gx, gy, pos, mask)
-            s, f_speed = speed_step(c, rx, ry, nx, ny, dist_g, pos, vel, mask)
+            nx, ny, dist_g, nearest, count, f_dir = direction_step(c, rx, ry, gx, gy, pos, mask, i)
+            s, f_speed = speed_step(c, rx, ry, nx, ny, dist_g, pos, vel, mask, i)
             uidx, uidy, dux, duy, ax, ay, f_acc = acceleration_step(
                 c,
                 s,
@@ -735,7 +813,9 @@ def _law_kernel(
                 nbr_vel,
                 nbr_mask,
                 i,
-                scratch,
+                scratch_px,
+                scratch_py,
+                scratch_b,
             )
             flags = f_dir | f_speed | f_acc
 

@@ -386,6 +386,7 @@ def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunO
     ip[tick.IP_STOP] = int(sc.stop_when_reached)
     walk_p, walk_v = su.sens.walk_state()
     truth = np.array([math.inf, math.inf, math.inf])
+    prof = np.zeros(tick.PR_SIZE, np.int64)  # cycles per stage (fts-bench reads its own)
     # ticks per call: ~2e5 agent-steps (a fraction of a second of wall time, so progress and
     # Ctrl-C stay prompt), at most 10 simulated seconds; whole records
     per_call = min(2e5 / n, 10.0 * p.control_rate_hz)
@@ -427,7 +428,7 @@ def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunO
             st.speed, st.direction, st.u_id, st.udot, st.acc, st.flags, st.nearest,
             st.count, st.ok, st.counts,
             st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask,
-            pb_tick, vb_tick, pb_sub, walk_p, walk_v, truth, su.flag_hist,
+            pb_tick, vb_tick, pb_sub, walk_p, walk_v, truth, su.flag_hist, prof,
             rec["t"], rec["pa"], rec["pb"], rec["rh"], rec["uh"], rec["ut"],
             rec["uid"], rec["acc"], rec["spd"], rec["wg"], rec["ms"],
         )  # fmt: skip

@@ -3,9 +3,9 @@
 ``tick`` (``run_tick_suite``): the compiled full tick (``sim_bridge.tick.run_chunk``: sensing
 error, observer, law, plant at 2 substeps, wind, ground truth) on a random fleet at constant
 density (48 agents per km^2) for N = 48, 1000, 10000 (``batch_tick_agent_steps_per_s``: N ->
-agent-steps per second, median of 3), and the share of each stage in the tick at N = 48 and
-1000 (``tick_stage_share``: "N/stage" -> fraction; each stage timed alone in a compiled loop,
-so no dispatch is counted).
+agent-steps per second, median of 3), and the share of each stage in those ticks
+(``tick_stage_share``: "N/stage" -> fraction of the tick's CPU cycles, read inside the real
+tick by ``run_chunk``'s cycle counters, ``tick.PROF_STAGES``).
 
 ``scenario`` (``run_scenario_suite``): paper scenario 5 (48 agents) for 720 simulated seconds
 (``scenario5_wall_s``: the loop alone, compiled tick) and the whole ``fts-scenario run
@@ -26,10 +26,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
-from guidance.law import _law_kernel, make_law, warm_up
+from guidance.law import make_law, warm_up
 from guidance.liveness import initial_state
 from guidance.params import LawParams
 from guidance.sensing import MODEL_CODES
@@ -41,7 +40,6 @@ from .scenario import load_scenario
 PAPER5 = Path(__file__).resolve().parents[1] / "config" / "scenarios" / "paper-5.yaml"
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
-STAGES = ("neighbours", "sensing", "observer", "law", "truth", "plant")
 
 
 class _Fleet:
@@ -75,6 +73,7 @@ class _Fleet:
         self.fp, self.ip = fp, ip
         self.truth = np.full(3, math.inf)
         self.hist = np.zeros(4096, np.int64)
+        self.prof = np.zeros(tick.PR_SIZE, np.int64)  # cycles per stage, summed over calls
         self.k = 1  # past the first tick: the observer runs
         self.walk = np.zeros((0, 0, 2))
 
@@ -95,63 +94,12 @@ class _Fleet:
             st.r_new, st.u_new, st.pos_all, st.vel_all, st.wbuf, st.last_out,
             st.speed, st.direction, st.u_id, st.udot, st.acc, st.flags, st.nearest,
             st.count, st.ok, st.counts, st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask,
-            e0, e0, es, self.walk, self.walk, self.truth, self.hist,
+            e0, e0, es, self.walk, self.walk, self.truth, self.hist, self.prof,
             np.zeros(1), r1(n, 2), r1(0, 2), r1(n, 2), r1(n, 2), r1(n, 2), r1(n, 2), r1(n, 2),
             r1(n), r1(n), np.zeros(1),
         )  # fmt: skip
         self.k += ticks
         return time.perf_counter() - t0
-
-
-@njit(cache=True)
-def _reps_stage(
-    which: int, reps: int, carr: NDArray[np.void], fp: F64, ip: I64, st_pos: F64, vel: F64,
-    last_wind: F64, r_hat: F64, u_hat: F64, e: F64, a: F64, u_id_prev: F64, u_id_dot: F64,
-    has_prev: NDArray[np.bool_], goals: F64, r_new: F64, u_new: F64, pos_all: F64,
-    vel_all: F64, wbuf: F64, speed: F64, direction: F64, u_id: F64, udot: F64, acc: F64,
-    flags: I64, nearest: F64, count: I64, ok: NDArray[np.bool_], counts: I64, idx: I64,
-    nbr_pos: F64, nbr_vel: F64, nbr_mask: NDArray[np.bool_], walk: F64, truth: F64,
-) -> None:  # fmt: skip
-    """One stage of the tick, ``reps`` times, as ``tick.run_chunk`` calls it."""
-    pb = np.zeros((0, 2))
-    pb_sub = np.zeros((ip[tick.IP_SUB], 0, 2))
-    n = st_pos.shape[0]
-    for r in range(reps):
-        if which == 0:
-            tick.stage_bodies(0, st_pos, vel, last_wind, 0.0, 0.0, 0.0, pb, pb, pos_all, vel_all)
-            tick.stage_neighbours(pos_all, n, fp[tick.FP_RC], idx, counts)
-        elif which == 1:
-            tick.stage_sensing(
-                pos_all, vel_all, idx, counts, ip[tick.IP_SENS], 0, r, fp[tick.FP_POS_BOUND],
-                fp[tick.FP_VEL_BOUND], walk, walk, 0.05, nbr_pos, nbr_vel, nbr_mask,
-            )  # fmt: skip
-        elif which == 2:
-            tick.stage_observer(carr, st_pos, r_hat, u_hat, e, a, fp[tick.FP_DT], r_new, u_new)
-        elif which == 3:
-            _law_kernel(
-                carr, r_hat, u_hat, e, goals, nbr_pos, nbr_vel, nbr_mask, fp[tick.FP_DT],
-                u_id_prev, u_id_dot, has_prev, speed, direction, u_id, udot, acc, flags,
-                nearest, count, ok,
-            )  # fmt: skip
-        elif which == 4:
-            tick.pair_min(st_pos, pb, idx, counts, truth)
-        else:
-            tick.stage_plant(
-                fp, ip, 0.0, st_pos, vel, last_wind, u_hat, acc, wbuf, pb_sub, idx, counts, truth
-            )
-
-
-def _stage_seconds(f: _Fleet, which: int, reps: int) -> float:
-    st = f.st
-    t0 = time.perf_counter()
-    _reps_stage(
-        which, reps, f.law.c_array, f.fp, f.ip, st.pos, st.vel, st.last_wind, st.r_hat,
-        st.u_hat, st.e, st.a, st.u_id_prev, st.u_id_dot, st.has_prev, f.goals, st.r_new,
-        st.u_new, st.pos_all, st.vel_all, st.wbuf, st.speed, st.direction, st.u_id, st.udot,
-        st.acc, st.flags, st.nearest, st.count, st.ok, st.counts, st.idx, st.nbr_pos,
-        st.nbr_vel, st.nbr_mask, f.walk, f.truth,
-    )  # fmt: skip
-    return (time.perf_counter() - t0) / reps
 
 
 def _ticks_for(n: int, quick: bool) -> int:
@@ -166,15 +114,12 @@ def run_tick_suite(quick: bool = False) -> dict[str, Any]:
         f = _Fleet(n)
         ticks = _ticks_for(n, quick)
         f.run(2)  # compile / warm
+        f.prof[:] = 0
         walls = [f.run(ticks) for _ in range(3)]
         tick_rate[str(n)] = round(n * ticks / float(np.median(walls)))
-        if n <= 1000:
-            reps = max(3, ticks // 2)
-            secs = {s: float(np.median([_stage_seconds(f, i, reps) for _ in range(3)]))
-                    for i, s in enumerate(STAGES)}  # fmt: skip
-            total = sum(secs.values())
-            for s, v in secs.items():
-                share[f"{n}/{s}"] = round(v / total, 3)
+        total = float(f.prof.sum())
+        for i, s in enumerate(tick.PROF_STAGES):
+            share[f"{n}/{s}"] = round(float(f.prof[i]) / total, 3)
     return {
         "batch_tick_agent_steps_per_s": tick_rate,
         "tick_stage_share": share,

@@ -24,9 +24,14 @@ per-stage breakdown (``sim_bridge.bench``).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any, cast
 
 import numpy as np
-from numba import njit
+from llvmlite import ir  # type: ignore[import-untyped]
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from guidance.law import _law_kernel
@@ -53,6 +58,29 @@ IP_SUB, IP_REC_EVERY, IP_TICKS, IP_PLANT, IP_WIND, IP_SENS, IP_SEED, IP_STOP = r
 IP_SIZE = 8
 # truth accumulators (array ``truth``)
 TR_AA, TR_AB, TR_INTERVAL = 0, 1, 2
+# per-stage cycle counters (array ``prof``, accumulated by ``run_chunk``; ``fts-bench tick``)
+PROF_STAGES = (
+    "observer", "neighbours", "sensing", "liveness", "law", "truth", "record", "wind", "plant",
+)  # fmt: skip
+PR_OBSERVER, PR_NEIGHBOURS, PR_SENSING, PR_LIVENESS, PR_LAW = 0, 1, 2, 3, 4
+PR_TRUTH, PR_RECORD, PR_WIND, PR_PLANT = 5, 6, 7, 8
+PR_SIZE = len(PROF_STAGES)
+
+
+def _cycles_typer(typingctx: Any) -> tuple[Any, Any]:
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        fnty = ir.FunctionType(ir.IntType(64), [])
+        fn = cgutils.get_or_insert_function(  # type: ignore[no-untyped-call]
+            builder.module, fnty, "llvm.readcyclecounter"
+        )
+        return builder.call(fn, [])
+
+    return types.int64(), codegen
+
+
+cycles = cast("Callable[[], int]", intrinsic(_cycles_typer))
+"""The CPU's cycle counter (``llvm.readcyclecounter``: rdtsc on x86), in compiled code: a few
+ns per read, for the per-stage breakdown of the real tick (ratios only; not a clock)."""
 
 
 class TickState:
@@ -198,7 +226,7 @@ def pair_min(pos: F64, pb: F64, idx: I64, counts: I64, truth: F64) -> None:
 @njit(cache=True)
 def stage_plant(
     fp: F64, ip: I64, t: float, pos: F64, vel: F64, last_wind: F64, u_hat: F64, acc: F64,
-    wbuf: F64, pb_sub: F64, idx: I64, counts: I64, truth: F64,
+    wbuf: F64, pb_sub: F64, idx: I64, counts: I64, truth: F64, prof: I64,
 ) -> None:  # fmt: skip
     """``sub`` plant steps of h over one control period with the command held
     (v_sp = u_hat + w_av, a_sp = a: ``guidance.mapping``), in the wind at each step's start;
@@ -208,10 +236,12 @@ def stage_plant(
     hh = 0.5 * h * h
     for s in range(ip[IP_SUB]):
         ts = t + s * h
+        c0 = cycles()
         _wind_kernel(
             pos, ts, ip[IP_WIND], fp[FP_WX], fp[FP_WY], fp[FP_OX], fp[FP_OY], fp[FP_WS],
             fp[FP_DRIFT], fp[FP_OMEGA], wbuf,
         )  # fmt: skip
+        c1 = cycles()
         for i in range(pos.shape[0]):
             wx, wy = wbuf[i, 0], wbuf[i, 1]
             last_wind[i, 0], last_wind[i, 1] = wx, wy
@@ -228,7 +258,11 @@ def stage_plant(
                 ty = (u_hat[i, 1] + way) + fp[FP_TAU] * acc[i, 1]
                 vel[i, 0] = vel[i, 0] + fp[FP_ALPHA] * (tx - vel[i, 0])
                 vel[i, 1] = vel[i, 1] + fp[FP_ALPHA] * (ty - vel[i, 1])
+        c2 = cycles()
         pair_min(pos, pb_sub[s], idx, counts, truth)
+        prof[PR_WIND] += c1 - c0
+        prof[PR_PLANT] += c2 - c1
+        prof[PR_TRUTH] += cycles() - c2
 
 
 # ------------------------------------------------------------------------------------ chunk
@@ -244,13 +278,14 @@ def run_chunk(
     count: I64, ok: B1, counts: I64,
     idx: I64, nbr_pos: F64, nbr_vel: F64, nbr_mask: B1,
     pb_tick: F64, vb_tick: F64, pb_sub: F64, walk_p: F64, walk_v: F64,
-    truth: F64, hist: I64,
+    truth: F64, hist: I64, prof: I64,
     rec_t: F64, rec_pa: F64, rec_pb: F64, rec_rh: F64, rec_uh: F64, rec_ut: F64,
     rec_uid: F64, rec_acc: F64, rec_spd: F64, rec_wg: F64, rec_ms: F64,
 ) -> tuple[int, bool, int, I64, F64, F64, B1]:  # fmt: skip
     """Ticks k0 .. k1-1 (at most; stops after the tick ``ticks`` or when the run is done).
     Obstacle arrays are indexed from k0. Returns (last tick run, stopped, records written,
-    and the neighbour buffers, grown if a tick needed more slots)."""
+    and the neighbour buffers, grown if a tick needed more slots). ``prof`` (``PR_SIZE``,) gets
+    the CPU cycles spent in each stage added (``PROF_STAGES``)."""
     n = pos.shape[0]
     dt = fp[FP_DT]
     ticks = ip[IP_TICKS]
@@ -263,8 +298,11 @@ def run_chunk(
         t = k * dt
         c = k - k0
         # 1. observer
+        c0 = cycles()
         if k > 0:
             stage_observer(carr, pos, r_hat, u_hat, e, a, dt, r_new, u_new)
+        c1 = cycles()
+        prof[PR_OBSERVER] += c1 - c0
         # 2. neighbours (the cell list), grown when a tick finds more than the buffers hold
         stage_bodies(
             ip[IP_PLANT], pos, vel, last_wind, wax, way, fp[FP_RES_SCALE], pb_tick[c],
@@ -278,14 +316,20 @@ def run_chunk(
             nbr_vel = np.zeros((n, cap, 2))
             nbr_mask = np.zeros((n, cap), np.bool_)
             stage_neighbours(pos_all, n, fp[FP_RC], idx, counts)
+        c2 = cycles()
+        prof[PR_NEIGHBOURS] += c2 - c1
         # 3. sensing, only for the neighbours found
         stage_sensing(
             pos_all, vel_all, idx, counts, ip[IP_SENS], ip[IP_SEED], k, fp[FP_POS_BOUND],
             fp[FP_VEL_BOUND], walk_p, walk_v, fp[FP_WALK_STEP], nbr_pos, nbr_vel, nbr_mask,
         )  # fmt: skip
+        c3 = cycles()
+        prof[PR_SENSING] += c3 - c2
         # 4. the law (one implementation: guidance.law)
         # liveness (D21, guidance.liveness): the goal the law is given this tick
         liveness_step(carr, r_hat, goals, nbr_pos, nbr_vel, nbr_mask, t, dt, live_state, goal_eff)
+        c4 = cycles()
+        prof[PR_LIVENESS] += c4 - c3
         _law_kernel(
             carr, r_hat, u_hat, e, goal_eff, nbr_pos, nbr_vel, nbr_mask, dt if math.isfinite(dt) else 0.0,
             u_id_prev, u_id_dot, has_prev, speed, direction, u_id, udot, acc, flags, nearest,
@@ -299,6 +343,8 @@ def run_chunk(
             f = flags[i]
             if 0 <= f < hist.shape[0]:
                 hist[f] += 1
+        c5 = cycles()
+        prof[PR_LAW] += c5 - c4
         # 5. ground truth at the tick
         pair_min(pos, pb_tick[c], idx, counts, truth)
         worst_t = -math.inf
@@ -307,6 +353,8 @@ def run_chunk(
             if err > fp[FP_TOL]:
                 last_out[i] = t
             worst_t = max(worst_t, last_out[i])
+        c6 = cycles()
+        prof[PR_TRUTH] += c6 - c5
         if k % rec_every == 0:
             r = n_rec
             rec_t[r] = t
@@ -329,6 +377,7 @@ def run_chunk(
             rec_ms[r] = truth[TR_INTERVAL]
             truth[TR_INTERVAL] = math.inf
             n_rec += 1
+        prof[PR_RECORD] += cycles() - c6
         if ip[IP_STOP] != 0 and t - worst_t >= fp[FP_HOLD] and t > 0:
             clear = True
             for b in range(pb_tick.shape[1]):
@@ -344,5 +393,7 @@ def run_chunk(
             stopped = True
             break
         # 6. the plant over one control period, command held
-        stage_plant(fp, ip, t, pos, vel, last_wind, u_hat, acc, wbuf, pb_sub[c], idx, counts, truth)
+        stage_plant(
+            fp, ip, t, pos, vel, last_wind, u_hat, acc, wbuf, pb_sub[c], idx, counts, truth, prof
+        )
     return k, stopped, n_rec, idx, nbr_pos, nbr_vel, nbr_mask
