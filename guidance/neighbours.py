@@ -25,9 +25,37 @@ def build_cells(
 ) -> tuple[NDArray[np.bool_], I64, float, float, float, int, int, int, I64, I64]:
     """The counting-sort cell list over the finite bodies of ``pos`` (M, 2): (finite (M,),
     non-finite indices, minx, miny, cell side, nx, ny, reach in cells, start (nx ny + 1,),
-    members (M,)). Cells of side ``radius``, coarsened for very sparse fleets."""
+    members (M,)). Cells of side ``radius``, coarsened for very sparse fleets
+    (``build_cells_into`` with arrays allocated here)."""
     m = pos.shape[0]
     finite = np.empty(m, np.bool_)
+    bad = np.empty(m, np.int64)
+    cid = np.empty(m, np.int64)
+    start = np.empty(cells_capacity(m), np.int64)
+    fill = np.empty(cells_capacity(m), np.int64)
+    members = np.empty(m, np.int64)
+    nbad, minx, miny, cell, nx, ny, reach = build_cells_into(
+        pos, radius, finite, bad, cid, start, fill, members
+    )
+    return finite, bad[:nbad], minx, miny, cell, nx, ny, reach, start[: nx * ny + 1], members
+
+
+@njit(cache=True)
+def cells_capacity(m: int) -> int:
+    """Length of ``start`` (and ``fill``) that ``build_cells_into`` needs for m bodies at most:
+    the grid is coarsened to nx ny <= 4 m + 64 cells."""
+    return 4 * m + 65
+
+
+@njit(cache=True)
+def build_cells_into(
+    pos: F64, radius: float, finite: NDArray[np.bool_], bad: I64, cid: I64, start: I64,
+    fill: I64, members: I64,
+) -> tuple[int, float, float, float, int, int, int]:  # fmt: skip
+    """``build_cells`` into the caller's arrays (length >= M; ``start``, ``fill`` >=
+    ``cells_capacity(M)``), allocating nothing: returns (number of non-finite bodies, listed
+    in bad[:nbad], minx, miny, cell side, nx, ny, reach); start[: nx ny + 1] the cell starts."""
+    m = pos.shape[0]
     nbad = 0
     minx, miny = math.inf, math.inf
     maxx, maxy = -math.inf, -math.inf
@@ -38,11 +66,6 @@ def build_cells(
             minx, miny = min(minx, x), min(miny, y)
             maxx, maxy = max(maxx, x), max(maxy, y)
         else:
-            nbad += 1
-    bad = np.empty(nbad, np.int64)
-    nbad = 0
-    for j in range(m):
-        if not finite[j]:
             bad[nbad] = j
             nbad += 1
     if minx > maxx:  # no finite body
@@ -57,22 +80,24 @@ def build_cells(
         nx = int((maxx - minx) / cell) + 1
         ny = int((maxy - miny) / cell) + 1
     reach = math.ceil(radius / cell)
-    cid = np.full(m, -1, np.int64)
-    start = np.zeros(nx * ny + 1, np.int64)
+    nc = nx * ny
+    for c in range(nc + 1):
+        start[c] = 0
     for j in range(m):
+        cid[j] = -1
         if finite[j]:
             c = int((pos[j, 0] - minx) / cell) * ny + int((pos[j, 1] - miny) / cell)
             cid[j] = c
             start[c + 1] += 1
-    for c in range(nx * ny):
+    for c in range(nc):
         start[c + 1] += start[c]
-    fill = start[:-1].copy()
-    members = np.empty(m, np.int64)
+    for c in range(nc):
+        fill[c] = start[c]
     for j in range(m):
         if cid[j] >= 0:
             members[fill[cid[j]]] = j
             fill[cid[j]] += 1
-    return finite, bad, minx, miny, cell, nx, ny, reach, start, members
+    return nbad, minx, miny, cell, nx, ny, reach
 
 
 @njit(cache=True, inline="always")  # inlined: no per-call array refcounting

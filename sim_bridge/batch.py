@@ -420,17 +420,9 @@ def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunO
             "wg": np.zeros((r, n)),
             "ms": np.zeros(r),
         }
-        k, stopped, n_rec, st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask = tick.run_chunk(
-            law.c_array, fp, ip, k0, k1,
-            st.pos, st.vel, st.last_wind, st.r_hat, st.u_hat, st.e, st.a,
-            st.u_id_prev, st.u_id_dot, st.has_prev, goals, st.goal_eff, su.live.state,
-            st.r_new, st.u_new, st.pos_all, st.vel_all, st.wbuf, st.last_out,
-            st.speed, st.direction, st.u_id, st.udot, st.acc, st.flags, st.nearest,
-            st.count, st.ok, st.counts,
-            st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask,
-            pb_tick, vb_tick, pb_sub, walk_p, walk_v, truth, su.flag_hist, prof,
-            rec["t"], rec["pa"], rec["pb"], rec["rh"], rec["uh"], rec["ut"],
-            rec["uid"], rec["acc"], rec["spd"], rec["wg"], rec["ms"],
+        k, stopped, n_rec = st.run(
+            law.c_array, fp, ip, k0, k1, goals, su.live.state, pb_tick, vb_tick, pb_sub,
+            walk_p, walk_v, truth, su.flag_hist, prof, rec,
         )  # fmt: skip
         for key in _REC_KEYS:
             parts[key].append(rec[key][:n_rec])

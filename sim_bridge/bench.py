@@ -86,17 +86,15 @@ class _Fleet:
         def r1(*shape: int) -> F64:  # one record row at most
             return np.zeros((1, *shape))
 
+        rec = {
+            "t": np.zeros(1), "pa": r1(n, 2), "pb": r1(0, 2), "rh": r1(n, 2), "uh": r1(n, 2),
+            "ut": r1(n, 2), "uid": r1(n, 2), "acc": r1(n, 2), "spd": r1(n), "wg": r1(n),
+            "ms": np.zeros(1),
+        }  # fmt: skip
         t0 = time.perf_counter()
-        _, _, _, st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask = tick.run_chunk(
-            self.law.c_array, self.fp, self.ip, self.k, self.k + ticks,
-            st.pos, st.vel, st.last_wind, st.r_hat, st.u_hat, st.e, st.a,
-            st.u_id_prev, st.u_id_dot, st.has_prev, self.goals, st.goal_eff, self.live,
-            st.r_new, st.u_new, st.pos_all, st.vel_all, st.wbuf, st.last_out,
-            st.speed, st.direction, st.u_id, st.udot, st.acc, st.flags, st.nearest,
-            st.count, st.ok, st.counts, st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask,
-            e0, e0, es, self.walk, self.walk, self.truth, self.hist, self.prof,
-            np.zeros(1), r1(n, 2), r1(0, 2), r1(n, 2), r1(n, 2), r1(n, 2), r1(n, 2), r1(n, 2),
-            r1(n), r1(n), np.zeros(1),
+        st.run(
+            self.law.c_array, self.fp, self.ip, self.k, self.k + ticks, self.goals, self.live,
+            e0, e0, es, self.walk, self.walk, self.truth, self.hist, self.prof, rec,
         )  # fmt: skip
         self.k += ticks
         return time.perf_counter() - t0

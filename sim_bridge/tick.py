@@ -34,9 +34,9 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 from numpy.typing import NDArray
 
-from guidance.law import _law_kernel
+from guidance.law import _law_rows, njit_no_refcount
 from guidance.liveness import liveness_step
-from guidance.neighbours import build_cells, query_cells
+from guidance.neighbours import build_cells_into, cells_capacity, query_cells
 from guidance.observer import _observer_kernel
 from guidance.sensing import STREAM_POS, STREAM_VEL, sensing_error
 
@@ -65,6 +65,8 @@ PROF_STAGES = (
 PR_OBSERVER, PR_NEIGHBOURS, PR_SENSING, PR_LIVENESS, PR_LAW = 0, 1, 2, 3, 4
 PR_TRUTH, PR_RECORD, PR_WIND, PR_PLANT = 5, 6, 7, 8
 PR_SIZE = len(PROF_STAGES)
+# what ``_ticks`` returns: reached k1, stopped (run over), needs bigger neighbour buffers
+ST_DONE, ST_STOPPED, ST_GROW = 0, 1, 2
 
 
 def _cycles_typer(typingctx: Any) -> tuple[Any, Any]:
@@ -108,6 +110,13 @@ class TickState:
         self.count = np.zeros(n, np.int64)
         self.ok = np.zeros(n, np.bool_)
         self.counts = np.zeros(n, np.int64)
+        # the cell list's arrays (guidance.neighbours.build_cells_into), over n + m bodies
+        self.cell_finite = np.zeros(n + m, np.bool_)
+        self.cell_bad = np.zeros(n + m, np.int64)
+        self.cell_cid = np.zeros(n + m, np.int64)
+        self.cell_start = np.zeros(cells_capacity(n + m), np.int64)
+        self.cell_fill = np.zeros(cells_capacity(n + m), np.int64)
+        self.cell_members = np.zeros(n + m, np.int64)
         self.alloc(k_cap)
 
     def alloc(self, k_cap: int) -> None:
@@ -116,12 +125,37 @@ class TickState:
         self.nbr_pos = np.zeros((n, k_cap, 2))
         self.nbr_vel = np.zeros((n, k_cap, 2))
         self.nbr_mask = np.zeros((n, k_cap), np.bool_)
+        self.law_scratch = np.zeros((3, max(k_cap, 1)))  # the safety filter's rows (D18)
+
+    def run(
+        self, carr: NDArray[np.void], fp: F64, ip: I64, k0: int, k1: int, goals: F64,
+        live_state: F64, pb_tick: F64, vb_tick: F64, pb_sub: F64, walk_p: F64, walk_v: F64,
+        truth: F64, hist: I64, prof: I64, rec: dict[str, F64],
+    ) -> tuple[int, bool, int]:  # fmt: skip
+        """``run_chunk`` over these arrays (the neighbour buffers replaced if it grew them);
+        ``rec`` the record rows by key (t, pa, pb, rh, uh, ut, uid, acc, spd, wg, ms).
+        Returns (last tick run, stopped, records written)."""
+        k, stopped, n_rec, self.idx, self.nbr_pos, self.nbr_vel, self.nbr_mask, self.law_scratch = (
+            run_chunk(
+                carr, fp, ip, k0, k1, self.pos, self.vel, self.last_wind, self.r_hat, self.u_hat,
+                self.e, self.a, self.u_id_prev, self.u_id_dot, self.has_prev, goals,
+                self.goal_eff, live_state, self.r_new, self.u_new, self.pos_all, self.vel_all,
+                self.wbuf, self.last_out, self.speed, self.direction, self.u_id, self.udot,
+                self.acc, self.flags, self.nearest, self.count, self.ok, self.counts, self.idx,
+                self.nbr_pos, self.nbr_vel, self.nbr_mask, self.cell_finite, self.cell_bad,
+                self.cell_cid, self.cell_start, self.cell_fill, self.cell_members,
+                self.law_scratch, pb_tick, vb_tick, pb_sub, walk_p, walk_v, truth, hist, prof,
+                rec["t"], rec["pa"], rec["pb"], rec["rh"], rec["uh"], rec["ut"], rec["uid"],
+                rec["acc"], rec["spd"], rec["wg"], rec["ms"],
+            )
+        )  # fmt: skip
+        return int(k), bool(stopped), int(n_rec)
 
 
 # ------------------------------------------------------------------------------------ stages
 
 
-@njit(cache=True)
+@njit_no_refcount
 def stage_observer(
     carr: NDArray[np.void], pos: F64, r_hat: F64, u_hat: F64, e: F64, a: F64, dt: float,
     r_new: F64, u_new: F64,
@@ -135,7 +169,7 @@ def stage_observer(
         e[i, 1] = pos[i, 1] - r_hat[i, 1]
 
 
-@njit(cache=True)
+@njit_no_refcount
 def stage_bodies(
     plant: int, pos: F64, vel: F64, last_wind: F64, w_av_x: float, w_av_y: float,
     res_scale: float, pb: F64, vb: F64, pos_all: F64, vel_all: F64,
@@ -156,15 +190,21 @@ def stage_bodies(
         vel_all[n + b, 0], vel_all[n + b, 1] = vb[b, 0], vb[b, 1]
 
 
-@njit(cache=True)
-def stage_neighbours(pos_all: F64, n: int, radius: float, idx: I64, counts: I64) -> int:
+@njit_no_refcount
+def stage_neighbours(
+    pos_all: F64, n: int, radius: float, idx: I64, counts: I64, finite: B1, bad: I64,
+    cid: I64, start: I64, fill: I64, members: I64,
+) -> int:  # fmt: skip
     """The cell-list search for agents 0..n-1 into ``idx`` (as far as it holds); returns the
     largest count (> idx.shape[1]: the caller grows ``idx`` and searches again)."""
-    finite, bad, minx, miny, cell, nx, ny, reach, start, members = build_cells(pos_all, radius)
+    nbad, minx, miny, cell, nx, ny, reach = build_cells_into(
+        pos_all, radius, finite, bad, cid, start, fill, members
+    )
+    bad_found = bad[:nbad]
     kmax = 0
     for i in range(n):
         c = query_cells(
-            pos_all, i, radius, True, finite, bad, minx, miny, cell, nx, ny, reach, start,
+            pos_all, i, radius, True, finite, bad_found, minx, miny, cell, nx, ny, reach, start,
             members, idx[i],
         )  # fmt: skip
         counts[i] = c
@@ -172,7 +212,7 @@ def stage_neighbours(pos_all: F64, n: int, radius: float, idx: I64, counts: I64)
     return kmax
 
 
-@njit(cache=True)
+@njit_no_refcount
 def stage_sensing(
     pos_all: F64, vel_all: F64, idx: I64, counts: I64, model: int, seed: int, tick: int,
     pos_bound: float, vel_bound: float, walk_p: F64, walk_v: F64, walk_step: float,
@@ -199,7 +239,7 @@ def stage_sensing(
             nbr_vel[i, k, 1] = vel_all[j, 1] + evy
 
 
-@njit(cache=True)
+@njit_no_refcount
 def pair_min(pos: F64, pb: F64, idx: I64, counts: I64, truth: F64) -> None:
     """``pair_minima`` at one instant over the tick's pairs (i, idx[i, k]): folds the smallest
     class A - class A and class A - class B distances into ``truth``."""
@@ -223,7 +263,7 @@ def pair_min(pos: F64, pb: F64, idx: I64, counts: I64, truth: F64) -> None:
     truth[TR_INTERVAL] = min(truth[TR_INTERVAL], best_aa, best_ab)
 
 
-@njit(cache=True)
+@njit_no_refcount
 def stage_plant(
     fp: F64, ip: I64, t: float, pos: F64, vel: F64, last_wind: F64, u_hat: F64, acc: F64,
     wbuf: F64, pb_sub: F64, idx: I64, counts: I64, truth: F64, prof: I64,
@@ -277,47 +317,93 @@ def run_chunk(
     speed: F64, direction: F64, u_id: F64, udot: F64, acc: F64, flags: I64, nearest: F64,
     count: I64, ok: B1, counts: I64,
     idx: I64, nbr_pos: F64, nbr_vel: F64, nbr_mask: B1,
+    cell_finite: B1, cell_bad: I64, cell_cid: I64, cell_start: I64, cell_fill: I64,
+    cell_members: I64, law_scratch: F64,
     pb_tick: F64, vb_tick: F64, pb_sub: F64, walk_p: F64, walk_v: F64,
     truth: F64, hist: I64, prof: I64,
     rec_t: F64, rec_pa: F64, rec_pb: F64, rec_rh: F64, rec_uh: F64, rec_ut: F64,
     rec_uid: F64, rec_acc: F64, rec_spd: F64, rec_wg: F64, rec_ms: F64,
-) -> tuple[int, bool, int, I64, F64, F64, B1]:  # fmt: skip
+) -> tuple[int, bool, int, I64, F64, F64, B1, F64]:  # fmt: skip
     """Ticks k0 .. k1-1 (at most; stops after the tick ``ticks`` or when the run is done).
     Obstacle arrays are indexed from k0. Returns (last tick run, stopped, records written,
-    and the neighbour buffers, grown if a tick needed more slots). ``prof`` (``PR_SIZE``,) gets
-    the CPU cycles spent in each stage added (``PROF_STAGES``)."""
+    and the neighbour buffers and the law's work rows, grown if a tick needed more slots).
+    ``prof`` (``PR_SIZE``,) gets the CPU cycles spent in each stage added (``PROF_STAGES``).
+    The ticks are ``_ticks`` (no reference counting); this grows the buffers between."""
+    n = pos.shape[0]
+    k = k0
+    n_rec = 0
+    while True:
+        k, status, n_rec, kmax = _ticks(
+            carr, fp, ip, k, k1, pos, vel, last_wind, r_hat, u_hat, e, a, u_id_prev, u_id_dot,
+            has_prev, goals, goal_eff, live_state, r_new, u_new, pos_all, vel_all, wbuf,
+            last_out, speed, direction, u_id, udot, acc, flags, nearest, count, ok, counts,
+            idx, nbr_pos, nbr_vel, nbr_mask, cell_finite, cell_bad, cell_cid, cell_start,
+            cell_fill, cell_members, law_scratch, n_rec, pb_tick[k - k0 :], vb_tick[k - k0 :],
+            pb_sub[k - k0 :], walk_p, walk_v, truth, hist, prof, rec_t, rec_pa, rec_pb, rec_rh,
+            rec_uh, rec_ut, rec_uid, rec_acc, rec_spd, rec_wg, rec_ms,
+        )  # fmt: skip
+        if status != ST_GROW:
+            break
+        cap = max(kmax, 2 * idx.shape[1])
+        idx = -np.ones((n, cap), np.int64)
+        nbr_pos = np.zeros((n, cap, 2))
+        nbr_vel = np.zeros((n, cap, 2))
+        nbr_mask = np.zeros((n, cap), np.bool_)
+        law_scratch = np.zeros((3, cap))
+    return k, status == ST_STOPPED, n_rec, idx, nbr_pos, nbr_vel, nbr_mask, law_scratch
+
+
+@njit_no_refcount
+def _ticks(
+    carr: NDArray[np.void], fp: F64, ip: I64, k0: int, k1: int,
+    pos: F64, vel: F64, last_wind: F64, r_hat: F64, u_hat: F64, e: F64, a: F64,
+    u_id_prev: F64, u_id_dot: F64, has_prev: B1, goals: F64, goal_eff: F64, live_state: F64,
+    r_new: F64, u_new: F64, pos_all: F64, vel_all: F64, wbuf: F64, last_out: F64,
+    speed: F64, direction: F64, u_id: F64, udot: F64, acc: F64, flags: I64, nearest: F64,
+    count: I64, ok: B1, counts: I64,
+    idx: I64, nbr_pos: F64, nbr_vel: F64, nbr_mask: B1,
+    cell_finite: B1, cell_bad: I64, cell_cid: I64, cell_start: I64, cell_fill: I64,
+    cell_members: I64, law_scratch: F64, n_rec: int,
+    pb_tick: F64, vb_tick: F64, pb_sub: F64, walk_p: F64, walk_v: F64,
+    truth: F64, hist: I64, prof: I64,
+    rec_t: F64, rec_pa: F64, rec_pb: F64, rec_rh: F64, rec_uh: F64, rec_ut: F64,
+    rec_uid: F64, rec_acc: F64, rec_spd: F64, rec_wg: F64, rec_ms: F64,
+) -> tuple[int, int, int, int]:  # fmt: skip
+    """``run_chunk``'s ticks k0 .. k1-1, compiled without reference counting (it allocates
+    nothing). Returns (last tick run, status ``ST_*``, records written so far, and the largest
+    neighbour count of the last search): ``ST_GROW`` when tick k found more neighbours than
+    the buffers hold; nothing of tick k was done but the search, run again after the growth."""
     n = pos.shape[0]
     dt = fp[FP_DT]
     ticks = ip[IP_TICKS]
     rec_every = ip[IP_REC_EVERY]
     wax, way = fp[FP_WAVX], fp[FP_WAVY]
-    n_rec = 0
+    law_dt = dt if math.isfinite(dt) else 0.0
     k = k0
-    stopped = False
+    kmax = 0
     for k in range(k0, k1):
         t = k * dt
         c = k - k0
-        # 1. observer
+        # 1. neighbours (the cell list; first, so a tick that needs bigger buffers has done
+        # nothing else when it returns for them: the observer does not depend on it)
         c0 = cycles()
-        if k > 0:
-            stage_observer(carr, pos, r_hat, u_hat, e, a, dt, r_new, u_new)
-        c1 = cycles()
-        prof[PR_OBSERVER] += c1 - c0
-        # 2. neighbours (the cell list), grown when a tick finds more than the buffers hold
         stage_bodies(
             ip[IP_PLANT], pos, vel, last_wind, wax, way, fp[FP_RES_SCALE], pb_tick[c],
             vb_tick[c], pos_all, vel_all,
         )  # fmt: skip
-        kmax = stage_neighbours(pos_all, n, fp[FP_RC], idx, counts)
+        kmax = stage_neighbours(
+            pos_all, n, fp[FP_RC], idx, counts, cell_finite, cell_bad, cell_cid, cell_start,
+            cell_fill, cell_members,
+        )  # fmt: skip
         if kmax > idx.shape[1]:
-            cap = max(kmax, 2 * idx.shape[1])
-            idx = -np.ones((n, cap), np.int64)
-            nbr_pos = np.zeros((n, cap, 2))
-            nbr_vel = np.zeros((n, cap, 2))
-            nbr_mask = np.zeros((n, cap), np.bool_)
-            stage_neighbours(pos_all, n, fp[FP_RC], idx, counts)
+            return k, ST_GROW, n_rec, kmax
+        c1 = cycles()
+        prof[PR_NEIGHBOURS] += c1 - c0
+        # 2. observer
+        if k > 0:
+            stage_observer(carr, pos, r_hat, u_hat, e, a, dt, r_new, u_new)
         c2 = cycles()
-        prof[PR_NEIGHBOURS] += c2 - c1
+        prof[PR_OBSERVER] += c2 - c1
         # 3. sensing, only for the neighbours found
         stage_sensing(
             pos_all, vel_all, idx, counts, ip[IP_SENS], ip[IP_SEED], k, fp[FP_POS_BOUND],
@@ -330,10 +416,10 @@ def run_chunk(
         liveness_step(carr, r_hat, goals, nbr_pos, nbr_vel, nbr_mask, t, dt, live_state, goal_eff)
         c4 = cycles()
         prof[PR_LIVENESS] += c4 - c3
-        _law_kernel(
-            carr, r_hat, u_hat, e, goal_eff, nbr_pos, nbr_vel, nbr_mask, dt if math.isfinite(dt) else 0.0,
-            u_id_prev, u_id_dot, has_prev, speed, direction, u_id, udot, acc, flags, nearest,
-            count, ok,
+        _law_rows(
+            carr, r_hat, u_hat, e, goal_eff, nbr_pos, nbr_vel, nbr_mask, law_dt, u_id_prev,
+            u_id_dot, has_prev, speed, direction, u_id, udot, acc, flags, nearest, count, ok,
+            law_scratch[0], law_scratch[1], law_scratch[2],
         )  # fmt: skip
         for i in range(n):
             u_id_prev[i, 0], u_id_prev[i, 1] = u_id[i, 0], u_id[i, 1]
@@ -387,13 +473,11 @@ def run_chunk(
                     if not math.sqrt(dx * dx + dy * dy) > fp[FP_CLEAR]:
                         clear = False
             if clear:
-                stopped = True
-                break
+                return k, ST_STOPPED, n_rec, kmax
         if k == ticks:
-            stopped = True
-            break
+            return k, ST_STOPPED, n_rec, kmax
         # 6. the plant over one control period, command held
         stage_plant(
             fp, ip, t, pos, vel, last_wind, u_hat, acc, wbuf, pb_sub[c], idx, counts, truth, prof
         )
-    return k, stopped, n_rec, idx, nbr_pos, nbr_vel, nbr_mask
+    return k, ST_DONE, n_rec, kmax
