@@ -63,6 +63,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from .constants import ConstantsArray, ConstantsLike, constants_of, load_constants
+from .neighbours import hypot_le
 
 if TYPE_CHECKING:  # the type only (guidance.law does not import this module)
     from .law import Neighbours
@@ -165,8 +166,8 @@ def liveness_step(
                 math.isfinite(px) and math.isfinite(py) and math.isfinite(vx) and math.isfinite(vy)
             ):
                 continue
-            resting = math.hypot(vx, vy) <= c.liveness_rest_mps
-            if resting and math.hypot(px - gx, py - gy) <= c.liveness_block_m:
+            resting = hypot_le(vx, vy, c.liveness_rest_mps)  # exactly math.hypot(...) <= ...
+            if resting and hypot_le(px - gx, py - gy, c.liveness_block_m):
                 blocked = True
             bx, by = px - rx, py - ry
             d = math.sqrt(bx * bx + by * by)

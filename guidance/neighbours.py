@@ -19,6 +19,37 @@ F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
 
+_HYP_LO = 1.0 - 1e-9  # squared-distance margins around r^2: sqrt(x^2 + y^2) and hypot(x, y)
+_HYP_HI = 1.0 + 1e-9  # differ by a few ulp (~1e-15 relative), far inside 1e-9
+
+
+@njit(cache=True)
+def hypot_gt(x: float, y: float, r: float) -> bool:
+    """Exactly ``math.hypot(x, y) > r`` (r >= 0), at the cost of a square unless (x, y) lies
+    within 1e-9 (relative) of r: libm's hypot is ~10x a sqrt, and the ground truth and the
+    liveness step ask this for every pair each tick. NaN, inf, overflow and underflow fall to
+    hypot itself or give its answer."""
+    s = x * x + y * y
+    r2 = r * r
+    if s > r2 * _HYP_HI:
+        return True
+    if s < r2 * _HYP_LO:
+        return False
+    return math.hypot(x, y) > r
+
+
+@njit(cache=True)
+def hypot_le(x: float, y: float, r: float) -> bool:
+    """Exactly ``math.hypot(x, y) <= r`` (r >= 0): ``hypot_gt``'s test; False for NaN."""
+    s = x * x + y * y
+    r2 = r * r
+    if s < r2 * _HYP_LO:
+        return True
+    if s > r2 * _HYP_HI:
+        return False
+    return math.hypot(x, y) <= r
+
+
 @njit(cache=True)
 def build_cells(
     pos: F64, radius: float
@@ -130,19 +161,19 @@ def query_cells(
     qx, qy = pos[q, 0], pos[q, 1]
     gx = int((qx - minx) / cell)
     gy = int((qy - miny) / cell)
+    iy0, iy1 = max(gy - reach, 0), min(gy + reach, ny - 1)
     for ix in range(max(gx - reach, 0), min(gx + reach, nx - 1) + 1):
-        for iy in range(max(gy - reach, 0), min(gy + reach, ny - 1) + 1):
-            c = ix * ny + iy
-            for t in range(start[c], start[c + 1]):
-                j = members[t]
-                if exclude_self and j == q:
-                    continue
-                ddx, ddy = pos[j, 0] - qx, pos[j, 1] - qy
-                if ddx * ddx + ddy * ddy > r2:
-                    continue
-                if count < cap:
-                    out[count] = j
-                count += 1
+        # cells ix ny + iy0 .. ix ny + iy1 are consecutive in members: one range, in cell order
+        for t in range(start[ix * ny + iy0], start[ix * ny + iy1 + 1]):
+            j = members[t]
+            if exclude_self and j == q:
+                continue
+            ddx, ddy = pos[j, 0] - qx, pos[j, 1] - qy
+            if ddx * ddx + ddy * ddy > r2:
+                continue
+            if count < cap:
+                out[count] = j
+            count += 1
     for j in bad:
         if count < cap:
             out[count] = j

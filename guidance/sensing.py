@@ -65,11 +65,23 @@ def _mix(z: np.uint64) -> np.uint64:
 def hash_key(seed: int, stream: int, tick: int, observer: int, target: int) -> np.uint64:
     """The 64-bit hash of a key (seed, stream, tick, observer, target), each int taken modulo
     2**64: a SplitMix64 chain over the words."""
+    return key_of(key_prefix(seed, stream, tick, observer), target)
+
+
+@njit(cache=True)
+def key_prefix(seed: int, stream: int, tick: int, observer: int) -> np.uint64:
+    """The chain of ``hash_key`` up to the target: the same for every target of one
+    observer at one tick, so a caller drawing for many targets hashes it once."""
     h = _mix(np.uint64(seed) + _GOLDEN)
     h = _mix(h ^ np.uint64(stream))
     h = _mix(h ^ np.uint64(tick))
-    h = _mix(h ^ np.uint64(observer))
-    return _mix(h ^ np.uint64(target))
+    return _mix(h ^ np.uint64(observer))
+
+
+@njit(cache=True)
+def key_of(prefix: np.uint64, target: int) -> np.uint64:
+    """``hash_key`` from its ``key_prefix``: the last word of the chain."""
+    return _mix(prefix ^ np.uint64(target))
 
 
 @njit(cache=True)
@@ -90,7 +102,12 @@ def disc_sample(
 ) -> tuple[float, float]:
     """Uniform over the disc of the given radius, by rejection from the square [-1, 1)^2
     (acceptance pi/4; no trigonometry). Deterministic in the key."""
-    key = hash_key(seed, stream, tick, observer, target)
+    return disc_of_key(hash_key(seed, stream, tick, observer, target), radius)
+
+
+@njit(cache=True)
+def disc_of_key(key: np.uint64, radius: float) -> tuple[float, float]:
+    """``disc_sample`` from its hashed key (``hash_key``, or ``key_of`` a ``key_prefix``)."""
     n = 0
     while True:
         x = 2.0 * key_uniform(key, n) - 1.0

@@ -36,9 +36,18 @@ from numpy.typing import NDArray
 
 from guidance.law import _law_rows, njit_no_refcount
 from guidance.liveness import liveness_step
-from guidance.neighbours import build_cells_into, cells_capacity, query_cells
+from guidance.neighbours import build_cells_into, cells_capacity, hypot_gt, query_cells
 from guidance.observer import _observer_kernel
-from guidance.sensing import STREAM_POS, STREAM_VEL, sensing_error
+from guidance.sensing import (
+    BIAS_TICK,
+    MODEL_CODES,
+    STREAM_POS,
+    STREAM_VEL,
+    disc_of_key,
+    key_of,
+    key_prefix,
+    sensing_error,
+)
 
 from .wind import _wind_kernel
 
@@ -65,6 +74,7 @@ PROF_STAGES = (
 PR_OBSERVER, PR_NEIGHBOURS, PR_SENSING, PR_LIVENESS, PR_LAW = 0, 1, 2, 3, 4
 PR_TRUTH, PR_RECORD, PR_WIND, PR_PLANT = 5, 6, 7, 8
 PR_SIZE = len(PROF_STAGES)
+_UNIFORM, _BIAS = MODEL_CODES["uniform"], MODEL_CODES["bias"]  # sensing models (compiled in)
 # what ``_ticks`` returns: reached k1, stopped (run over), needs bigger neighbour buffers
 ST_DONE, ST_STOPPED, ST_GROW = 0, 1, 2
 
@@ -218,21 +228,35 @@ def stage_sensing(
     pos_bound: float, vel_bound: float, walk_p: F64, walk_v: F64, walk_step: float,
     nbr_pos: F64, nbr_vel: F64, nbr_mask: B1,
 ) -> None:  # fmt: skip
-    """Gather the neighbours found, each with its sensing error (drawn only for those)."""
+    """Gather the neighbours found, each with its sensing error (drawn only for those). The
+    stateless models (uniform, bias) hash each observer's key prefix once (``key_prefix``;
+    the same draws as ``sensing_error``'s)."""
+    keyed = model == _UNIFORM or model == _BIAS
+    key_tick = BIAS_TICK if model == _BIAS else tick
     for i in range(idx.shape[0]):
         c = counts[i]
+        pre_p = key_prefix(seed, STREAM_POS, key_tick, i)
+        pre_v = key_prefix(seed, STREAM_VEL, key_tick, i)
         for k in range(idx.shape[1]):
             if k >= c:
                 nbr_mask[i, k] = False
                 continue
             j = idx[i, k]
             nbr_mask[i, k] = True
-            epx, epy = sensing_error(
-                model, seed, STREAM_POS, tick, i, j, pos_bound, walk_p, walk_step
-            )
-            evx, evy = sensing_error(
-                model, seed, STREAM_VEL, tick, i, j, vel_bound, walk_v, walk_step
-            )
+            if keyed:
+                epx, epy = 0.0, 0.0
+                evx, evy = 0.0, 0.0
+                if pos_bound != 0.0:
+                    epx, epy = disc_of_key(key_of(pre_p, j), pos_bound)
+                if vel_bound != 0.0:
+                    evx, evy = disc_of_key(key_of(pre_v, j), vel_bound)
+            else:
+                epx, epy = sensing_error(
+                    model, seed, STREAM_POS, tick, i, j, pos_bound, walk_p, walk_step
+                )
+                evx, evy = sensing_error(
+                    model, seed, STREAM_VEL, tick, i, j, vel_bound, walk_v, walk_step
+                )
             nbr_pos[i, k, 0] = pos_all[j, 0] + epx
             nbr_pos[i, k, 1] = pos_all[j, 1] + epy
             nbr_vel[i, k, 0] = vel_all[j, 0] + evx
@@ -242,25 +266,42 @@ def stage_sensing(
 @njit_no_refcount
 def pair_min(pos: F64, pb: F64, idx: I64, counts: I64, truth: F64) -> None:
     """``pair_minima`` at one instant over the tick's pairs (i, idx[i, k]): folds the smallest
-    class A - class A and class A - class B distances into ``truth``."""
+    class A - class A and class A - class B distances (``math.hypot``) into ``truth``. A pair
+    is hypot'ed only when its squared distance could beat a minimum it updates (a margin of
+    1e-9 over the rounding of the square, which is ~1e-16): the same minima, bit for bit."""
     n = pos.shape[0]
-    best_aa = math.inf
-    best_ab = math.inf
+    lim_aa = _hyp_limit(max(truth[TR_AA], truth[TR_INTERVAL]))
+    lim_ab = _hyp_limit(max(truth[TR_AB], truth[TR_INTERVAL]))
     for i in range(n):
         for k in range(counts[i]):
             j = idx[i, k]
             if j < n:
-                d = math.hypot(pos[i, 0] - pos[j, 0], pos[i, 1] - pos[j, 1])
-                if d < best_aa:
-                    best_aa = d
+                dx, dy = pos[i, 0] - pos[j, 0], pos[i, 1] - pos[j, 1]
+                if not dx * dx + dy * dy <= lim_aa:
+                    continue
+                d = math.hypot(dx, dy)
+                if d < truth[TR_AA]:
+                    truth[TR_AA] = d
+                if d < truth[TR_INTERVAL]:
+                    truth[TR_INTERVAL] = d
             else:
                 b = j - n
-                d = math.hypot(pos[i, 0] - pb[b, 0], pos[i, 1] - pb[b, 1])
-                if d < best_ab:
-                    best_ab = d
-    truth[TR_AA] = min(truth[TR_AA], best_aa)
-    truth[TR_AB] = min(truth[TR_AB], best_ab)
-    truth[TR_INTERVAL] = min(truth[TR_INTERVAL], best_aa, best_ab)
+                dx, dy = pos[i, 0] - pb[b, 0], pos[i, 1] - pb[b, 1]
+                if not dx * dx + dy * dy <= lim_ab:
+                    continue
+                d = math.hypot(dx, dy)
+                if d < truth[TR_AB]:
+                    truth[TR_AB] = d
+                if d < truth[TR_INTERVAL]:
+                    truth[TR_INTERVAL] = d
+            lim_aa = _hyp_limit(max(truth[TR_AA], truth[TR_INTERVAL]))
+            lim_ab = _hyp_limit(max(truth[TR_AB], truth[TR_INTERVAL]))
+
+
+@njit(cache=True)
+def _hyp_limit(d: float) -> float:
+    """The squared distance beyond which hypot exceeds d (with a 1e-9 margin); inf for inf."""
+    return d * d * (1.0 + 1e-9)
 
 
 @njit_no_refcount
@@ -435,8 +476,7 @@ def _ticks(
         pair_min(pos, pb_tick[c], idx, counts, truth)
         worst_t = -math.inf
         for i in range(n):
-            err = math.hypot(pos[i, 0] - goals[i, 0], pos[i, 1] - goals[i, 1])
-            if err > fp[FP_TOL]:
+            if hypot_gt(pos[i, 0] - goals[i, 0], pos[i, 1] - goals[i, 1], fp[FP_TOL]):
                 last_out[i] = t
             worst_t = max(worst_t, last_out[i])
         c6 = cycles()
