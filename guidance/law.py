@@ -741,7 +741,7 @@ def _law_kernel(
     _law_rows(
         carr, r_hat, u_hat, e, goal, nbr_pos, nbr_vel, nbr_mask, dt, u_id_prev, u_id_dot_prev,
         has_prev, o_speed, o_dir, o_u_id, o_udot, o_a, o_flags, o_nearest, o_count, o_has_prev,
-        np.empty(kk), np.empty(kk), np.empty(kk),
+        np.empty(kk), np.empty(kk), np.empty(kk), 0, r_hat.shape[0],
     )  # fmt: skip
 
 
@@ -771,13 +771,15 @@ def _law_rows(
     scratch_px: F64,
     scratch_py: F64,
     scratch_b: F64,
+    i0: int,
+    i1: int,
 ) -> None:
-    """``_law_kernel``'s loop over the agents, compiled without numba's reference counting
+    """``_law_kernel``'s loop over the agents i0 .. i1-1, compiled without numba's reference counting
     (``_nrt=False``: it allocates nothing): every array handed to a helper, inlined or called
     (the safety filter), otherwise costs an atomic increment and decrement per agent, which
     was ~40 % of the law step (measured with perf: NRT_incref / NRT_decref)."""
     c = load_constants(carr[0])
-    for i in range(r_hat.shape[0]):
+    for i in range(i0, i1):
         rx, ry = r_hat[i, 0], r_hat[i, 1]
         ux, uy = u_hat[i, 0], u_hat[i, 1]
         ex, ey = e[i, 0], e[i, 1]

@@ -121,10 +121,22 @@ def liveness_step(
     o_goal: F64,
 ) -> None:
     """One tick of no-progress detection and escape for N agents (see the module docstring)."""
+    liveness_rows(
+        carr, r_hat, goal, nbr_pos, nbr_vel, nbr_mask, t_s, dt_s, state, o_goal, 0,
+        r_hat.shape[0],
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def liveness_rows(
+    carr: ConstantsArray, r_hat: F64, goal: F64, nbr_pos: F64, nbr_vel: F64,
+    nbr_mask: NDArray[np.bool_], t_s: float, dt_s: float, state: F64, o_goal: F64, i0: int,
+    i1: int,
+) -> None:  # fmt: skip
+    """``liveness_step`` for agents i0 .. i1-1 (the batch tick's blocks)."""
     c = load_constants(carr[0])
-    n = r_hat.shape[0]
     K = nbr_pos.shape[1]
-    for i in range(n):
+    for i in range(i0, i1):
         rx, ry = r_hat[i, 0], r_hat[i, 1]
         gx, gy = goal[i, 0], goal[i, 1]
         o_goal[i, 0] = gx

@@ -40,8 +40,17 @@ def _observer_kernel(
         and a.shape == r_hat.shape
     ):
         raise ValueError("observer_step: r_hat_m, u_hat_mps, e_m, a_mps2 must be (N, 2) each")
+    _observer_rows(carr, r_hat, u_hat, e, a, dt, r_out, u_out, 0, r_hat.shape[0])
+
+
+@njit(cache=True)
+def _observer_rows(
+    carr: ConstantsArray, r_hat: F64, u_hat: F64, e: F64, a: F64, dt: float, r_out: F64,
+    u_out: F64, i0: int, i1: int,
+) -> None:  # fmt: skip
+    """``_observer_kernel``'s step for agents i0 .. i1-1 (the batch tick's blocks)."""
     c = load_constants(carr[0])
-    for i in range(r_hat.shape[0]):
+    for i in range(i0, i1):
         ex, ey = e[i, 0], e[i, 1]
         en = math.sqrt(ex * ex + ey * ey)
         f1 = min(c.k_3 * ft_gain(en, c.alpha_1) * dt, 1.0)  # D9: never past the measurement

@@ -195,6 +195,7 @@ def run_scenario(
     engine: Engine = "compiled",
     record_every_s: float | None = None,
     check: bool = True,
+    threads: int | None = None,
 ) -> RunResult:
     """Run ``sc``; ``progress(sim_time_s)`` is called about once per simulated second
     (``reference``) or once per compiled chunk (at most 10 simulated seconds).
@@ -211,7 +212,7 @@ def run_scenario(
     if engine == "reference":
         out = _run_reference(su, progress)
     else:
-        out = _run_compiled(su, progress)
+        out = _run_compiled(su, progress, tick.auto_threads(su.n) if threads is None else threads)
     wall = time.perf_counter() - wall0
     rec, t, k, last_out, min_aa, min_ab = out
     n, m, p, goals, tol = su.n, su.m, sc.law, su.goals, su.tol
@@ -353,13 +354,15 @@ def _run_reference(su: _Setup, progress: Callable[[float], None] | None) -> _Run
     return arrays, t, k, last_out, seps.min_aa, seps.min_ab
 
 
-def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunOut:
+def _run_compiled(
+    su: _Setup, progress: Callable[[float], None] | None, threads: int = 1
+) -> _RunOut:
     """``sim_bridge.tick.run_chunk`` over chunks of ~2e5 agent-steps (at most 10 s simulated)."""
     sc, law, p = su.sc, su.law, su.sc.law
     n, m, goals = su.n, su.m, su.goals
     dt, sub, h, ticks, rec_every = su.dt, su.sub, su.h, su.ticks, su.rec_every
     w = su.wind
-    st = TickState(n, m)
+    st = TickState(n, m, sub=sub, threads=threads)
     st.pos[:] = su.plant.pos_m
     st.vel[:] = su.plant.vel_mps
     st.r_hat[:] = su.plant.pos_m  # r_hat(0) = y(0), u_hat(0) = 0 (Thm 4)

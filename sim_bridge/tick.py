@@ -24,20 +24,22 @@ per-stage breakdown (``sim_bridge.bench``).
 from __future__ import annotations
 
 import math
+import types as pytypes
 from collections.abc import Callable
 from typing import Any, cast
 
+import numba
 import numpy as np
 from llvmlite import ir  # type: ignore[import-untyped]
-from numba import njit, types
+from numba import njit, prange, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from guidance.law import _law_rows, njit_no_refcount
-from guidance.liveness import liveness_step
+from guidance.liveness import liveness_rows
 from guidance.neighbours import build_cells_into, cells_capacity, hypot_gt, query_cells
-from guidance.observer import _observer_kernel
+from guidance.observer import _observer_rows
 from guidance.sensing import (
     BIAS_TICK,
     MODEL_CODES,
@@ -49,7 +51,7 @@ from guidance.sensing import (
     sensing_error,
 )
 
-from .wind import _wind_kernel
+from .wind import _wind_kernel, wind_at
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -75,6 +77,7 @@ PR_OBSERVER, PR_NEIGHBOURS, PR_SENSING, PR_LIVENESS, PR_LAW = 0, 1, 2, 3, 4
 PR_TRUTH, PR_RECORD, PR_WIND, PR_PLANT = 5, 6, 7, 8
 PR_SIZE = len(PROF_STAGES)
 _UNIFORM, _BIAS = MODEL_CODES["uniform"], MODEL_CODES["bias"]  # sensing models (compiled in)
+PARALLEL_MIN_AGENTS = 500  # below it a tick is too short for the threads' start-up (~10 us)
 # what ``_ticks`` returns: reached k1, stopped (run over), needs bigger neighbour buffers
 ST_DONE, ST_STOPPED, ST_GROW = 0, 1, 2
 
@@ -95,13 +98,23 @@ cycles = cast("Callable[[], int]", intrinsic(_cycles_typer))
 ns per read, for the per-stage breakdown of the real tick (ratios only; not a clock)."""
 
 
-class TickState:
-    """The arrays the compiled tick works on, allocated once per run (N agents, M bodies)."""
+def auto_threads(n: int) -> int:
+    """The default thread count of a run of n agents: numba's (``NUMBA_NUM_THREADS``) from
+    ``PARALLEL_MIN_AGENTS`` up, else 1."""
+    return int(numba.get_num_threads()) if n >= PARALLEL_MIN_AGENTS else 1
 
-    def __init__(self, n: int, m: int, k_cap: int = 8) -> None:
+
+class TickState:
+    """The arrays the compiled tick works on, allocated once per run (N agents, M bodies), and
+    the call (``run``). ``threads``: the agents are split into that many blocks, run in
+    parallel (numba ``prange``) when > 1; the same trajectories either way (each block works on
+    its own agents; minima are reduced exactly after)."""
+
+    def __init__(self, n: int, m: int, k_cap: int = 8, sub: int = 2, threads: int = 1) -> None:
         def z() -> F64:
             return np.zeros((n, 2))
 
+        self.n, self.m = n, m
         self.pos, self.vel, self.last_wind = z(), z(), z()
         self.r_hat, self.u_hat, self.e, self.a = z(), z(), z(), z()
         self.u_id_prev, self.u_id_dot = z(), z()
@@ -127,6 +140,14 @@ class TickState:
         self.cell_start = np.zeros(cells_capacity(n + m), np.int64)
         self.cell_fill = np.zeros(cells_capacity(n + m), np.int64)
         self.cell_members = np.zeros(n + m, np.int64)
+        # blocks of agents: bounds, per-block largest count and cycle counters
+        self.threads = max(1, min(int(threads), max(n, 1)))
+        nb = self.threads
+        self.blocks = np.array([b * n // nb for b in range(nb + 1)], np.int64)
+        self.kmaxs = np.zeros(nb, np.int64)
+        self.bprof = np.zeros((nb, PR_SIZE), np.int64)
+        self.amin = np.full((n, 2), math.inf)  # per-agent minima (A-A, A-B) of one phase
+        self.sub_pos = np.zeros((max(sub, 1), n, 2))  # positions after each plant substep
         self.alloc(k_cap)
 
     def alloc(self, k_cap: int) -> None:
@@ -135,48 +156,46 @@ class TickState:
         self.nbr_pos = np.zeros((n, k_cap, 2))
         self.nbr_vel = np.zeros((n, k_cap, 2))
         self.nbr_mask = np.zeros((n, k_cap), np.bool_)
-        self.law_scratch = np.zeros((3, max(k_cap, 1)))  # the safety filter's rows (D18)
+        # the safety filter's rows (D18), per block
+        self.law_scratch = np.zeros((self.threads, 3, max(k_cap, 1)))
 
     def run(
         self, carr: NDArray[np.void], fp: F64, ip: I64, k0: int, k1: int, goals: F64,
         live_state: F64, pb_tick: F64, vb_tick: F64, pb_sub: F64, walk_p: F64, walk_v: F64,
         truth: F64, hist: I64, prof: I64, rec: dict[str, F64],
     ) -> tuple[int, bool, int]:  # fmt: skip
-        """``run_chunk`` over these arrays (the neighbour buffers replaced if it grew them);
-        ``rec`` the record rows by key (t, pa, pb, rh, uh, ut, uid, acc, spd, wg, ms).
-        Returns (last tick run, stopped, records written)."""
-        k, stopped, n_rec, self.idx, self.nbr_pos, self.nbr_vel, self.nbr_mask, self.law_scratch = (
-            run_chunk(
-                carr, fp, ip, k0, k1, self.pos, self.vel, self.last_wind, self.r_hat, self.u_hat,
+        """Ticks k0 .. k1-1 (at most; stops after the tick ``ip[IP_TICKS]`` or when the run
+        is done); obstacle arrays indexed from k0; ``rec`` the record rows by key (t, pa, pb,
+        rh, uh, ut, uid, acc, spd, wg, ms); ``prof`` (``PR_SIZE``,) gets the CPU cycles of each
+        stage added (``PROF_STAGES``). Returns (last tick run, stopped, records written). A tick
+        that finds more neighbours than the buffers hold comes back here to grow them."""
+        fn = _ticks_parallel if self.threads > 1 else _ticks
+        k, n_rec = k0, 0
+        while True:
+            c = k - k0
+            k, status, n_rec, kmax = fn(
+                carr, fp, ip, k, k1, self.pos, self.vel, self.last_wind, self.r_hat, self.u_hat,
                 self.e, self.a, self.u_id_prev, self.u_id_dot, self.has_prev, goals,
                 self.goal_eff, live_state, self.r_new, self.u_new, self.pos_all, self.vel_all,
                 self.wbuf, self.last_out, self.speed, self.direction, self.u_id, self.udot,
                 self.acc, self.flags, self.nearest, self.count, self.ok, self.counts, self.idx,
                 self.nbr_pos, self.nbr_vel, self.nbr_mask, self.cell_finite, self.cell_bad,
                 self.cell_cid, self.cell_start, self.cell_fill, self.cell_members,
-                self.law_scratch, pb_tick, vb_tick, pb_sub, walk_p, walk_v, truth, hist, prof,
+                self.law_scratch, self.blocks, self.kmaxs, self.bprof, self.amin, self.sub_pos,
+                n_rec, pb_tick[c:], vb_tick[c:], pb_sub[c:], walk_p, walk_v, truth, hist, prof,
                 rec["t"], rec["pa"], rec["pb"], rec["rh"], rec["uh"], rec["ut"], rec["uid"],
                 rec["acc"], rec["spd"], rec["wg"], rec["ms"],
-            )
-        )  # fmt: skip
-        return int(k), bool(stopped), int(n_rec)
+            )  # fmt: skip
+            prof += self.bprof.sum(axis=0)  # the blocks' cycles
+            self.bprof[:] = 0
+            if status != ST_GROW:
+                return int(k), status == ST_STOPPED, int(n_rec)
+            self.alloc(max(int(kmax), 2 * self.idx.shape[1]))
 
 
-# ------------------------------------------------------------------------------------ stages
-
-
-@njit_no_refcount
-def stage_observer(
-    carr: NDArray[np.void], pos: F64, r_hat: F64, u_hat: F64, e: F64, a: F64, dt: float,
-    r_new: F64, u_new: F64,
-) -> None:  # fmt: skip
-    """Eq. (18) over dt with the held e and a, then the new sample: e = y - r_hat."""
-    _observer_kernel(carr, r_hat, u_hat, e, a, dt, r_new, u_new)
-    for i in range(pos.shape[0]):
-        r_hat[i, 0], r_hat[i, 1] = r_new[i, 0], r_new[i, 1]
-        u_hat[i, 0], u_hat[i, 1] = u_new[i, 0], u_new[i, 1]
-        e[i, 0] = pos[i, 0] - r_hat[i, 0]
-        e[i, 1] = pos[i, 1] - r_hat[i, 1]
+# ------------------------------------------------------------------------------------ rows
+# Each works on agents i0 .. i1-1 (a block) and touches only their rows (and reads the
+# others'), so blocks can run in any order, or at once.
 
 
 @njit_no_refcount
@@ -201,20 +220,17 @@ def stage_bodies(
 
 
 @njit_no_refcount
-def stage_neighbours(
-    pos_all: F64, n: int, radius: float, idx: I64, counts: I64, finite: B1, bad: I64,
-    cid: I64, start: I64, fill: I64, members: I64,
+def query_rows(
+    pos_all: F64, radius: float, finite: B1, bad: I64, minx: float, miny: float, cell: float,
+    nx: int, ny: int, reach: int, start: I64, members: I64, idx: I64, counts: I64, i0: int,
+    i1: int,
 ) -> int:  # fmt: skip
-    """The cell-list search for agents 0..n-1 into ``idx`` (as far as it holds); returns the
-    largest count (> idx.shape[1]: the caller grows ``idx`` and searches again)."""
-    nbad, minx, miny, cell, nx, ny, reach = build_cells_into(
-        pos_all, radius, finite, bad, cid, start, fill, members
-    )
-    bad_found = bad[:nbad]
+    """The cell-list search (``query_cells``, the order of ``find_neighbours``) for agents
+    i0 .. i1-1 into ``idx`` (as far as it holds); returns the largest count."""
     kmax = 0
-    for i in range(n):
+    for i in range(i0, i1):
         c = query_cells(
-            pos_all, i, radius, True, finite, bad_found, minx, miny, cell, nx, ny, reach, start,
+            pos_all, i, radius, True, finite, bad, minx, miny, cell, nx, ny, reach, start,
             members, idx[i],
         )  # fmt: skip
         counts[i] = c
@@ -223,17 +239,31 @@ def stage_neighbours(
 
 
 @njit_no_refcount
-def stage_sensing(
+def observer_rows(
+    carr: NDArray[np.void], pos: F64, r_hat: F64, u_hat: F64, e: F64, a: F64, dt: float,
+    r_new: F64, u_new: F64, i0: int, i1: int,
+) -> None:  # fmt: skip
+    """Eq. (18) over dt with the held e and a, then the new sample: e = y - r_hat."""
+    _observer_rows(carr, r_hat, u_hat, e, a, dt, r_new, u_new, i0, i1)
+    for i in range(i0, i1):
+        r_hat[i, 0], r_hat[i, 1] = r_new[i, 0], r_new[i, 1]
+        u_hat[i, 0], u_hat[i, 1] = u_new[i, 0], u_new[i, 1]
+        e[i, 0] = pos[i, 0] - r_hat[i, 0]
+        e[i, 1] = pos[i, 1] - r_hat[i, 1]
+
+
+@njit_no_refcount
+def sensing_rows(
     pos_all: F64, vel_all: F64, idx: I64, counts: I64, model: int, seed: int, tick: int,
     pos_bound: float, vel_bound: float, walk_p: F64, walk_v: F64, walk_step: float,
-    nbr_pos: F64, nbr_vel: F64, nbr_mask: B1,
+    nbr_pos: F64, nbr_vel: F64, nbr_mask: B1, i0: int, i1: int,
 ) -> None:  # fmt: skip
     """Gather the neighbours found, each with its sensing error (drawn only for those). The
     stateless models (uniform, bias) hash each observer's key prefix once (``key_prefix``;
-    the same draws as ``sensing_error``'s)."""
+    the same draws as ``sensing_error``'s). The walk's state is per pair (row i)."""
     keyed = model == _UNIFORM or model == _BIAS
     key_tick = BIAS_TICK if model == _BIAS else tick
-    for i in range(idx.shape[0]):
+    for i in range(i0, i1):
         c = counts[i]
         pre_p = key_prefix(seed, STREAM_POS, key_tick, i)
         pre_v = key_prefix(seed, STREAM_VEL, key_tick, i)
@@ -263,41 +293,6 @@ def stage_sensing(
             nbr_vel[i, k, 1] = vel_all[j, 1] + evy
 
 
-@njit_no_refcount
-def pair_min(pos: F64, pb: F64, idx: I64, counts: I64, truth: F64) -> None:
-    """``pair_minima`` at one instant over the tick's pairs (i, idx[i, k]): folds the smallest
-    class A - class A and class A - class B distances (``math.hypot``) into ``truth``. A pair
-    is hypot'ed only when its squared distance could beat a minimum it updates (a margin of
-    1e-9 over the rounding of the square, which is ~1e-16): the same minima, bit for bit."""
-    n = pos.shape[0]
-    lim_aa = _hyp_limit(max(truth[TR_AA], truth[TR_INTERVAL]))
-    lim_ab = _hyp_limit(max(truth[TR_AB], truth[TR_INTERVAL]))
-    for i in range(n):
-        for k in range(counts[i]):
-            j = idx[i, k]
-            if j < n:
-                dx, dy = pos[i, 0] - pos[j, 0], pos[i, 1] - pos[j, 1]
-                if not dx * dx + dy * dy <= lim_aa:
-                    continue
-                d = math.hypot(dx, dy)
-                if d < truth[TR_AA]:
-                    truth[TR_AA] = d
-                if d < truth[TR_INTERVAL]:
-                    truth[TR_INTERVAL] = d
-            else:
-                b = j - n
-                dx, dy = pos[i, 0] - pb[b, 0], pos[i, 1] - pb[b, 1]
-                if not dx * dx + dy * dy <= lim_ab:
-                    continue
-                d = math.hypot(dx, dy)
-                if d < truth[TR_AB]:
-                    truth[TR_AB] = d
-                if d < truth[TR_INTERVAL]:
-                    truth[TR_INTERVAL] = d
-            lim_aa = _hyp_limit(max(truth[TR_AA], truth[TR_INTERVAL]))
-            lim_ab = _hyp_limit(max(truth[TR_AB], truth[TR_INTERVAL]))
-
-
 @njit(cache=True)
 def _hyp_limit(d: float) -> float:
     """The squared distance beyond which hypot exceeds d (with a 1e-9 margin); inf for inf."""
@@ -305,26 +300,130 @@ def _hyp_limit(d: float) -> float:
 
 
 @njit_no_refcount
-def stage_plant(
+def pair_min_rows(
+    pos: F64, pb: F64, idx: I64, counts: I64, truth: F64, amin: F64, i0: int, i1: int
+) -> None:
+    """``pair_minima`` at one instant over the pairs (i, idx[i, k]) of agents i0 .. i1-1: the
+    smallest class A - class A and class A - class B distances (``math.hypot``) of each agent
+    folded into amin[i] (``fold_minima`` then folds them into ``truth``). A pair is hypot'ed
+    only when its square could beat a minimum it would change (a margin of 1e-9 over the
+    rounding of the square, ~1e-16): the same minima, bit for bit."""
+    n = pos.shape[0]
+    for i in range(i0, i1):
+        m_aa, m_ab = amin[i, 0], amin[i, 1]
+        lim_aa = _hyp_limit(max(min(truth[TR_AA], m_aa), min(truth[TR_INTERVAL], m_aa, m_ab)))
+        lim_ab = _hyp_limit(max(min(truth[TR_AB], m_ab), min(truth[TR_INTERVAL], m_aa, m_ab)))
+        for k in range(counts[i]):
+            j = idx[i, k]
+            if j < n:
+                dx, dy = pos[i, 0] - pos[j, 0], pos[i, 1] - pos[j, 1]
+                if not dx * dx + dy * dy <= lim_aa:
+                    continue
+                d = math.hypot(dx, dy)
+                if d < m_aa:
+                    m_aa = d
+            else:
+                b = j - n
+                dx, dy = pos[i, 0] - pb[b, 0], pos[i, 1] - pb[b, 1]
+                if not dx * dx + dy * dy <= lim_ab:
+                    continue
+                d = math.hypot(dx, dy)
+                if d < m_ab:
+                    m_ab = d
+            lim_aa = _hyp_limit(max(min(truth[TR_AA], m_aa), min(truth[TR_INTERVAL], m_aa, m_ab)))
+            lim_ab = _hyp_limit(max(min(truth[TR_AB], m_ab), min(truth[TR_INTERVAL], m_aa, m_ab)))
+        amin[i, 0], amin[i, 1] = m_aa, m_ab
+
+
+@njit_no_refcount
+def fold_minima(amin: F64, truth: F64) -> None:
+    """The agents' minima into ``truth`` (A-A, A-B, the record interval's), amin reset to inf."""
+    for i in range(amin.shape[0]):
+        m_aa, m_ab = amin[i, 0], amin[i, 1]
+        if m_aa < truth[TR_AA]:
+            truth[TR_AA] = m_aa
+        if m_ab < truth[TR_AB]:
+            truth[TR_AB] = m_ab
+        if m_aa < truth[TR_INTERVAL]:
+            truth[TR_INTERVAL] = m_aa
+        if m_ab < truth[TR_INTERVAL]:
+            truth[TR_INTERVAL] = m_ab
+        amin[i, 0] = amin[i, 1] = math.inf
+
+
+@njit_no_refcount
+def agent_rows(
+    carr: NDArray[np.void], fp: F64, ip: I64, k: int, t: float, pos: F64, r_hat: F64,
+    u_hat: F64, e: F64, a: F64, u_id_prev: F64, u_id_dot: F64, has_prev: B1, goals: F64,
+    goal_eff: F64, live_state: F64, r_new: F64, u_new: F64, pos_all: F64, vel_all: F64,
+    last_out: F64, speed: F64, direction: F64, u_id: F64, udot: F64, acc: F64, flags: I64,
+    nearest: F64, count: I64, ok: B1, counts: I64, idx: I64, nbr_pos: F64, nbr_vel: F64,
+    nbr_mask: B1, scratch: F64, pb: F64, walk_p: F64, walk_v: F64, truth: F64, amin: F64,
+    bprof: I64, i0: int, i1: int,
+) -> None:  # fmt: skip
+    """Tick k for agents i0 .. i1-1, after the neighbour search: observer, sensing, liveness
+    (D21), the law (``guidance.law._law_rows``: THE law), the controller memory, the ground
+    truth at the tick (pair minima into amin, goal tolerance). Cycles into bprof."""
+    dt = fp[FP_DT]
+    c0 = cycles()
+    if k > 0:
+        observer_rows(carr, pos, r_hat, u_hat, e, a, dt, r_new, u_new, i0, i1)
+    c1 = cycles()
+    sensing_rows(
+        pos_all, vel_all, idx, counts, ip[IP_SENS], ip[IP_SEED], k, fp[FP_POS_BOUND],
+        fp[FP_VEL_BOUND], walk_p, walk_v, fp[FP_WALK_STEP], nbr_pos, nbr_vel, nbr_mask, i0, i1,
+    )  # fmt: skip
+    c2 = cycles()
+    liveness_rows(
+        carr, r_hat, goals, nbr_pos, nbr_vel, nbr_mask, t, dt, live_state, goal_eff, i0, i1
+    )
+    c3 = cycles()
+    _law_rows(
+        carr, r_hat, u_hat, e, goal_eff, nbr_pos, nbr_vel, nbr_mask,
+        dt if math.isfinite(dt) else 0.0, u_id_prev, u_id_dot, has_prev, speed, direction,
+        u_id, udot, acc, flags, nearest, count, ok, scratch[0], scratch[1], scratch[2], i0, i1,
+    )  # fmt: skip
+    for i in range(i0, i1):
+        u_id_prev[i, 0], u_id_prev[i, 1] = u_id[i, 0], u_id[i, 1]
+        u_id_dot[i, 0], u_id_dot[i, 1] = udot[i, 0], udot[i, 1]
+        has_prev[i] = ok[i]
+        a[i, 0], a[i, 1] = acc[i, 0], acc[i, 1]
+    c4 = cycles()
+    pair_min_rows(pos, pb, idx, counts, truth, amin, i0, i1)
+    for i in range(i0, i1):
+        if hypot_gt(pos[i, 0] - goals[i, 0], pos[i, 1] - goals[i, 1], fp[FP_TOL]):
+            last_out[i] = t
+    bprof[PR_OBSERVER] += c1 - c0
+    bprof[PR_SENSING] += c2 - c1
+    bprof[PR_LIVENESS] += c3 - c2
+    bprof[PR_LAW] += c4 - c3
+    bprof[PR_TRUTH] += cycles() - c4
+
+
+@njit_no_refcount
+def plant_rows(
     fp: F64, ip: I64, t: float, pos: F64, vel: F64, last_wind: F64, u_hat: F64, acc: F64,
-    wbuf: F64, pb_sub: F64, idx: I64, counts: I64, truth: F64, prof: I64,
+    sub_pos: F64, bprof: I64, i0: int, i1: int,
 ) -> None:  # fmt: skip
     """``sub`` plant steps of h over one control period with the command held
-    (v_sp = u_hat + w_av, a_sp = a: ``guidance.mapping``), in the wind at each step's start;
-    the ground-truth minima after each step."""
+    (v_sp = u_hat + w_av, a_sp = a: ``guidance.mapping``), in the wind at each step's start
+    (``sim_bridge.wind.wind_at``), for agents i0 .. i1-1; positions after each step into
+    sub_pos[s] (for the ground truth)."""
     h = fp[FP_H]
     wax, way = fp[FP_WAVX], fp[FP_WAVY]
     hh = 0.5 * h * h
-    for s in range(ip[IP_SUB]):
-        ts = t + s * h
-        c0 = cycles()
-        _wind_kernel(
-            pos, ts, ip[IP_WIND], fp[FP_WX], fp[FP_WY], fp[FP_OX], fp[FP_OY], fp[FP_WS],
-            fp[FP_DRIFT], fp[FP_OMEGA], wbuf,
-        )  # fmt: skip
-        c1 = cycles()
-        for i in range(pos.shape[0]):
-            wx, wy = wbuf[i, 0], wbuf[i, 1]
+    kind, sc, tau, alpha = ip[IP_WIND], fp[FP_RES_SCALE], fp[FP_TAU], fp[FP_ALPHA]
+    wind_cycles = 0
+    c_start = cycles()
+    for i in range(i0, i1):
+        for s in range(ip[IP_SUB]):
+            ts = t + s * h
+            c0 = cycles()
+            wx, wy = wind_at(
+                pos[i, 0], pos[i, 1], ts, kind, fp[FP_WX], fp[FP_WY], fp[FP_OX], fp[FP_OY],
+                fp[FP_WS], fp[FP_DRIFT], fp[FP_OMEGA],
+            )  # fmt: skip
+            wind_cycles += cycles() - c0
             last_wind[i, 0], last_wind[i, 1] = wx, wy
             if ip[IP_PLANT] == 0:  # eq. (1)
                 pos[i, 0] = pos[i, 0] + h * (vel[i, 0] + wx) + hh * acc[i, 0]
@@ -332,70 +431,33 @@ def stage_plant(
                 vel[i, 0] = vel[i, 0] + h * acc[i, 0]
                 vel[i, 1] = vel[i, 1] + h * acc[i, 1]
             else:  # autopilot: lag to v_sp with feed-forward, bounded wind residual
-                sc = fp[FP_RES_SCALE]
                 pos[i, 0] = pos[i, 0] + h * (vel[i, 0] + sc * (wx - wax))
                 pos[i, 1] = pos[i, 1] + h * (vel[i, 1] + sc * (wy - way))
-                tx = (u_hat[i, 0] + wax) + fp[FP_TAU] * acc[i, 0]
-                ty = (u_hat[i, 1] + way) + fp[FP_TAU] * acc[i, 1]
-                vel[i, 0] = vel[i, 0] + fp[FP_ALPHA] * (tx - vel[i, 0])
-                vel[i, 1] = vel[i, 1] + fp[FP_ALPHA] * (ty - vel[i, 1])
-        c2 = cycles()
-        pair_min(pos, pb_sub[s], idx, counts, truth)
-        prof[PR_WIND] += c1 - c0
-        prof[PR_PLANT] += c2 - c1
-        prof[PR_TRUTH] += cycles() - c2
-
-
-# ------------------------------------------------------------------------------------ chunk
-
-
-@njit(cache=True)
-def run_chunk(
-    carr: NDArray[np.void], fp: F64, ip: I64, k0: int, k1: int,
-    pos: F64, vel: F64, last_wind: F64, r_hat: F64, u_hat: F64, e: F64, a: F64,
-    u_id_prev: F64, u_id_dot: F64, has_prev: B1, goals: F64, goal_eff: F64, live_state: F64,
-    r_new: F64, u_new: F64, pos_all: F64, vel_all: F64, wbuf: F64, last_out: F64,
-    speed: F64, direction: F64, u_id: F64, udot: F64, acc: F64, flags: I64, nearest: F64,
-    count: I64, ok: B1, counts: I64,
-    idx: I64, nbr_pos: F64, nbr_vel: F64, nbr_mask: B1,
-    cell_finite: B1, cell_bad: I64, cell_cid: I64, cell_start: I64, cell_fill: I64,
-    cell_members: I64, law_scratch: F64,
-    pb_tick: F64, vb_tick: F64, pb_sub: F64, walk_p: F64, walk_v: F64,
-    truth: F64, hist: I64, prof: I64,
-    rec_t: F64, rec_pa: F64, rec_pb: F64, rec_rh: F64, rec_uh: F64, rec_ut: F64,
-    rec_uid: F64, rec_acc: F64, rec_spd: F64, rec_wg: F64, rec_ms: F64,
-) -> tuple[int, bool, int, I64, F64, F64, B1, F64]:  # fmt: skip
-    """Ticks k0 .. k1-1 (at most; stops after the tick ``ticks`` or when the run is done).
-    Obstacle arrays are indexed from k0. Returns (last tick run, stopped, records written,
-    and the neighbour buffers and the law's work rows, grown if a tick needed more slots).
-    ``prof`` (``PR_SIZE``,) gets the CPU cycles spent in each stage added (``PROF_STAGES``).
-    The ticks are ``_ticks`` (no reference counting); this grows the buffers between."""
-    n = pos.shape[0]
-    k = k0
-    n_rec = 0
-    while True:
-        k, status, n_rec, kmax = _ticks(
-            carr, fp, ip, k, k1, pos, vel, last_wind, r_hat, u_hat, e, a, u_id_prev, u_id_dot,
-            has_prev, goals, goal_eff, live_state, r_new, u_new, pos_all, vel_all, wbuf,
-            last_out, speed, direction, u_id, udot, acc, flags, nearest, count, ok, counts,
-            idx, nbr_pos, nbr_vel, nbr_mask, cell_finite, cell_bad, cell_cid, cell_start,
-            cell_fill, cell_members, law_scratch, n_rec, pb_tick[k - k0 :], vb_tick[k - k0 :],
-            pb_sub[k - k0 :], walk_p, walk_v, truth, hist, prof, rec_t, rec_pa, rec_pb, rec_rh,
-            rec_uh, rec_ut, rec_uid, rec_acc, rec_spd, rec_wg, rec_ms,
-        )  # fmt: skip
-        if status != ST_GROW:
-            break
-        cap = max(kmax, 2 * idx.shape[1])
-        idx = -np.ones((n, cap), np.int64)
-        nbr_pos = np.zeros((n, cap, 2))
-        nbr_vel = np.zeros((n, cap, 2))
-        nbr_mask = np.zeros((n, cap), np.bool_)
-        law_scratch = np.zeros((3, cap))
-    return k, status == ST_STOPPED, n_rec, idx, nbr_pos, nbr_vel, nbr_mask, law_scratch
+                tx = (u_hat[i, 0] + wax) + tau * acc[i, 0]
+                ty = (u_hat[i, 1] + way) + tau * acc[i, 1]
+                vel[i, 0] = vel[i, 0] + alpha * (tx - vel[i, 0])
+                vel[i, 1] = vel[i, 1] + alpha * (ty - vel[i, 1])
+            sub_pos[s, i, 0], sub_pos[s, i, 1] = pos[i, 0], pos[i, 1]
+    bprof[PR_WIND] += wind_cycles
+    bprof[PR_PLANT] += cycles() - c_start - wind_cycles
 
 
 @njit_no_refcount
-def _ticks(
+def sub_min_rows(
+    sub: int, sub_pos: F64, pb_sub: F64, idx: I64, counts: I64, truth: F64, amin: F64,
+    bprof: I64, i0: int, i1: int,
+) -> None:  # fmt: skip
+    """The ground-truth pair minima after each plant substep, for agents i0 .. i1-1."""
+    c0 = cycles()
+    for s in range(sub):
+        pair_min_rows(sub_pos[s], pb_sub[s], idx, counts, truth, amin, i0, i1)
+    bprof[PR_TRUTH] += cycles() - c0
+
+
+# ------------------------------------------------------------------------------------ ticks
+
+
+def _ticks_py(
     carr: NDArray[np.void], fp: F64, ip: I64, k0: int, k1: int,
     pos: F64, vel: F64, last_wind: F64, r_hat: F64, u_hat: F64, e: F64, a: F64,
     u_id_prev: F64, u_id_dot: F64, has_prev: B1, goals: F64, goal_eff: F64, live_state: F64,
@@ -404,22 +466,25 @@ def _ticks(
     count: I64, ok: B1, counts: I64,
     idx: I64, nbr_pos: F64, nbr_vel: F64, nbr_mask: B1,
     cell_finite: B1, cell_bad: I64, cell_cid: I64, cell_start: I64, cell_fill: I64,
-    cell_members: I64, law_scratch: F64, n_rec: int,
+    cell_members: I64, law_scratch: F64, blocks: I64, kmaxs: I64, bprof: I64, amin: F64,
+    sub_pos: F64, n_rec: int,
     pb_tick: F64, vb_tick: F64, pb_sub: F64, walk_p: F64, walk_v: F64,
     truth: F64, hist: I64, prof: I64,
     rec_t: F64, rec_pa: F64, rec_pb: F64, rec_rh: F64, rec_uh: F64, rec_ut: F64,
     rec_uid: F64, rec_acc: F64, rec_spd: F64, rec_wg: F64, rec_ms: F64,
 ) -> tuple[int, int, int, int]:  # fmt: skip
-    """``run_chunk``'s ticks k0 .. k1-1, compiled without reference counting (it allocates
-    nothing). Returns (last tick run, status ``ST_*``, records written so far, and the largest
-    neighbour count of the last search): ``ST_GROW`` when tick k found more neighbours than
-    the buffers hold; nothing of tick k was done but the search, run again after the growth."""
+    """Ticks k0 .. k1-1 (``TickState.run``); obstacle arrays indexed from k0. Returns (last
+    tick run, status ``ST_*``, records written so far, the largest neighbour count of the last
+    search): ``ST_GROW`` when tick k found more neighbours than the buffers hold (nothing of
+    tick k was done but the search, run again after the growth). Compiled twice: ``_ticks``
+    (blocks one after the other) and ``_ticks_parallel`` (``prange`` over the blocks)."""
     n = pos.shape[0]
+    nb = blocks.shape[0] - 1
     dt = fp[FP_DT]
     ticks = ip[IP_TICKS]
     rec_every = ip[IP_REC_EVERY]
+    sub = ip[IP_SUB]
     wax, way = fp[FP_WAVX], fp[FP_WAVY]
-    law_dt = dt if math.isfinite(dt) else 0.0
     k = k0
     kmax = 0
     for k in range(k0, k1):
@@ -432,55 +497,41 @@ def _ticks(
             ip[IP_PLANT], pos, vel, last_wind, wax, way, fp[FP_RES_SCALE], pb_tick[c],
             vb_tick[c], pos_all, vel_all,
         )  # fmt: skip
-        kmax = stage_neighbours(
-            pos_all, n, fp[FP_RC], idx, counts, cell_finite, cell_bad, cell_cid, cell_start,
-            cell_fill, cell_members,
+        nbad, minx, miny, cell, nx, ny, reach = build_cells_into(
+            pos_all, fp[FP_RC], cell_finite, cell_bad, cell_cid, cell_start, cell_fill,
+            cell_members,
         )  # fmt: skip
+        for b in prange(nb):
+            kmaxs[b] = query_rows(
+                pos_all, fp[FP_RC], cell_finite, cell_bad[:nbad], minx, miny, cell, nx, ny,
+                reach, cell_start, cell_members, idx, counts, blocks[b], blocks[b + 1],
+            )  # fmt: skip
+        kmax = 0
+        for b in range(nb):
+            kmax = max(kmax, kmaxs[b])
         if kmax > idx.shape[1]:
             return k, ST_GROW, n_rec, kmax
         c1 = cycles()
         prof[PR_NEIGHBOURS] += c1 - c0
-        # 2. observer
-        if k > 0:
-            stage_observer(carr, pos, r_hat, u_hat, e, a, dt, r_new, u_new)
+        # 2.-5. per agent: observer, sensing, liveness, the law, ground truth at the tick
+        for b in prange(nb):
+            agent_rows(
+                carr, fp, ip, k, t, pos, r_hat, u_hat, e, a, u_id_prev, u_id_dot, has_prev,
+                goals, goal_eff, live_state, r_new, u_new, pos_all, vel_all, last_out, speed,
+                direction, u_id, udot, acc, flags, nearest, count, ok, counts, idx, nbr_pos,
+                nbr_vel, nbr_mask, law_scratch[b], pb_tick[c], walk_p, walk_v, truth, amin,
+                bprof[b], blocks[b], blocks[b + 1],
+            )  # fmt: skip
         c2 = cycles()
-        prof[PR_OBSERVER] += c2 - c1
-        # 3. sensing, only for the neighbours found
-        stage_sensing(
-            pos_all, vel_all, idx, counts, ip[IP_SENS], ip[IP_SEED], k, fp[FP_POS_BOUND],
-            fp[FP_VEL_BOUND], walk_p, walk_v, fp[FP_WALK_STEP], nbr_pos, nbr_vel, nbr_mask,
-        )  # fmt: skip
-        c3 = cycles()
-        prof[PR_SENSING] += c3 - c2
-        # 4. the law (one implementation: guidance.law)
-        # liveness (D21, guidance.liveness): the goal the law is given this tick
-        liveness_step(carr, r_hat, goals, nbr_pos, nbr_vel, nbr_mask, t, dt, live_state, goal_eff)
-        c4 = cycles()
-        prof[PR_LIVENESS] += c4 - c3
-        _law_rows(
-            carr, r_hat, u_hat, e, goal_eff, nbr_pos, nbr_vel, nbr_mask, law_dt, u_id_prev,
-            u_id_dot, has_prev, speed, direction, u_id, udot, acc, flags, nearest, count, ok,
-            law_scratch[0], law_scratch[1], law_scratch[2],
-        )  # fmt: skip
+        worst_t = -math.inf
         for i in range(n):
-            u_id_prev[i, 0], u_id_prev[i, 1] = u_id[i, 0], u_id[i, 1]
-            u_id_dot[i, 0], u_id_dot[i, 1] = udot[i, 0], udot[i, 1]
-            has_prev[i] = ok[i]
-            a[i, 0], a[i, 1] = acc[i, 0], acc[i, 1]
             f = flags[i]
             if 0 <= f < hist.shape[0]:
                 hist[f] += 1
-        c5 = cycles()
-        prof[PR_LAW] += c5 - c4
-        # 5. ground truth at the tick
-        pair_min(pos, pb_tick[c], idx, counts, truth)
-        worst_t = -math.inf
-        for i in range(n):
-            if hypot_gt(pos[i, 0] - goals[i, 0], pos[i, 1] - goals[i, 1], fp[FP_TOL]):
-                last_out[i] = t
             worst_t = max(worst_t, last_out[i])
-        c6 = cycles()
-        prof[PR_TRUTH] += c6 - c5
+        fold_minima(amin, truth)
+        c3 = cycles()
+        prof[PR_TRUTH] += c3 - c2
         if k % rec_every == 0:
             r = n_rec
             rec_t[r] = t
@@ -503,7 +554,7 @@ def _ticks(
             rec_ms[r] = truth[TR_INTERVAL]
             truth[TR_INTERVAL] = math.inf
             n_rec += 1
-        prof[PR_RECORD] += cycles() - c6
+        prof[PR_RECORD] += cycles() - c3
         if ip[IP_STOP] != 0 and t - worst_t >= fp[FP_HOLD] and t > 0:
             clear = True
             for b in range(pb_tick.shape[1]):
@@ -516,8 +567,32 @@ def _ticks(
                 return k, ST_STOPPED, n_rec, kmax
         if k == ticks:
             return k, ST_STOPPED, n_rec, kmax
-        # 6. the plant over one control period, command held
-        stage_plant(
-            fp, ip, t, pos, vel, last_wind, u_hat, acc, wbuf, pb_sub[c], idx, counts, truth, prof
-        )
+        # 6. the plant over one control period, command held; the pair minima after each step
+        for b in prange(nb):
+            plant_rows(
+                fp, ip, t, pos, vel, last_wind, u_hat, acc, sub_pos, bprof[b], blocks[b],
+                blocks[b + 1],
+            )  # fmt: skip
+        for b in prange(nb):
+            sub_min_rows(
+                sub, sub_pos, pb_sub[c], idx, counts, truth, amin, bprof[b], blocks[b],
+                blocks[b + 1],
+            )  # fmt: skip
+        fold_minima(amin, truth)
     return k, ST_DONE, n_rec, kmax
+
+
+def _renamed(fn: Any, name: str) -> Any:
+    """fn under another name: numba's disk cache files a function by its qualified name and
+    line, not its compile options, so the serial and the parallel compilations of one source
+    need two names."""
+    g = pytypes.FunctionType(fn.__code__, fn.__globals__, name, fn.__defaults__, fn.__closure__)
+    g.__qualname__ = name
+    return g
+
+
+_ticks = njit_no_refcount(_renamed(_ticks_py, "_ticks"))
+_jit: Any = njit
+_ticks_parallel = _jit(cache=True, _nrt=False, parallel=True)(
+    _renamed(_ticks_py, "_ticks_parallel")
+)

@@ -42,23 +42,29 @@ def _wind_kernel(
     omega: float,
     out: F64,
 ) -> None:
-    k = math.pi / (PERIOD_M / 2.0)  # one period per 200 m (eq. 42)
     for i in range(p.shape[0]):
-        if kind == 0:
-            out[i, 0] = wx + ox
-            out[i, 1] = wy + oy
-            continue
-        if kind == 1:
-            ax = k * p[i, 0]
-            ay = k * p[i, 1]
-            ph = 0.0
-        else:
-            ax = k * (p[i, 0] - drift * t)
-            ay = k * (p[i, 1] + 0.5 * drift * t)
-            ph = omega * t
-        # (sin a cos b, cos a sin b) has norm <= 1 (sin^2 a cos^2 b + cos^2 a sin^2 b <= 1)
-        out[i, 0] = wx + s * math.sin(ax + ph) * math.cos(ay)
-        out[i, 1] = wy + s * math.cos(ax + ph) * math.sin(ay)
+        out[i, 0], out[i, 1] = wind_at(p[i, 0], p[i, 1], t, kind, wx, wy, ox, oy, s, drift, omega)
+
+
+@njit(cache=True)
+def wind_at(
+    x: float, y: float, t: float, kind: int, wx: float, wy: float, ox: float, oy: float,
+    s: float, drift: float, omega: float,
+) -> tuple[float, float]:  # fmt: skip
+    """The wind at one point (``_wind_kernel``'s per-point formula)."""
+    k = math.pi / (PERIOD_M / 2.0)  # one period per 200 m (eq. 42)
+    if kind == 0:
+        return wx + ox, wy + oy
+    if kind == 1:
+        ax = k * x
+        ay = k * y
+        ph = 0.0
+    else:
+        ax = k * (x - drift * t)
+        ay = k * (y + 0.5 * drift * t)
+        ph = omega * t
+    # (sin a cos b, cos a sin b) has norm <= 1 (sin^2 a cos^2 b + cos^2 a sin^2 b <= 1)
+    return wx + s * math.sin(ax + ph) * math.cos(ay), wy + s * math.cos(ax + ph) * math.sin(ay)
 
 
 @dataclass(frozen=True)

@@ -162,3 +162,27 @@ def test_compiled_grows_its_neighbour_slots() -> None:
     for f in FIELDS:
         np.testing.assert_array_equal(getattr(ref.trajectory, f), getattr(com.trajectory, f), f)
     assert ref.min_sep_aa_m == com.min_sep_aa_m < 40.0
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides"),
+    [
+        ("paper-2", ["duration_s=12", "wind.kind=spatiotemporal"]),  # 46 bodies, uniform
+        ("obstacle-2", ["duration_s=25"]),  # class B
+        ("circle-8", ["duration_s=40", "seed=3"]),  # walk sensing: per-pair state
+    ],
+)
+def test_threads_give_the_same_trajectories(name: str, overrides: list[str]) -> None:
+    """The compiled tick's agent blocks run in parallel (prange) with threads > 1: each block
+    touches only its agents' rows and the minima are reduced exactly after, so 1, 2 and 3
+    blocks give the same run bit for bit (here at a size the default would run on one)."""
+    sc, _ = load_scenario(SCEN / f"{name}.yaml", overrides)
+    one = run_scenario(sc, check=False, threads=1)
+    for threads in (2, 3):
+        par = run_scenario(sc, check=False, threads=threads)
+        for f in FIELDS:
+            np.testing.assert_array_equal(
+                getattr(one.trajectory, f), getattr(par.trajectory, f), err_msg=f
+            )
+        assert one.min_sep_aa_m == par.min_sep_aa_m and one.min_sep_ab_m == par.min_sep_ab_m
+        assert one.guard_ticks == par.guard_ticks and one.sim_time_s == par.sim_time_s
