@@ -195,7 +195,7 @@ def run_scenario(
     engine: Engine = "compiled",
     record_every_s: float | None = None,
     check: bool = True,
-    threads: int | None = None,
+    threads: int = 1,
 ) -> RunResult:
     """Run ``sc``; ``progress(sim_time_s)`` is called about once per simulated second
     (``reference``) or once per compiled chunk (at most 10 simulated seconds).
@@ -212,7 +212,7 @@ def run_scenario(
     if engine == "reference":
         out = _run_reference(su, progress)
     else:
-        out = _run_compiled(su, progress, tick.auto_threads(su.n) if threads is None else threads)
+        out = _run_compiled(su, progress, threads)
     wall = time.perf_counter() - wall0
     rec, t, k, last_out, min_aa, min_ab = out
     n, m, p, goals, tol = su.n, su.m, sc.law, su.goals, su.tol

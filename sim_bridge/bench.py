@@ -1,11 +1,14 @@
 """fts-bench suites of the batch simulator (dispatcher: ``tools/bench.py``).
 
-``tick`` (``run_tick_suite``): the compiled full tick (``sim_bridge.tick.run_chunk``: sensing
-error, observer, law, plant at 2 substeps, wind, ground truth) on a random fleet at constant
-density (48 agents per km^2) for N = 48, 1000, 10000 (``batch_tick_agent_steps_per_s``: N ->
-agent-steps per second, median of 3), and the share of each stage in those ticks
+``tick`` (``run_tick_suite``): the compiled full tick (``sim_bridge.tick.TickState.run``:
+sensing error, observer, liveness, law, plant at 2 substeps, wind, ground truth) on a random
+fleet at constant density (48 agents per km^2) for N = 48, 1000, 10000
+(``batch_tick_agent_steps_per_s``: N -> agent-steps per second, median of 3, one thread, as
+``fts-scenario`` runs by default; ``batch_tick_agent_steps_per_s_parallel``: N = 1000, 10000
+with the agents in ``batch_tick_parallel_threads`` blocks on as many threads, as
+``--threads N`` runs), and the share of each stage in the one-thread ticks
 (``tick_stage_share``: "N/stage" -> fraction of the tick's CPU cycles, read inside the real
-tick by ``run_chunk``'s cycle counters, ``tick.PROF_STAGES``).
+tick by its cycle counters, ``tick.PROF_STAGES``).
 
 ``scenario`` (``run_scenario_suite``): paper scenario 5 (48 agents) for 720 simulated seconds
 (``scenario5_wall_s``: the loop alone, compiled tick) and the whole ``fts-scenario run
@@ -45,14 +48,14 @@ I64 = NDArray[np.int64]
 class _Fleet:
     """A random fleet at 48 agents per km^2 in the tick's arrays, flying to random goals."""
 
-    def __init__(self, n: int, seed: int = 0) -> None:
+    def __init__(self, n: int, seed: int = 0, threads: int = 1) -> None:
         p = LawParams()
         self.law = make_law(p)
         warm_up(self.law)
         rng = np.random.default_rng(seed)
         side = 1000.0 * math.sqrt(n / 48.0)
         self.n = n
-        self.st = tick.TickState(n, 0)
+        self.st = tick.TickState(n, 0, sub=2, threads=threads)
         self.live = initial_state(n)  # liveness (D21), as batch.run_scenario's
         self.st.pos[:] = rng.uniform(-side / 2, side / 2, (n, 2))
         self.st.r_hat[:] = self.st.pos
@@ -105,21 +108,34 @@ def _ticks_for(n: int, quick: bool) -> int:
     return max(5, int(steps / n))
 
 
+def _tick_rate(n: int, quick: bool, threads: int) -> tuple[float, NDArray[np.int64]]:
+    """Agent-steps per second (median of 3 calls) and the cycles per stage, ``threads``
+    blocks of agents."""
+    f = _Fleet(n, threads=threads)
+    ticks = _ticks_for(n, quick)
+    f.run(2)  # compile / warm
+    f.prof[:] = 0
+    walls = [f.run(ticks) for _ in range(3)]
+    return n * ticks / float(np.median(walls)), f.prof.copy()
+
+
 def run_tick_suite(quick: bool = False) -> dict[str, Any]:
     tick_rate: dict[str, float] = {}
+    parallel: dict[str, float] = {}
     share: dict[str, float] = {}
+    threads = tick.parallel_threads()
     for n in (48, 1000, 10000):
-        f = _Fleet(n)
-        ticks = _ticks_for(n, quick)
-        f.run(2)  # compile / warm
-        f.prof[:] = 0
-        walls = [f.run(ticks) for _ in range(3)]
-        tick_rate[str(n)] = round(n * ticks / float(np.median(walls)))
-        total = float(f.prof.sum())
+        rate, prof = _tick_rate(n, quick, 1)
+        tick_rate[str(n)] = round(rate)
+        total = float(prof.sum())
         for i, s in enumerate(tick.PROF_STAGES):
-            share[f"{n}/{s}"] = round(float(f.prof[i]) / total, 3)
+            share[f"{n}/{s}"] = round(float(prof[i]) / total, 3)
+        if n >= 1000 and threads > 1:
+            parallel[str(n)] = round(_tick_rate(n, quick, threads)[0])
     return {
         "batch_tick_agent_steps_per_s": tick_rate,
+        "batch_tick_agent_steps_per_s_parallel": parallel,
+        "batch_tick_parallel_threads": threads,
         "tick_stage_share": share,
     }
 

@@ -76,6 +76,14 @@ def _parser() -> argparse.ArgumentParser:
         default="compiled",
         help="compiled tick (default) or the readable Python reference loop (same results)",
     )
+    run.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        metavar="N",
+        help="compiled engine: run the agents in N blocks on N threads (default 1; worth it "
+        "from ~1000 agents on an otherwise idle machine, docs/batch.md); same results at any N",
+    )
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--no-figures", action="store_true", help="do not draw the PNG figures")
     run.add_argument("--no-gif", action="store_true", help="do not draw the animated GIF")
@@ -162,6 +170,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"fts-scenario: --figure-workers = {args.figure_workers}: must be >= 1", file=sys.stderr
         )
         return EXIT_CONFIG
+    if args.threads < 1:
+        print(f"fts-scenario: --threads = {args.threads}: must be >= 1", file=sys.stderr)
+        return EXIT_CONFIG
     try:
         res = run_scenario(
             sc,
@@ -170,6 +181,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             engine=args.engine,
             record_every_s=args.record_every,
             check=False,  # checked above
+            threads=args.threads,
         )
         res.violations = violations
     except KeyboardInterrupt:

@@ -77,7 +77,6 @@ PR_OBSERVER, PR_NEIGHBOURS, PR_SENSING, PR_LIVENESS, PR_LAW = 0, 1, 2, 3, 4
 PR_TRUTH, PR_RECORD, PR_WIND, PR_PLANT = 5, 6, 7, 8
 PR_SIZE = len(PROF_STAGES)
 _UNIFORM, _BIAS = MODEL_CODES["uniform"], MODEL_CODES["bias"]  # sensing models (compiled in)
-PARALLEL_MIN_AGENTS = 500  # below it a tick is too short for the threads' start-up (~10 us)
 # what ``_ticks`` returns: reached k1, stopped (run over), needs bigger neighbour buffers
 ST_DONE, ST_STOPPED, ST_GROW = 0, 1, 2
 
@@ -98,10 +97,10 @@ cycles = cast("Callable[[], int]", intrinsic(_cycles_typer))
 ns per read, for the per-stage breakdown of the real tick (ratios only; not a clock)."""
 
 
-def auto_threads(n: int) -> int:
-    """The default thread count of a run of n agents: numba's (``NUMBA_NUM_THREADS``) from
-    ``PARALLEL_MIN_AGENTS`` up, else 1."""
-    return int(numba.get_num_threads()) if n >= PARALLEL_MIN_AGENTS else 1
+def parallel_threads() -> int:
+    """The thread count of a parallel run (``--threads`` not given a number): numba's
+    (``NUMBA_NUM_THREADS``, default the CPU count)."""
+    return int(numba.get_num_threads())
 
 
 class TickState:
