@@ -394,7 +394,17 @@ def _run_compiled(
     # Ctrl-C stay prompt), at most 10 simulated seconds; whole records
     per_call = min(2e5 / n, 10.0 * p.control_rate_hz)
     chunk = max(rec_every, rec_every * round(per_call / rec_every))
-    parts: dict[str, list[F64]] = {key: [] for key in _REC_KEYS}
+    # the whole record allocated once (each chunk writes its rows in place: no concatenation)
+    n_recs = ticks // rec_every + 1
+    full = {
+        key: np.empty((n_recs, *shape))
+        for key, shape in (
+            ("t", ()), ("pa", (n, 2)), ("pb", (m, 2)), ("rh", (n, 2)), ("uh", (n, 2)),
+            ("ut", (n, 2)), ("uid", (n, 2)), ("acc", (n, 2)), ("spd", (n,)), ("wg", (n,)),
+            ("ms", ()),
+        )
+    }  # fmt: skip
+    done = 0
     k0 = 0
     k = 0
     t = 0.0
@@ -409,26 +419,12 @@ def _run_compiled(
         )  # as the reference path
         pb_tick, vb_tick = obstacle_states(su.obst, t_tick)
         pb_sub = obstacle_states(su.obst, t_sub.reshape(-1))[0].reshape(c, sub, m, 2)
-        r = int(np.count_nonzero(kk % rec_every == 0))
-        rec = {
-            "t": np.zeros(r),
-            "pa": np.zeros((r, n, 2)),
-            "pb": np.zeros((r, m, 2)),
-            "rh": np.zeros((r, n, 2)),
-            "uh": np.zeros((r, n, 2)),
-            "ut": np.zeros((r, n, 2)),
-            "uid": np.zeros((r, n, 2)),
-            "acc": np.zeros((r, n, 2)),
-            "spd": np.zeros((r, n)),
-            "wg": np.zeros((r, n)),
-            "ms": np.zeros(r),
-        }
+        rec = {key: full[key][done:] for key in _REC_KEYS}  # this chunk writes from here
         k, stopped, n_rec = st.run(
             law.c_array, fp, ip, k0, k1, goals, su.live.state, pb_tick, vb_tick, pb_sub,
             walk_p, walk_v, truth, su.flag_hist, prof, rec,
         )  # fmt: skip
-        for key in _REC_KEYS:
-            parts[key].append(rec[key][:n_rec])
+        done += n_rec
         t = k * dt
         if progress is not None and t >= next_progress:  # after each chunk
             progress(t)
@@ -436,7 +432,7 @@ def _run_compiled(
         if stopped:
             break
         k0 = k1
-    arrays = {key: np.concatenate(v) for key, v in parts.items()}
+    arrays = {key: full[key][:done] for key in _REC_KEYS}
     arrays["pos_final"] = st.pos.copy()
     return arrays, t, k, st.last_out.copy(), float(truth[tick.TR_AA]), float(truth[tick.TR_AB])
 
