@@ -523,12 +523,21 @@ def speed_step(
 
 
 @njit(cache=True, inline="always")
+def error_gains(c: KernelConstants, ex: float, ey: float) -> tuple[float, float]:
+    """The finite-time gains of the output error e = (ex, ey) in eqs. (22), (27) (and in the
+    observer, eq. 18): (k_3 |e|^(alpha_1 - 1), k_4 |e|^(alpha_2 - 1)), computed once per
+    agent (eq. 22, the safety filter's c_0 and eq. 27 share them)."""
+    en = math.sqrt(ex * ex + ey * ey)
+    return c.k_3 * ft_gain(en, c.alpha_1), c.k_4 * ft_gain(en, c.alpha_2)
+
+
+@njit(cache=True, inline="always")
 def desired_velocity(
-    c: KernelConstants, s: float, nx: float, ny: float, ex: float, ey: float
+    c: KernelConstants, s: float, nx: float, ny: float, ex: float, ey: float, g1: float
 ) -> tuple[float, float, int]:
     """u_hat_id of eq. (22) with the s_i the printed (22a) drops (D11, docs/spec.md section 6):
-    s_i n_i - k_3 e |e|^(alpha_1 - 1) - w_av, norm clipped to velocity_max (D1)."""
-    g1 = c.k_3 * ft_gain(math.sqrt(ex * ex + ey * ey), c.alpha_1)
+    s_i n_i - k_3 e |e|^(alpha_1 - 1) - w_av, norm clipped to velocity_max (D1); g1 = k_3
+    |e|^(alpha_1 - 1) (``error_gains``)."""
     uidx = s * nx - g1 * ex - c.w_av_x
     uidy = s * ny - g1 * ey - c.w_av_y
     uidx, uidy, sat = clip_norm(uidx, uidy, c.velocity_max)
@@ -573,6 +582,7 @@ def acceleration(
     ex: float,
     ey: float,
     safety_mode: int,
+    g2: float,
 ) -> tuple[float, float, int]:
     """a_i of eq. (27): d/dt(u_hat_id) - lambda u_ide |u_ide|^(beta_2 - 1)
     - k_4 e |e|^(alpha_2 - 1), u_ide = u_hat - u_hat_id; norm clipped to accel_max (D1).
@@ -580,7 +590,6 @@ def acceleration(
     (``guidance.safety.track_accel``) instead."""
     qx, qy = ux - uidx, uy - uidy
     gl = c.lambda_ * ft_gain(math.sqrt(qx * qx + qy * qy), c.beta_2)
-    g2 = c.k_4 * ft_gain(math.sqrt(ex * ex + ey * ey), c.alpha_2)
     ax = dux - gl * qx - g2 * ex
     ay = duy - gl * qy - g2 * ey
     if safety_mode != MODE_NONE:
@@ -608,13 +617,13 @@ def safety_step(
     scratch_px: F64,
     scratch_py: F64,
     scratch_b: F64,
+    g1: float,
 ) -> tuple[float, float, int, int]:
     """D18, the last-resort safety filter (``guidance.safety.safety_filter``), after eq. (22).
 
     It works on the rate of the estimate v = u + c0, c0 = k_3 e|e|^(alpha_1-1) + w_av, and
     returns the paper's u_hat_id unchanged (mode NONE) whenever that and the current velocity
     keep every barrier. Returns (u_id_x, u_id_y, mode, flags)."""
-    g1 = c.k_3 * ft_gain(math.sqrt(ex * ex + ey * ey), c.alpha_1)
     c0x, c0y = g1 * ex + c.w_av_x, g1 * ey + c.w_av_y
     fvx, fvy, mode = safety_filter(
         rx, ry, uidx + c0x, uidy + c0y, ux + c0x, uy + c0y, c0x, c0y,
@@ -659,12 +668,14 @@ def acceleration_step(
     scratch_px: F64,
     scratch_py: F64,
     scratch_b: F64,
+    g1: float,
+    g2: float,
 ) -> tuple[float, float, float, float, float, float, int]:
     """Step 3: u_hat_id (eq. 22), the safety filter (D18), its rate (D2) and a_i (eq. 27) from
     s_i n_i, the estimate u_hat = (ux, uy), the output error e = (ex, ey) and the previous
     tick's u_hat_id and rate; the neighbours (row i) and r_hat = (rx, ry) for the filter.
     Returns (u_id_x, u_id_y, rate_x, rate_y, a_x, a_y, flags): the setpoint is final here."""
-    uidx, uidy, flags = desired_velocity(c, s, nx, ny, ex, ey)
+    uidx, uidy, flags = desired_velocity(c, s, nx, ny, ex, ey, g1)
     mode = MODE_NONE
     if c.safety_filter and dt > 0.0:
         uidx, uidy, mode, f_safe = safety_step(
@@ -685,12 +696,13 @@ def acceleration_step(
             scratch_px,
             scratch_py,
             scratch_b,
+            g1,
         )
         flags |= f_safe
     dux, duy = desired_velocity_rate(
         c, uidx, uidy, prev_x, prev_y, rate_prev_x, rate_prev_y, has_prev, dt
     )
-    ax, ay, f_acc = acceleration(c, ux, uy, uidx, uidy, dux, duy, ex, ey, mode)
+    ax, ay, f_acc = acceleration(c, ux, uy, uidx, uidy, dux, duy, ex, ey, mode, g2)
     return uidx, uidy, dux, duy, ax, ay, flags | f_acc
 
 
@@ -738,10 +750,11 @@ def _law_kernel(
     ):
         raise ValueError("law: memory (ControlMemory) must hold (N, 2), (N, 2), (N,) arrays")
     kk = max(nbr_pos.shape[1], 1)
+    px, py, b = np.empty(kk), np.empty(kk), np.empty(kk)
     _law_rows(
         carr, r_hat, u_hat, e, goal, nbr_pos, nbr_vel, nbr_mask, dt, u_id_prev, u_id_dot_prev,
         has_prev, o_speed, o_dir, o_u_id, o_udot, o_a, o_flags, o_nearest, o_count, o_has_prev,
-        np.empty(kk), np.empty(kk), np.empty(kk), 0, r_hat.shape[0],
+        px, py, b, 0, r_hat.shape[0], px[:0], px[:0],  # no gains asked for: empty views
     )  # fmt: skip
 
 
@@ -773,11 +786,19 @@ def _law_rows(
     scratch_b: F64,
     i0: int,
     i1: int,
+    o_gain_1: F64,
+    o_gain_2: F64,
 ) -> None:
-    """``_law_kernel``'s loop over the agents i0 .. i1-1, compiled without numba's reference counting
-    (``_nrt=False``: it allocates nothing): every array handed to a helper, inlined or called
-    (the safety filter), otherwise costs an atomic increment and decrement per agent, which
-    was ~40 % of the law step (measured with perf: NRT_incref / NRT_decref)."""
+    """``_law_kernel``'s loop over the agents i0 .. i1-1, compiled without numba's reference
+    counting (``_nrt=False``: it allocates nothing): every array handed to a helper, inlined or
+    called (the safety filter), otherwise costs an atomic increment and decrement per agent,
+    which was ~40 % of the law step (measured with perf: NRT_incref / NRT_decref).
+
+    ``o_gain_1``, ``o_gain_2`` (N,) or empty (not written): the gains of the output error
+    k_3 |e|^(alpha_1 - 1) and k_4 |e|^(alpha_2 - 1) used here (``error_gains``; NaN where
+    the agent braked), which the observer's next step on the same e needs
+    (``guidance.observer._observer_rows``): the batch tick hands them over, two powers less."""
+    store_gains = o_gain_1.shape[0] > 0
     c = load_constants(carr[0])
     for i in range(i0, i1):
         rx, ry = r_hat[i, 0], r_hat[i, 1]
@@ -791,7 +812,10 @@ def _law_rows(
             uidx, uidy, ax, ay = brake(c, flags, ux, uy)
             s, nx, ny, dux, duy, count = 0.0, 0.0, 0.0, 0.0, 0.0, 0
             nearest = math.nan if flags & FLAG_NONFINITE_SELF else math.inf
+            if store_gains:
+                o_gain_1[i] = o_gain_2[i] = math.nan
         else:
+            g1, g2 = error_gains(c, ex, ey)
             nx, ny, dist_g, nearest, count, f_dir = direction_step(c, rx, ry, gx, gy, pos, mask, i)
             s, f_speed = speed_step(c, rx, ry, nx, ny, dist_g, pos, vel, mask, i)
             uidx, uidy, dux, duy, ax, ay, f_acc = acceleration_step(
@@ -818,8 +842,12 @@ def _law_rows(
                 scratch_px,
                 scratch_py,
                 scratch_b,
+                g1,
+                g2,
             )
             flags = f_dir | f_speed | f_acc
+            if store_gains:
+                o_gain_1[i], o_gain_2[i] = g1, g2
 
         o_speed[i] = s
         o_dir[i, 0] = nx

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 from .constants import ConstantsArray, ConstantsLike, constants_of, ft_gain, load_constants
 
 F64 = NDArray[np.float64]
+_NO_GAINS = np.empty(0)  # _observer_rows without the gains (a constant in compiled code)
 
 
 @njit(cache=True)
@@ -40,21 +41,31 @@ def _observer_kernel(
         and a.shape == r_hat.shape
     ):
         raise ValueError("observer_step: r_hat_m, u_hat_mps, e_m, a_mps2 must be (N, 2) each")
-    _observer_rows(carr, r_hat, u_hat, e, a, dt, r_out, u_out, 0, r_hat.shape[0])
+    _observer_rows(
+        carr, r_hat, u_hat, e, a, dt, r_out, u_out, 0, r_hat.shape[0], _NO_GAINS, _NO_GAINS
+    )
 
 
 @njit(cache=True)
 def _observer_rows(
     carr: ConstantsArray, r_hat: F64, u_hat: F64, e: F64, a: F64, dt: float, r_out: F64,
-    u_out: F64, i0: int, i1: int,
+    u_out: F64, i0: int, i1: int, gain_1: F64, gain_2: F64,
 ) -> None:  # fmt: skip
-    """``_observer_kernel``'s step for agents i0 .. i1-1 (the batch tick's blocks)."""
+    """``_observer_kernel``'s step for agents i0 .. i1-1 (the batch tick's blocks). gain_1,
+    gain_2 (N,) or empty: k_3 |e|^(alpha_1 - 1) and k_4 |e|^(alpha_2 - 1) of this same e if
+    known (the law's, ``guidance.law._law_rows``; NaN: not known), else computed here; the
+    same numbers either way."""
     c = load_constants(carr[0])
+    given = gain_1.shape[0] > 0
     for i in range(i0, i1):
         ex, ey = e[i, 0], e[i, 1]
-        en = math.sqrt(ex * ex + ey * ey)
-        f1 = min(c.k_3 * ft_gain(en, c.alpha_1) * dt, 1.0)  # D9: never past the measurement
-        g2 = c.k_4 * ft_gain(en, c.alpha_2)
+        if given and not (math.isnan(gain_1[i]) or math.isnan(gain_2[i])):
+            g1, g2 = gain_1[i], gain_2[i]
+        else:
+            en = math.sqrt(ex * ex + ey * ey)
+            g1 = c.k_3 * ft_gain(en, c.alpha_1)
+            g2 = c.k_4 * ft_gain(en, c.alpha_2)
+        f1 = min(g1 * dt, 1.0)  # D9: never past the measurement
         # u_hat' is constant over the step (held a and e), so r_hat also gets its exact
         # dt^2/2 term: the plant integrates the same held a the same way (no forcing from
         # the discretisation itself).

@@ -132,6 +132,8 @@ class TickState:
         self.count = np.zeros(n, np.int64)
         self.ok = np.zeros(n, np.bool_)
         self.counts = np.zeros(n, np.int64)
+        # the law's error gains, for the observer's next step on the same e (NaN: unknown)
+        self.gain_1, self.gain_2 = np.full(n, math.nan), np.full(n, math.nan)
         # the cell list's arrays (guidance.neighbours.build_cells_into), over n + m bodies
         self.cell_finite = np.zeros(n + m, np.bool_)
         self.cell_bad = np.zeros(n + m, np.int64)
@@ -174,7 +176,7 @@ class TickState:
             c = k - k0
             k, status, n_rec, kmax = fn(
                 carr, fp, ip, k, k1, self.pos, self.vel, self.last_wind, self.r_hat, self.u_hat,
-                self.e, self.a, self.u_id_prev, self.u_id_dot, self.has_prev, goals,
+                self.e, self.a, self.gain_1, self.gain_2, self.u_id_prev, self.u_id_dot, self.has_prev, goals,
                 self.goal_eff, live_state, self.r_new, self.u_new, self.pos_all, self.vel_all,
                 self.wbuf, self.last_out, self.speed, self.direction, self.u_id, self.udot,
                 self.acc, self.flags, self.nearest, self.count, self.ok, self.counts, self.idx,
@@ -240,10 +242,11 @@ def query_rows(
 @njit_no_refcount
 def observer_rows(
     carr: NDArray[np.void], pos: F64, r_hat: F64, u_hat: F64, e: F64, a: F64, dt: float,
-    r_new: F64, u_new: F64, i0: int, i1: int,
+    r_new: F64, u_new: F64, i0: int, i1: int, gain_1: F64, gain_2: F64,
 ) -> None:  # fmt: skip
-    """Eq. (18) over dt with the held e and a, then the new sample: e = y - r_hat."""
-    _observer_rows(carr, r_hat, u_hat, e, a, dt, r_new, u_new, i0, i1)
+    """Eq. (18) over dt with the held e and a, then the new sample: e = y - r_hat. The gains
+    of e are the law's of the last tick (same e)."""
+    _observer_rows(carr, r_hat, u_hat, e, a, dt, r_new, u_new, i0, i1, gain_1, gain_2)
     for i in range(i0, i1):
         r_hat[i, 0], r_hat[i, 1] = r_new[i, 0], r_new[i, 1]
         u_hat[i, 0], u_hat[i, 1] = u_new[i, 0], u_new[i, 1]
@@ -353,7 +356,7 @@ def fold_minima(amin: F64, truth: F64) -> None:
 @njit_no_refcount
 def agent_rows(
     carr: NDArray[np.void], fp: F64, ip: I64, k: int, t: float, pos: F64, r_hat: F64,
-    u_hat: F64, e: F64, a: F64, u_id_prev: F64, u_id_dot: F64, has_prev: B1, goals: F64,
+    u_hat: F64, e: F64, a: F64, gain_1: F64, gain_2: F64, u_id_prev: F64, u_id_dot: F64, has_prev: B1, goals: F64,
     goal_eff: F64, live_state: F64, r_new: F64, u_new: F64, pos_all: F64, vel_all: F64,
     last_out: F64, speed: F64, direction: F64, u_id: F64, udot: F64, acc: F64, flags: I64,
     nearest: F64, count: I64, ok: B1, counts: I64, idx: I64, nbr_pos: F64, nbr_vel: F64,
@@ -366,7 +369,7 @@ def agent_rows(
     dt = fp[FP_DT]
     c0 = cycles()
     if k > 0:
-        observer_rows(carr, pos, r_hat, u_hat, e, a, dt, r_new, u_new, i0, i1)
+        observer_rows(carr, pos, r_hat, u_hat, e, a, dt, r_new, u_new, i0, i1, gain_1, gain_2)
     c1 = cycles()
     sensing_rows(
         pos_all, vel_all, idx, counts, ip[IP_SENS], ip[IP_SEED], k, fp[FP_POS_BOUND],
@@ -381,6 +384,7 @@ def agent_rows(
         carr, r_hat, u_hat, e, goal_eff, nbr_pos, nbr_vel, nbr_mask,
         dt if math.isfinite(dt) else 0.0, u_id_prev, u_id_dot, has_prev, speed, direction,
         u_id, udot, acc, flags, nearest, count, ok, scratch[0], scratch[1], scratch[2], i0, i1,
+        gain_1, gain_2,
     )  # fmt: skip
     for i in range(i0, i1):
         u_id_prev[i, 0], u_id_prev[i, 1] = u_id[i, 0], u_id[i, 1]
@@ -459,6 +463,7 @@ def sub_min_rows(
 def _ticks_py(
     carr: NDArray[np.void], fp: F64, ip: I64, k0: int, k1: int,
     pos: F64, vel: F64, last_wind: F64, r_hat: F64, u_hat: F64, e: F64, a: F64,
+    gain_1: F64, gain_2: F64,
     u_id_prev: F64, u_id_dot: F64, has_prev: B1, goals: F64, goal_eff: F64, live_state: F64,
     r_new: F64, u_new: F64, pos_all: F64, vel_all: F64, wbuf: F64, last_out: F64,
     speed: F64, direction: F64, u_id: F64, udot: F64, acc: F64, flags: I64, nearest: F64,
@@ -515,7 +520,8 @@ def _ticks_py(
         # 2.-5. per agent: observer, sensing, liveness, the law, ground truth at the tick
         for b in prange(nb):
             agent_rows(
-                carr, fp, ip, k, t, pos, r_hat, u_hat, e, a, u_id_prev, u_id_dot, has_prev,
+                carr, fp, ip, k, t, pos, r_hat, u_hat, e, a, gain_1, gain_2, u_id_prev,
+                u_id_dot, has_prev,
                 goals, goal_eff, live_state, r_new, u_new, pos_all, vel_all, last_out, speed,
                 direction, u_id, udot, acc, flags, nearest, count, ok, counts, idx, nbr_pos,
                 nbr_vel, nbr_mask, law_scratch[b], pb_tick[c], walk_p, walk_v, truth, amin,
