@@ -1,11 +1,14 @@
 """Suite ``core`` of fts-bench (``tools/bench.py``): one vehicle's law + observer step with
 K = 0, 10, 50, 200 neighbours (``vehicle_step_us``: K -> median microseconds); the law step
-alone (``guidance.law._law_kernel`` in a compiled loop, as the batch simulator's compiled tick
-calls it: no Python per step) on a fleet at 48 agents per km^2 for N = 48, 1000, 10000
+alone (``guidance.law._law_kernel`` in a compiled loop: no Python per step; the batch tick
+calls its rows, ``_law_rows``, directly) on a fleet at 48 agents per km^2 for N = 48, 1000, 10000
 (``batch_agent_steps_per_s``: N -> agent-steps per second); and the fleet step through the
 Python API, neighbour search, gather and observer included, for N = 48 and 1000
 (``batch_fleet_step_agent_steps_per_s``; before issue 14 this was ``batch_agent_steps_per_s``).
 Core numerics only: nothing here imports the simulator, the service or the tools.
+
+``_law_reps`` is cached on disk keyed on this file only: after a change to ``guidance/law.py``
+delete ``guidance/__pycache__/bench._law_reps-*`` (or all ``*.nbi``) or it times the old law.
 """
 
 from __future__ import annotations
