@@ -45,3 +45,32 @@ def test_queries_subset_and_gather_shapes() -> None:
     assert nb.pos_m.shape == (2, 1, 2)
     assert nb.mask.tolist() == [[True], [False]]
     assert nb.vel_mps[0, 0].tolist() == [2.0, 3.0]
+
+
+def test_hypot_tests_answer_exactly_as_hypot() -> None:
+    """hypot_gt / hypot_le (the square unless within 1e-9 of r) give the compiled math.hypot's
+    answer (libm's, what the kernels called before; CPython's own hypot can differ by an ulp):
+    on random points, on points at r to the ulp (where the square and hypot can disagree), and
+    on zero, subnormal, huge, inf and NaN coordinates."""
+    import math
+
+    from numba import njit
+
+    from guidance.neighbours import hypot_gt, hypot_le
+
+    hypot = njit(lambda x, y: math.hypot(x, y))
+
+    rng = np.random.default_rng(7)
+    cases = [(float(x), float(y), float(r)) for x, y, r in rng.uniform(-200, 200, (4000, 3))]
+    for _ in range(4000):  # on the circle, then nudged by a few ulp either way
+        a, r = rng.uniform(0, 2 * math.pi), float(rng.uniform(1e-3, 1e4))
+        x, y = r * math.cos(a), r * math.sin(a)
+        for k in range(-3, 4):
+            cases.append((x, y, hypot(x, y) + k * math.ulp(r)))
+    odd = [0.0, 5e-324, 1e-200, 1e200, 1e308, math.inf, -math.inf, math.nan, 3.0]
+    cases += [(x, y, r) for x in odd for y in odd for r in (0.0, 1e-300, 4.0, 1e300, math.inf)]
+    for x, y, r in cases:
+        r = abs(r)
+        h = hypot(x, y)
+        assert hypot_gt(x, y, r) == (h > r), (x, y, r)
+        assert hypot_le(x, y, r) == (h <= r), (x, y, r)
