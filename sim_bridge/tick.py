@@ -410,24 +410,23 @@ def plant_rows(
 ) -> None:  # fmt: skip
     """``sub`` plant steps of h over one control period with the command held
     (v_sp = u_hat + w_av, a_sp = a: ``guidance.mapping``), in the wind at each step's start
-    (``sim_bridge.wind.wind_at``), for agents i0 .. i1-1; positions after each step into
-    sub_pos[s] (for the ground truth)."""
+    (``sim_bridge.wind.wind_at``, into last_wind), for agents i0 .. i1-1; positions after each
+    step into sub_pos[s] (for the ground truth)."""
     h = fp[FP_H]
     wax, way = fp[FP_WAVX], fp[FP_WAVY]
     hh = 0.5 * h * h
     kind, sc, tau, alpha = ip[IP_WIND], fp[FP_RES_SCALE], fp[FP_TAU], fp[FP_ALPHA]
-    wind_cycles = 0
-    c_start = cycles()
-    for i in range(i0, i1):
-        for s in range(ip[IP_SUB]):
-            ts = t + s * h
-            c0 = cycles()
-            wx, wy = wind_at(
+    for s in range(ip[IP_SUB]):
+        ts = t + s * h
+        c0 = cycles()
+        for i in range(i0, i1):
+            last_wind[i, 0], last_wind[i, 1] = wind_at(
                 pos[i, 0], pos[i, 1], ts, kind, fp[FP_WX], fp[FP_WY], fp[FP_OX], fp[FP_OY],
                 fp[FP_WS], fp[FP_DRIFT], fp[FP_OMEGA],
             )  # fmt: skip
-            wind_cycles += cycles() - c0
-            last_wind[i, 0], last_wind[i, 1] = wx, wy
+        c1 = cycles()
+        for i in range(i0, i1):
+            wx, wy = last_wind[i, 0], last_wind[i, 1]
             if ip[IP_PLANT] == 0:  # eq. (1)
                 pos[i, 0] = pos[i, 0] + h * (vel[i, 0] + wx) + hh * acc[i, 0]
                 pos[i, 1] = pos[i, 1] + h * (vel[i, 1] + wy) + hh * acc[i, 1]
@@ -441,8 +440,8 @@ def plant_rows(
                 vel[i, 0] = vel[i, 0] + alpha * (tx - vel[i, 0])
                 vel[i, 1] = vel[i, 1] + alpha * (ty - vel[i, 1])
             sub_pos[s, i, 0], sub_pos[s, i, 1] = pos[i, 0], pos[i, 1]
-    bprof[PR_WIND] += wind_cycles
-    bprof[PR_PLANT] += cycles() - c_start - wind_cycles
+        bprof[PR_WIND] += c1 - c0
+        bprof[PR_PLANT] += cycles() - c1
 
 
 @njit_no_refcount
