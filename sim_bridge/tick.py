@@ -123,6 +123,7 @@ class TickState:
         self.pos_all = np.zeros((n + m, 2))
         self.vel_all = np.zeros((n + m, 2))
         self.wbuf = z()
+        self.vel_tick, self.wind_tick = z(), z()  # vel and last_wind at the tick (the record)
         self.last_out = np.zeros(n)
         # law outputs
         self.speed = np.zeros(n)
@@ -178,7 +179,7 @@ class TickState:
                 carr, fp, ip, k, k1, self.pos, self.vel, self.last_wind, self.r_hat, self.u_hat,
                 self.e, self.a, self.gain_1, self.gain_2, self.u_id_prev, self.u_id_dot, self.has_prev, goals,
                 self.goal_eff, live_state, self.r_new, self.u_new, self.pos_all, self.vel_all,
-                self.wbuf, self.last_out, self.speed, self.direction, self.u_id, self.udot,
+                self.wbuf, self.vel_tick, self.wind_tick, self.last_out, self.speed, self.direction, self.u_id, self.udot,
                 self.acc, self.flags, self.nearest, self.count, self.ok, self.counts, self.idx,
                 self.nbr_pos, self.nbr_vel, self.nbr_mask, self.cell_finite, self.cell_bad,
                 self.cell_cid, self.cell_start, self.cell_fill, self.cell_members,
@@ -202,13 +203,17 @@ class TickState:
 @njit_no_refcount
 def stage_bodies(
     plant: int, pos: F64, vel: F64, last_wind: F64, w_av_x: float, w_av_y: float,
-    res_scale: float, pb: F64, vb: F64, pos_all: F64, vel_all: F64,
+    res_scale: float, pb: F64, vb: F64, pos_all: F64, vel_all: F64, vel_tick: F64,
+    wind_tick: F64,
 ) -> None:  # fmt: skip
     """Class A (true position, ground velocity = the plant's position rate in the last wind)
-    then class B, as one body list."""
+    then class B, as one body list; the plant's vel and last_wind at the tick kept too (the
+    plant pass moves them before the record and the stop test read them)."""
     n = pos.shape[0]
     for i in range(n):
         pos_all[i, 0], pos_all[i, 1] = pos[i, 0], pos[i, 1]
+        vel_tick[i, 0], vel_tick[i, 1] = vel[i, 0], vel[i, 1]
+        wind_tick[i, 0], wind_tick[i, 1] = last_wind[i, 0], last_wind[i, 1]
         if plant == 0:
             vel_all[i, 0] = vel[i, 0] + last_wind[i, 0]
             vel_all[i, 1] = vel[i, 1] + last_wind[i, 1]
@@ -224,10 +229,15 @@ def stage_bodies(
 def query_rows(
     pos_all: F64, radius: float, finite: B1, bad: I64, minx: float, miny: float, cell: float,
     nx: int, ny: int, reach: int, start: I64, members: I64, idx: I64, counts: I64, i0: int,
-    i1: int,
+    i1: int, pending: bool, sub: int, sub_pos: F64, pb_sub: F64, truth: F64, amin: F64,
+    bprof: I64,
 ) -> int:  # fmt: skip
     """The cell-list search (``query_cells``, the order of ``find_neighbours``) for agents
-    i0 .. i1-1 into ``idx`` (as far as it holds); returns the largest count."""
+    i0 .. i1-1 into ``idx`` (as far as it holds); returns the largest count. ``pending``:
+    first the ground-truth pair minima after the last tick's plant substeps over the block's
+    last pairs (``sub_min_rows``; its rows of idx are still the last tick's until searched)."""
+    if pending:  # the block's rows of idx are the last tick's until the search below
+        sub_min_rows(sub, sub_pos, pb_sub, idx, counts, truth, amin, bprof, i0, i1)
     kmax = 0
     for i in range(i0, i1):
         c = query_cells(
@@ -392,7 +402,8 @@ def agent_rows(
         has_prev[i] = ok[i]
         a[i, 0], a[i, 1] = acc[i, 0], acc[i, 1]
     c4 = cycles()
-    pair_min_rows(pos, pb, idx, counts, truth, amin, i0, i1)
+    n = pos.shape[0]  # the tick's positions from the body list (the plant pass moves pos)
+    pair_min_rows(pos_all[:n], pos_all[n:], idx, counts, truth, amin, i0, i1)
     for i in range(i0, i1):
         if hypot_gt(pos[i, 0] - goals[i, 0], pos[i, 1] - goals[i, 1], fp[FP_TOL]):
             last_out[i] = t
@@ -464,7 +475,8 @@ def _ticks_py(
     pos: F64, vel: F64, last_wind: F64, r_hat: F64, u_hat: F64, e: F64, a: F64,
     gain_1: F64, gain_2: F64,
     u_id_prev: F64, u_id_dot: F64, has_prev: B1, goals: F64, goal_eff: F64, live_state: F64,
-    r_new: F64, u_new: F64, pos_all: F64, vel_all: F64, wbuf: F64, last_out: F64,
+    r_new: F64, u_new: F64, pos_all: F64, vel_all: F64, wbuf: F64, vel_tick: F64,
+    wind_tick: F64, last_out: F64,
     speed: F64, direction: F64, u_id: F64, udot: F64, acc: F64, flags: I64, nearest: F64,
     count: I64, ok: B1, counts: I64,
     idx: I64, nbr_pos: F64, nbr_vel: F64, nbr_mask: B1,
@@ -490,6 +502,7 @@ def _ticks_py(
     wax, way = fp[FP_WAVX], fp[FP_WAVY]
     k = k0
     kmax = 0
+    pending = False  # the last tick's substep minima still to take (in the next search pass)
     for k in range(k0, k1):
         t = k * dt
         c = k - k0
@@ -498,17 +511,22 @@ def _ticks_py(
         c0 = cycles()
         stage_bodies(
             ip[IP_PLANT], pos, vel, last_wind, wax, way, fp[FP_RES_SCALE], pb_tick[c],
-            vb_tick[c], pos_all, vel_all,
+            vb_tick[c], pos_all, vel_all, vel_tick, wind_tick,
         )  # fmt: skip
         nbad, minx, miny, cell, nx, ny, reach = build_cells_into(
             pos_all, fp[FP_RC], cell_finite, cell_bad, cell_cid, cell_start, cell_fill,
             cell_members,
         )  # fmt: skip
+        c_prev = max(c - 1, 0)
         for b in prange(nb):
             kmaxs[b] = query_rows(
                 pos_all, fp[FP_RC], cell_finite, cell_bad[:nbad], minx, miny, cell, nx, ny,
                 reach, cell_start, cell_members, idx, counts, blocks[b], blocks[b + 1],
+                pending, sub, sub_pos, pb_sub[c_prev], truth, amin, bprof[b],
             )  # fmt: skip
+        if pending:
+            fold_minima(amin, truth)
+            pending = False
         kmax = 0
         for b in range(nb):
             kmax = max(kmax, kmaxs[b])
@@ -516,7 +534,9 @@ def _ticks_py(
             return k, ST_GROW, n_rec, kmax
         c1 = cycles()
         prof[PR_NEIGHBOURS] += c1 - c0
-        # 2.-5. per agent: observer, sensing, liveness, the law, ground truth at the tick
+        # 2.-6. per agent: observer, sensing, liveness, the law, ground truth at the tick,
+        # then the plant over one control period, command held (not after the last tick)
+        plant = k != ticks
         for b in prange(nb):
             agent_rows(
                 carr, fp, ip, k, t, pos, r_hat, u_hat, e, a, gain_1, gain_2, u_id_prev,
@@ -526,6 +546,11 @@ def _ticks_py(
                 nbr_vel, nbr_mask, law_scratch[b], pb_tick[c], walk_p, walk_v, truth, amin,
                 bprof[b], blocks[b], blocks[b + 1],
             )  # fmt: skip
+            if plant:
+                plant_rows(
+                    fp, ip, t, pos, vel, last_wind, u_hat, acc, sub_pos, bprof[b], blocks[b],
+                    blocks[b + 1],
+                )  # fmt: skip
         c2 = cycles()
         worst_t = -math.inf
         for i in range(n):
@@ -536,7 +561,7 @@ def _ticks_py(
         fold_minima(amin, truth)
         c3 = cycles()
         prof[PR_TRUTH] += c3 - c2
-        if k % rec_every == 0:
+        if k % rec_every == 0:  # the tick's state (pos, vel from the body list / snapshot)
             r = n_rec
             rec_t[r] = t
             _wind_kernel(
@@ -545,10 +570,10 @@ def _ticks_py(
             )  # fmt: skip
             for i in range(n):
                 for d in range(2):
-                    rec_pa[r, i, d] = pos[i, d]
+                    rec_pa[r, i, d] = pos_all[i, d]
                     rec_rh[r, i, d] = r_hat[i, d]
                     rec_uh[r, i, d] = u_hat[i, d]
-                    rec_ut[r, i, d] = vel[i, d]
+                    rec_ut[r, i, d] = vel_tick[i, d]
                     rec_uid[r, i, d] = u_id[i, d]
                     rec_acc[r, i, d] = acc[i, d]
                 rec_spd[r, i] = speed[i]
@@ -559,6 +584,8 @@ def _ticks_py(
             truth[TR_INTERVAL] = math.inf
             n_rec += 1
         prof[PR_RECORD] += cycles() - c3
+        if not plant:
+            return k, ST_STOPPED, n_rec, kmax
         if ip[IP_STOP] != 0 and t - worst_t >= fp[FP_HOLD] and t > 0:
             clear = True
             for b in range(pb_tick.shape[1]):
@@ -567,19 +594,17 @@ def _ticks_py(
                     dy = pb_tick[c, b, 1] - goals[i, 1]
                     if not math.sqrt(dx * dx + dy * dy) > fp[FP_CLEAR]:
                         clear = False
-            if clear:
+            if clear:  # the run ends at this tick: the plant's step is taken back
+                for i in range(n):
+                    pos[i, 0], pos[i, 1] = pos_all[i, 0], pos_all[i, 1]
+                    vel[i, 0], vel[i, 1] = vel_tick[i, 0], vel_tick[i, 1]
+                    last_wind[i, 0], last_wind[i, 1] = wind_tick[i, 0], wind_tick[i, 1]
                 return k, ST_STOPPED, n_rec, kmax
-        if k == ticks:
-            return k, ST_STOPPED, n_rec, kmax
-        # 6. the plant over one control period, command held; the pair minima after each step
-        for b in prange(nb):
-            plant_rows(
-                fp, ip, t, pos, vel, last_wind, u_hat, acc, sub_pos, bprof[b], blocks[b],
-                blocks[b + 1],
-            )  # fmt: skip
+        pending = True
+    if pending:  # the last tick's substep minima (obstacle states of this chunk)
         for b in prange(nb):
             sub_min_rows(
-                sub, sub_pos, pb_sub[c], idx, counts, truth, amin, bprof[b], blocks[b],
+                sub, sub_pos, pb_sub[k - k0], idx, counts, truth, amin, bprof[b], blocks[b],
                 blocks[b + 1],
             )  # fmt: skip
         fold_minima(amin, truth)
