@@ -370,7 +370,7 @@ def agent_rows(
     goal_eff: F64, live_state: F64, r_new: F64, u_new: F64, pos_all: F64, vel_all: F64,
     last_out: F64, speed: F64, direction: F64, u_id: F64, udot: F64, acc: F64, flags: I64,
     nearest: F64, count: I64, ok: B1, counts: I64, idx: I64, nbr_pos: F64, nbr_vel: F64,
-    nbr_mask: B1, scratch: F64, pb: F64, walk_p: F64, walk_v: F64, truth: F64, amin: F64,
+    nbr_mask: B1, scratch: F64, walk_p: F64, walk_v: F64, truth: F64, amin: F64,
     bprof: I64, i0: int, i1: int,
 ) -> None:  # fmt: skip
     """Tick k for agents i0 .. i1-1, after the neighbour search: observer, sensing, liveness
@@ -543,7 +543,7 @@ def _ticks_py(
                 u_id_dot, has_prev,
                 goals, goal_eff, live_state, r_new, u_new, pos_all, vel_all, last_out, speed,
                 direction, u_id, udot, acc, flags, nearest, count, ok, counts, idx, nbr_pos,
-                nbr_vel, nbr_mask, law_scratch[b], pb_tick[c], walk_p, walk_v, truth, amin,
+                nbr_vel, nbr_mask, law_scratch[b], walk_p, walk_v, truth, amin,
                 bprof[b], blocks[b], blocks[b + 1],
             )  # fmt: skip
             if plant:
