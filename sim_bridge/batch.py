@@ -204,9 +204,13 @@ def run_scenario(
     numba call) or ``reference`` (this module's readable Python/NumPy loop); both give the same
     trajectories for a seed (tests/test_tick.py). ``record_every_s``: record interval [s]
     (default: the scenario's ``record_rate_hz``). ``check``: run ``check_assumptions`` for
-    ``RunResult.violations`` (the CLI has them already)."""
+    ``RunResult.violations`` (the CLI has them already). ``threads``: the compiled engine runs
+    the agents in that many blocks on as many threads (numba ``prange``; default 1, see
+    docs/batch.md); the same trajectories at any count."""
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    if not (isinstance(threads, int) and threads >= 1):
+        raise ValueError(f"threads must be an int >= 1, got {threads!r}")
     su = _setup(sc, seed, record_every_s)
     wall0 = time.perf_counter()
     if engine == "reference":

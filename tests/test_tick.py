@@ -186,3 +186,10 @@ def test_threads_give_the_same_trajectories(name: str, overrides: list[str]) -> 
             )
         assert one.min_sep_aa_m == par.min_sep_aa_m and one.min_sep_ab_m == par.min_sep_ab_m
         assert one.guard_ticks == par.guard_ticks and one.sim_time_s == par.sim_time_s
+
+
+def test_threads_must_be_a_positive_int() -> None:
+    sc, _ = load_scenario(SCEN / "swap-2.yaml", ["duration_s=1"])
+    for bad in (0, -2, 1.5):
+        with pytest.raises(ValueError, match="threads must be an int >= 1"):
+            run_scenario(sc, check=False, threads=bad)  # type: ignore[arg-type]
