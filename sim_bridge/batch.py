@@ -361,7 +361,8 @@ def _run_reference(su: _Setup, progress: Callable[[float], None] | None) -> _Run
 def _run_compiled(
     su: _Setup, progress: Callable[[float], None] | None, threads: int = 1
 ) -> _RunOut:
-    """``sim_bridge.tick.run_chunk`` over chunks of ~2e5 agent-steps (at most 10 s simulated)."""
+    """``sim_bridge.tick.TickState.run`` over chunks of ~2e5 agent-steps (at most 10 s
+    simulated), the agents in ``threads`` blocks."""
     sc, law, p = su.sc, su.law, su.sc.law
     n, m, goals = su.n, su.m, su.goals
     dt, sub, h, ticks, rec_every = su.dt, su.sub, su.h, su.ticks, su.rec_every

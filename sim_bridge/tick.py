@@ -1,24 +1,32 @@
 """The batch simulator's compiled tick (issue 14): controller ticks and plant substeps between
-two progress points (recorded samples written as they fall) run in one numba call over preallocated arrays, with no Python per tick.
+two progress points (recorded samples written as they fall) run in one numba call over
+preallocated arrays (``TickState``), with no Python per tick.
 
-Per control tick k (t = k dt), in the order of the reference path (``sim_bridge.batch``,
-``engine="reference"``), with the same arithmetic so the two give the same trajectories:
+Per control tick k (t = k dt), with the arithmetic of the reference path (``sim_bridge.batch``,
+``engine="reference"``), so the two give the same trajectories bit for bit:
 
-1. ``observer``: eq. (18) over dt (``guidance.observer._observer_kernel``), then e = y - r_hat;
-2. ``neighbours``: the cell list over class A + class B (``guidance.neighbours.build_cells``,
-   ``query_cells``: the same search and order as ``find_neighbours``), then the gather;
-3. ``sensing``: the bounded error (``guidance.sensing.sensing_error``, the counter-based
-   generator keyed by (seed, tick, observer, target)) drawn only for the neighbours found;
-4. ``law``: ``guidance.law._law_kernel``, THE law (no copy), with the goal ``goal_eff`` that
-   ``guidance.liveness.liveness_step`` (D21) hands it;
-5. ``truth``: ground-truth minima over the pairs found at the tick (``pair_minima``'s
+1. ``neighbours``: the body list (class A at its true positions and ground velocities, then
+   class B) and the cell list over it (``guidance.neighbours.build_cells_into``); per agent
+   the search (``query_cells``: the same bodies in the same order as ``find_neighbours``);
+2. ``observer``: eq. (18) over dt (``guidance.observer._observer_rows``), then e = y - r_hat;
+3. ``sensing``: the bounded error (``guidance.sensing``, the counter-based generator keyed by
+   (seed, stream, tick, observer, target)) drawn only for the neighbours found;
+4. ``liveness`` (D21, ``guidance.liveness.liveness_rows``): the goal the law is given;
+5. ``law``: ``guidance.law._law_rows``, THE law (no copy);
+6. ``truth``: ground-truth minima over the pairs found at the tick (``pair_minima``'s
    semantics: the tick's positions, then every plant substep until the next tick), goal errors;
-6. ``plant``: ``sub`` substeps of the plant (eq. 1 or the autopilot model,
-   ``sim_bridge.plant``) in the wind (``sim_bridge.wind._wind_kernel``), command held.
+7. ``wind``, ``plant``: ``sub`` substeps of the plant (eq. 1 or the autopilot model,
+   ``sim_bridge.plant``) in the wind (``sim_bridge.wind.wind_at``), command held;
+8. ``record`` every ``rec_every`` ticks; the early stop.
 
-Class-B states are precomputed for the chunk in Python (``ObstacleSet.states``, vectorised).
-Each stage is also a compiled function of its own, which ``fts-bench`` times one by one for the
-per-stage breakdown (``sim_bridge.bench``).
+Steps 1-7 are per agent, in blocks of agents (``*_rows(..., i0, i1)``): two passes per tick
+(A: the last substeps' minima and the search; B: steps 2-7), serial parts between. ``_ticks``
+runs the blocks one after the other, ``_ticks_parallel`` on threads (``prange``), with the same
+results (docs/batch.md). Both are compiled without numba's reference counting
+(``guidance.law.njit_no_refcount``): they allocate nothing; ``TickState.run`` grows the
+neighbour buffers between calls. Class-B states are precomputed for the chunk in Python
+(``sim_bridge.obstacles.obstacle_states``, vectorised). CPU cycles per stage are counted
+(``prof``, ``PROF_STAGES``) for ``fts-bench tick``'s breakdown.
 """
 
 from __future__ import annotations
@@ -69,7 +77,7 @@ IP_SUB, IP_REC_EVERY, IP_TICKS, IP_PLANT, IP_WIND, IP_SENS, IP_SEED, IP_STOP = r
 IP_SIZE = 8
 # truth accumulators (array ``truth``)
 TR_AA, TR_AB, TR_INTERVAL = 0, 1, 2
-# per-stage cycle counters (array ``prof``, accumulated by ``run_chunk``; ``fts-bench tick``)
+# per-stage cycle counters (array ``prof``, accumulated by ``_ticks``; ``fts-bench tick``)
 PROF_STAGES = (
     "observer", "neighbours", "sensing", "liveness", "law", "truth", "record", "wind", "plant",
 )  # fmt: skip
