@@ -58,6 +58,9 @@ def test_compiled_stops_where_reference_stops() -> None:
     com = run_scenario(sc, engine="compiled", check=False)
     assert ref.sim_time_s == com.sim_time_s < 200.0
     np.testing.assert_array_equal(ref.trajectory.pos_a_m, com.trajectory.pos_a_m)
+    # the final state is the stop tick's (the compiled plant pass's step is taken back)
+    np.testing.assert_array_equal(ref.final_goal_error_m, com.final_goal_error_m)
+    assert ref.min_sep_aa_m == com.min_sep_aa_m
 
 
 def test_record_every_decimates() -> None:
