@@ -205,8 +205,9 @@ def run_scenario(
     trajectories for a seed (tests/test_tick.py). ``record_every_s``: record interval [s]
     (default: the scenario's ``record_rate_hz``). ``check``: run ``check_assumptions`` for
     ``RunResult.violations`` (the CLI has them already). ``threads``: the compiled engine runs
-    the agents in that many blocks on as many threads (numba ``prange``; default 1, see
-    docs/batch.md); the same trajectories at any count."""
+    the agents in up to that many blocks on as many threads (numba ``prange``; at most one per
+    ``tick.MIN_BLOCK_AGENTS`` agents; default 1, see docs/batch.md); the same trajectories at
+    any count."""
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     if not (isinstance(threads, int) and threads >= 1):
@@ -216,7 +217,7 @@ def run_scenario(
     if engine == "reference":
         out = _run_reference(su, progress)
     else:
-        out = _run_compiled(su, progress, threads)
+        out = _run_compiled(su, progress, tick.threads_for(su.n, threads))
     wall = time.perf_counter() - wall0
     rec, t, k, last_out, min_aa, min_ab = out
     n, m, p, goals, tol = su.n, su.m, sc.law, su.goals, su.tol

@@ -81,8 +81,9 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         default=1,
         metavar="N",
-        help="compiled engine: run the agents in N blocks on N threads (default 1; worth it "
-        "from ~1000 agents on an otherwise idle machine, docs/batch.md); same results at any N",
+        help="compiled engine: run the agents in up to N blocks on N threads, one per 256 "
+        "agents at most (default 1; worth it from ~1000 agents on an otherwise idle machine, "
+        "docs/batch.md); same results at any N",
     )
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--no-figures", action="store_true", help="do not draw the PNG figures")

@@ -85,6 +85,7 @@ PR_OBSERVER, PR_NEIGHBOURS, PR_SENSING, PR_LIVENESS, PR_LAW = 0, 1, 2, 3, 4
 PR_TRUTH, PR_RECORD, PR_WIND, PR_PLANT = 5, 6, 7, 8
 PR_SIZE = len(PROF_STAGES)
 _UNIFORM, _BIAS = MODEL_CODES["uniform"], MODEL_CODES["bias"]  # sensing models (compiled in)
+MIN_BLOCK_AGENTS = 256  # run_scenario: no more threads than one per this many agents
 # what ``_ticks`` returns: reached k1, stopped (run over), needs bigger neighbour buffers
 ST_DONE, ST_STOPPED, ST_GROW = 0, 1, 2
 
@@ -103,6 +104,13 @@ def _cycles_typer(typingctx: Any) -> tuple[Any, Any]:
 cycles = cast("Callable[[], int]", intrinsic(_cycles_typer))
 """The CPU's cycle counter (``llvm.readcyclecounter``: rdtsc on x86), in compiled code: a few
 ns per read, for the per-stage breakdown of the real tick (ratios only; not a clock)."""
+
+
+def threads_for(n: int, threads: int) -> int:
+    """The blocks (threads) a run of n agents gets when ``threads`` are asked for: at most one
+    per ``MIN_BLOCK_AGENTS`` agents (a smaller block's pass is shorter than the threads'
+    start and wait), at least 1."""
+    return max(1, min(threads, n // MIN_BLOCK_AGENTS))
 
 
 def parallel_threads() -> int:

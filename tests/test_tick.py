@@ -175,10 +175,15 @@ def test_compiled_grows_its_neighbour_slots() -> None:
         ("circle-8", ["duration_s=40", "seed=3"]),  # walk sensing: per-pair state
     ],
 )
-def test_threads_give_the_same_trajectories(name: str, overrides: list[str]) -> None:
+def test_threads_give_the_same_trajectories(
+    name: str, overrides: list[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The compiled tick's agent blocks run in parallel (prange) with threads > 1: each block
     touches only its agents' rows and the minima are reduced exactly after, so 1, 2 and 3
-    blocks give the same run bit for bit (here at a size the default would run on one)."""
+    blocks give the same run bit for bit (here with blocks smaller than run_scenario allows)."""
+    from sim_bridge import tick
+
+    monkeypatch.setattr(tick, "MIN_BLOCK_AGENTS", 1)
     sc, _ = load_scenario(SCEN / f"{name}.yaml", overrides)
     one = run_scenario(sc, check=False, threads=1)
     for threads in (2, 3):
