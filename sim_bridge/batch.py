@@ -195,6 +195,7 @@ def run_scenario(
     engine: Engine = "compiled",
     record_every_s: float | None = None,
     check: bool = True,
+    threads: int = 1,
 ) -> RunResult:
     """Run ``sc``; ``progress(sim_time_s)`` is called about once per simulated second
     (``reference``) or once per compiled chunk (at most 10 simulated seconds).
@@ -203,15 +204,20 @@ def run_scenario(
     numba call) or ``reference`` (this module's readable Python/NumPy loop); both give the same
     trajectories for a seed (tests/test_tick.py). ``record_every_s``: record interval [s]
     (default: the scenario's ``record_rate_hz``). ``check``: run ``check_assumptions`` for
-    ``RunResult.violations`` (the CLI has them already)."""
+    ``RunResult.violations`` (the CLI has them already). ``threads``: the compiled engine runs
+    the agents in up to that many blocks on as many threads (numba ``prange``; at most one per
+    ``tick.MIN_BLOCK_AGENTS`` agents; default 1, see docs/batch.md); the same trajectories at
+    any count."""
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    if not (isinstance(threads, int) and threads >= 1):
+        raise ValueError(f"threads must be an int >= 1, got {threads!r}")
     su = _setup(sc, seed, record_every_s)
     wall0 = time.perf_counter()
     if engine == "reference":
         out = _run_reference(su, progress)
     else:
-        out = _run_compiled(su, progress)
+        out = _run_compiled(su, progress, tick.threads_for(su.n, threads))
     wall = time.perf_counter() - wall0
     rec, t, k, last_out, min_aa, min_ab = out
     n, m, p, goals, tol = su.n, su.m, sc.law, su.goals, su.tol
@@ -353,13 +359,16 @@ def _run_reference(su: _Setup, progress: Callable[[float], None] | None) -> _Run
     return arrays, t, k, last_out, seps.min_aa, seps.min_ab
 
 
-def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunOut:
-    """``sim_bridge.tick.run_chunk`` over chunks of ~2e5 agent-steps (at most 10 s simulated)."""
+def _run_compiled(
+    su: _Setup, progress: Callable[[float], None] | None, threads: int = 1
+) -> _RunOut:
+    """``sim_bridge.tick.TickState.run`` over chunks of ~2e5 agent-steps (at most 10 s
+    simulated), the agents in ``threads`` blocks."""
     sc, law, p = su.sc, su.law, su.sc.law
     n, m, goals = su.n, su.m, su.goals
     dt, sub, h, ticks, rec_every = su.dt, su.sub, su.h, su.ticks, su.rec_every
     w = su.wind
-    st = TickState(n, m)
+    st = TickState(n, m, sub=sub, threads=threads)
     st.pos[:] = su.plant.pos_m
     st.vel[:] = su.plant.vel_mps
     st.r_hat[:] = su.plant.pos_m  # r_hat(0) = y(0), u_hat(0) = 0 (Thm 4)
@@ -386,11 +395,22 @@ def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunO
     ip[tick.IP_STOP] = int(sc.stop_when_reached)
     walk_p, walk_v = su.sens.walk_state()
     truth = np.array([math.inf, math.inf, math.inf])
+    prof = np.zeros(tick.PR_SIZE, np.int64)  # cycles per stage (fts-bench reads its own)
     # ticks per call: ~2e5 agent-steps (a fraction of a second of wall time, so progress and
     # Ctrl-C stay prompt), at most 10 simulated seconds; whole records
     per_call = min(2e5 / n, 10.0 * p.control_rate_hz)
     chunk = max(rec_every, rec_every * round(per_call / rec_every))
-    parts: dict[str, list[F64]] = {key: [] for key in _REC_KEYS}
+    # the whole record allocated once (each chunk writes its rows in place: no concatenation)
+    n_recs = ticks // rec_every + 1
+    full = {
+        key: np.empty((n_recs, *shape))
+        for key, shape in (
+            ("t", ()), ("pa", (n, 2)), ("pb", (m, 2)), ("rh", (n, 2)), ("uh", (n, 2)),
+            ("ut", (n, 2)), ("uid", (n, 2)), ("acc", (n, 2)), ("spd", (n,)), ("wg", (n,)),
+            ("ms", ()),
+        )
+    }  # fmt: skip
+    done = 0
     k0 = 0
     k = 0
     t = 0.0
@@ -405,34 +425,12 @@ def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunO
         )  # as the reference path
         pb_tick, vb_tick = obstacle_states(su.obst, t_tick)
         pb_sub = obstacle_states(su.obst, t_sub.reshape(-1))[0].reshape(c, sub, m, 2)
-        r = int(np.count_nonzero(kk % rec_every == 0))
-        rec = {
-            "t": np.zeros(r),
-            "pa": np.zeros((r, n, 2)),
-            "pb": np.zeros((r, m, 2)),
-            "rh": np.zeros((r, n, 2)),
-            "uh": np.zeros((r, n, 2)),
-            "ut": np.zeros((r, n, 2)),
-            "uid": np.zeros((r, n, 2)),
-            "acc": np.zeros((r, n, 2)),
-            "spd": np.zeros((r, n)),
-            "wg": np.zeros((r, n)),
-            "ms": np.zeros(r),
-        }
-        k, stopped, n_rec, st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask = tick.run_chunk(
-            law.c_array, fp, ip, k0, k1,
-            st.pos, st.vel, st.last_wind, st.r_hat, st.u_hat, st.e, st.a,
-            st.u_id_prev, st.u_id_dot, st.has_prev, goals, st.goal_eff, su.live.state,
-            st.r_new, st.u_new, st.pos_all, st.vel_all, st.wbuf, st.last_out,
-            st.speed, st.direction, st.u_id, st.udot, st.acc, st.flags, st.nearest,
-            st.count, st.ok, st.counts,
-            st.idx, st.nbr_pos, st.nbr_vel, st.nbr_mask,
-            pb_tick, vb_tick, pb_sub, walk_p, walk_v, truth, su.flag_hist,
-            rec["t"], rec["pa"], rec["pb"], rec["rh"], rec["uh"], rec["ut"],
-            rec["uid"], rec["acc"], rec["spd"], rec["wg"], rec["ms"],
+        rec = {key: full[key][done:] for key in _REC_KEYS}  # this chunk writes from here
+        k, stopped, n_rec = st.run(
+            law.c_array, fp, ip, k0, k1, goals, su.live.state, pb_tick, vb_tick, pb_sub,
+            walk_p, walk_v, truth, su.flag_hist, prof, rec,
         )  # fmt: skip
-        for key in _REC_KEYS:
-            parts[key].append(rec[key][:n_rec])
+        done += n_rec
         t = k * dt
         if progress is not None and t >= next_progress:  # after each chunk
             progress(t)
@@ -440,7 +438,7 @@ def _run_compiled(su: _Setup, progress: Callable[[float], None] | None) -> _RunO
         if stopped:
             break
         k0 = k1
-    arrays = {key: np.concatenate(v) for key, v in parts.items()}
+    arrays = {key: full[key][:done] for key in _REC_KEYS}
     arrays["pos_final"] = st.pos.copy()
     return arrays, t, k, st.last_out.copy(), float(truth[tick.TR_AA]), float(truth[tick.TR_AB])
 

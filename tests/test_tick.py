@@ -58,6 +58,9 @@ def test_compiled_stops_where_reference_stops() -> None:
     com = run_scenario(sc, engine="compiled", check=False)
     assert ref.sim_time_s == com.sim_time_s < 200.0
     np.testing.assert_array_equal(ref.trajectory.pos_a_m, com.trajectory.pos_a_m)
+    # the final state is the stop tick's (the compiled plant pass's step is taken back)
+    np.testing.assert_array_equal(ref.final_goal_error_m, com.final_goal_error_m)
+    assert ref.min_sep_aa_m == com.min_sep_aa_m
 
 
 def test_record_every_decimates() -> None:
@@ -162,3 +165,39 @@ def test_compiled_grows_its_neighbour_slots() -> None:
     for f in FIELDS:
         np.testing.assert_array_equal(getattr(ref.trajectory, f), getattr(com.trajectory, f), f)
     assert ref.min_sep_aa_m == com.min_sep_aa_m < 40.0
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides"),
+    [
+        ("paper-2", ["duration_s=12", "wind.kind=spatiotemporal"]),  # 46 bodies, uniform
+        ("obstacle-2", ["duration_s=25"]),  # class B
+        ("circle-8", ["duration_s=40", "seed=3"]),  # walk sensing: per-pair state
+    ],
+)
+def test_threads_give_the_same_trajectories(
+    name: str, overrides: list[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The compiled tick's agent blocks run in parallel (prange) with threads > 1: each block
+    touches only its agents' rows and the minima are reduced exactly after, so 1, 2 and 3
+    blocks give the same run bit for bit (here with blocks smaller than run_scenario allows)."""
+    from sim_bridge import tick
+
+    monkeypatch.setattr(tick, "MIN_BLOCK_AGENTS", 1)
+    sc, _ = load_scenario(SCEN / f"{name}.yaml", overrides)
+    one = run_scenario(sc, check=False, threads=1)
+    for threads in (2, 3):
+        par = run_scenario(sc, check=False, threads=threads)
+        for f in FIELDS:
+            np.testing.assert_array_equal(
+                getattr(one.trajectory, f), getattr(par.trajectory, f), err_msg=f
+            )
+        assert one.min_sep_aa_m == par.min_sep_aa_m and one.min_sep_ab_m == par.min_sep_ab_m
+        assert one.guard_ticks == par.guard_ticks and one.sim_time_s == par.sim_time_s
+
+
+def test_threads_must_be_a_positive_int() -> None:
+    sc, _ = load_scenario(SCEN / "swap-2.yaml", ["duration_s=1"])
+    for bad in (0, -2, 1.5):
+        with pytest.raises(ValueError, match="threads must be an int >= 1"):
+            run_scenario(sc, check=False, threads=bad)  # type: ignore[arg-type]
