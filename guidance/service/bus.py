@@ -22,6 +22,8 @@ from ..zenoh_session import Mode, ZenohConfig, open_session
 log = logging.getLogger(__name__)
 
 SampleHandler = Callable[[str, bytes], None]
+# a polled subscription's batch: the keys and the payloads of every sample waiting, in order
+BatchHandler = Callable[[list[str], list[bytes]], None]
 QueryHandler = Callable[[str, bytes], bytes]
 # (key, payload, requester) -> reply; requester: the asking session's id as it claims it
 # (Zenoh ``source_info``, attached by ``ZenohBus.query``), "" when none is attached
@@ -33,6 +35,8 @@ class Bus(Protocol):
     def publish(self, key: str, payload: bytes) -> None: ...
 
     def subscribe(self, key_expr: str, handler: SampleHandler, polled: bool = False) -> None: ...
+
+    def subscribe_polled(self, key_expr: str, handler: BatchHandler) -> None: ...
 
     def poll(self) -> int: ...
 
@@ -62,6 +66,7 @@ class ZenohBus:
         self._session: Any = open_session(zc, mode, link_wait_s, acl)
         self._keep: list[Any] = []
         self._polled: list[tuple[str, Any, SampleHandler]] = []
+        self._batched: list[tuple[str, Any, BatchHandler]] = []
         self._poll_lock = threading.Lock()
         self._pubs: dict[str, Any] = {}
         self._lock = threading.Lock()
@@ -98,6 +103,17 @@ class ZenohBus:
 
         self._keep.append(self._session.declare_subscriber(key_expr, cb))
 
+    def subscribe_polled(self, key_expr: str, handler: BatchHandler) -> None:
+        """A polled subscription (as ``subscribe(..., polled=True)``) whose handler takes every
+        sample waiting at a ``poll()`` in one call: ``handler(keys, payloads)`` (not called when
+        none waits). The drain crosses into Zenoh three times per sample (``try_recv``, the
+        key, the payload's bytes) and runs no other Python per sample."""
+        sub = self._session.declare_subscriber(
+            key_expr, self._zenoh.handlers.RingChannel(POLL_CAPACITY)
+        )
+        self._keep.append(sub)
+        self._batched.append((key_expr, sub, handler))
+
     def poll(self) -> int:
         """Hand every waiting sample of the polled subscriptions to its handler, here and now.
         One poller at a time: a second caller returns 0 at once (never blocks)."""
@@ -110,6 +126,19 @@ class ZenohBus:
                     n += 1
                     try:
                         handler(str(sample.key_expr), sample.payload.to_bytes())
+                    except Exception:
+                        log.exception("subscriber %s handler failed", key_expr)
+            for key_expr, sub, batch in self._batched:
+                keys: list[str] = []
+                payloads: list[bytes] = []
+                add_key, add_payload, recv = keys.append, payloads.append, sub.try_recv
+                while (sample := recv()) is not None:
+                    add_key(str(sample.key_expr))
+                    add_payload(sample.payload.to_bytes())
+                if keys:
+                    n += len(keys)
+                    try:
+                        batch(keys, payloads)
                     except Exception:
                         log.exception("subscriber %s handler failed", key_expr)
         finally:

@@ -35,58 +35,93 @@ F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
 HEAD = STATE_STRUCT.size
-# STATE_STRUCT "<BBHIdddfff", field by field (a test checks the two agree)
+# STATE_STRUCT "<BBHIdddfff", field by field (a test checks the two agree; the kernel reads
+# the same offsets: version 0, kind 1, id length 2, seq 4, stamp 8, north 16, east 24, down
+# 32, vn 36, ve 40)
 HEAD_DTYPE = np.dtype(
     [("version", "u1"), ("kind", "u1"), ("id_len", "<u2"), ("seq", "<u4"), ("stamp", "<f8"),
      ("pn", "<f8"), ("pe", "<f8"), ("pd", "<f4"), ("vn", "<f4"), ("ve", "<f4")]
 )  # fmt: skip
-_BLANK = bytes(HEAD)
 NEEDS_OFFER = -1  # row codes besides a table row: offer decides; our own id (key and payload)
 OWN = -2
+
+
+@njit(cache=True, inline="always")
+def _f64(blob: NDArray[np.uint8], o: int, sc: NDArray[np.uint8], f8: F64) -> float:
+    """The little-endian float64 at blob[o:o + 8] (copied into the scratch ``sc`` that ``f8``
+    views: no alignment assumed)."""
+    for t in range(8):
+        sc[t] = blob[o + t]
+    return float(f8[0])
+
+
+@njit(cache=True, inline="always")
+def _f32(blob: NDArray[np.uint8], o: int, sc: NDArray[np.uint8], f4: NDArray[np.float32]) -> float:
+    for t in range(4):
+        sc[t] = blob[o + t]
+    return float(f4[0])
 
 
 @njit(cache=True)
 def _kernel(
     start: int,
-    version: NDArray[np.uint8],
-    kind: NDArray[np.uint8],
-    id_len: NDArray[np.uint16],
-    seq: NDArray[np.uint32],
-    stamp: F64,
-    pn: F64,
-    pe: F64,
-    pd: NDArray[np.float32],
-    vn: NDArray[np.float32],
-    ve: NDArray[np.float32],
-    length: I64,
-    row: I64,
+    blob: NDArray[np.uint8],
+    off: I64,
+    kidx: I64,
+    krow: I64,
+    kid: NDArray[np.uint8],
+    klen: I64,
     data: F64,
     now: float,
     gates: F64,
 ) -> tuple[int, int, int]:
     """Store states start.. until one needs ``offer``; returns (its index or n, states stored,
-    own states dropped).
+    own states dropped). State i is ``blob[off[i]:off[i + 1]]`` (the payload as sent), on the
+    key ``kidx[i]`` (``_KeyCache``: the key's id bytes ``kid[k, :klen[k]]``, the table row of
+    that id ``krow[k]``, NEEDS_OFFER or OWN).
     ``gates``: clock_skew_s, vehicle_speed_mps, obstacle_speed_mps, n0, n1, e0, e1,
     jump_slack_m, max_rate_hz (``neighbours.Gates``)."""
-    n = stamp.shape[0]
+    n = kidx.shape[0]
     stored = 0
     skew, v_speed, o_speed = gates[0], gates[1], gates[2]
     n0, n1, e0, e1 = gates[3], gates[4], gates[5], gates[6]
     slack, rate = gates[7], gates[8]
     own = 0
+    sc8 = np.empty(8, np.uint8)
+    f8 = sc8.view(np.float64)
+    sc4 = np.empty(4, np.uint8)
+    f4 = sc4.view(np.float32)
     for i in range(start, n):
-        r = row[i]
-        if r == NEEDS_OFFER:  # unknown id, key / payload id mismatch, short payload
+        k = kidx[i]
+        r = krow[k]
+        if r == NEEDS_OFFER:  # unknown id, a key that names no id
             return i, stored, own
-        k = kind[i]
-        if version[i] != SCHEMA_VERSION or (k != KIND_VEHICLE and k != KIND_OBSTACLE):
+        o = off[i]
+        length = off[i + 1] - o
+        if length <= HEAD:  # short: offer's "rejected"
             return i, stored, own
-        m = int(id_len[i])
-        if m < 1 or m > MAX_ID_BYTES or length[i] != HEAD + m:
+        kd = blob[o + 1]
+        if blob[o] != SCHEMA_VERSION or (kd != KIND_VEHICLE and kd != KIND_OBSTACLE):
             return i, stored, own
-        s = stamp[i]
-        x, y, z = pn[i], pe[i], float(pd[i])
-        u, w = float(vn[i]), float(ve[i])
+        m = int(blob[o + 2]) | (int(blob[o + 3]) << 8)
+        if m < 1 or m > MAX_ID_BYTES or length != HEAD + m:
+            return i, stored, own
+        # identity binding: the payload's id is its key's, byte for byte (so also UTF-8)
+        if m != klen[k]:
+            return i, stored, own
+        for t in range(m):
+            if blob[o + HEAD + t] != kid[k, t]:
+                return i, stored, own
+        q = float(
+            int(blob[o + 4]) | (int(blob[o + 5]) << 8) | (int(blob[o + 6]) << 16)
+            | (int(blob[o + 7]) << 24)
+        )  # fmt: skip
+        s = _f64(blob, o + 8, sc8, f8)
+        x = _f64(blob, o + 16, sc8, f8)
+        y = _f64(blob, o + 24, sc8, f8)
+        z = _f32(blob, o + 32, sc4, f4)
+        u = _f32(blob, o + 36, sc4, f4)
+        w = _f32(blob, o + 40, sc4, f4)
         if not (
             math.isfinite(s) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
             and math.isfinite(u) and math.isfinite(w)
@@ -98,14 +133,13 @@ def _kernel(
         # _gate_alone
         if s > now + skew or s < now - skew:
             return i, stored, own
-        bound = v_speed if k == KIND_VEHICLE else o_speed
+        bound = v_speed if kd == KIND_VEHICLE else o_speed
         if math.hypot(u, w) > bound:
             return i, stored, own
         if not (n0 <= x <= n1 and e0 <= y <= e1):
             return i, stored, own
         # newer than the held state
         held_stamp, held_seq = data[r, 4], data[r, 6]
-        q = float(seq[i])
         if s < held_stamp or (s == held_stamp and q <= held_seq):
             return i, stored, own
         # _gate_against
@@ -128,6 +162,103 @@ def _kernel(
     return n, stored, own
 
 
+MAX_KEYS = 8192  # keys remembered by a _KeyCache (> bus.POLL_CAPACITY: one batch never resets it)
+
+
+class _Index(dict[str, int]):
+    """key -> its index in the cache; a new key is entered on first sight (``__missing__``)."""
+
+    def __init__(self, cache: _KeyCache) -> None:
+        super().__init__()
+        self.cache = cache
+
+    def __missing__(self, key: str) -> int:
+        return self.cache.add(key)
+
+
+class _KeyCache:
+    """What the batch ingest knows of each key it has seen, so a state costs no Python: the
+    key's id (its last chunk, ``fts/F/state/<id>``) as UTF-8 bytes for the identity binding, and
+    the table row of that id. The rows follow the table: ``refresh`` (under the table's lock)
+    looks again the ids whose row changed (``NeighbourTable.take_changes``)."""
+
+    def __init__(self, own_id: str) -> None:
+        self.own = own_id
+        self.reset()
+
+    def reset(self) -> None:
+        self.index = _Index(self)
+        self.ids: list[str | None] = []
+        self.by_id: dict[str, list[int]] = {}
+        cap = 64
+        self.kid = np.zeros((cap, MAX_ID_BYTES), np.uint8)
+        self.klen = np.zeros(cap, np.int64)
+        self.krow = np.full(cap, NEEDS_OFFER, np.int64)
+        self.new: list[int] = []
+        self.gen = -1  # the table generation the rows are valid at (-1: none)
+        self.epoch = getattr(self, "epoch", -1) + 1
+
+    def add(self, key: str) -> int:
+        if len(self.ids) >= MAX_KEYS:  # a flood of fresh keys: forget them all, start again
+            self.reset()
+        k = len(self.ids)
+        if k == self.krow.shape[0]:
+            self.kid = np.concatenate([self.kid, np.zeros_like(self.kid)])
+            self.klen = np.concatenate([self.klen, np.zeros_like(self.klen)])
+            self.krow = np.concatenate([self.krow, np.full_like(self.krow, NEEDS_OFFER)])
+        vid: str | None = key.rpartition("/")[2]
+        try:
+            raw = vid.encode("utf-8") if vid is not None else b""
+        except UnicodeEncodeError:
+            raw = b""
+        if 1 <= len(raw) <= MAX_ID_BYTES:
+            self.kid[k, : len(raw)] = np.frombuffer(raw, np.uint8)
+            self.klen[k] = len(raw)
+            self.by_id.setdefault(vid, []).append(k)  # type: ignore[arg-type]
+        else:  # no payload can match it: offer decides (and counts the mismatch)
+            vid = None
+            self.klen[k] = -1
+        self.ids.append(vid)
+        self.krow[k] = NEEDS_OFFER
+        self.new.append(k)
+        self.index[key] = k
+        return k
+
+    def indices(self, keys: Sequence[str]) -> I64:
+        n = len(keys)
+        epoch = self.epoch
+        kidx = np.fromiter(map(self.index.__getitem__, keys), np.int64, n)
+        if self.epoch != epoch:  # reset while mapping: the earlier indices are gone
+            kidx = np.fromiter(map(self.index.__getitem__, keys), np.int64, n)
+        return kidx
+
+    def _look(self, table: NeighbourTable, k: int) -> None:
+        vid = self.ids[k]
+        if vid is None:
+            self.krow[k] = NEEDS_OFFER
+        elif vid == self.own:
+            self.krow[k] = OWN
+        else:
+            self.krow[k] = table._rows.get(vid, NEEDS_OFFER)
+
+    def refresh(self, table: NeighbourTable) -> None:
+        """The rows again where they may have moved (caller holds the table's lock)."""
+        if table.generation != self.gen:
+            changed = table.take_changes()
+            if changed is None or self.gen < 0:
+                for k in range(len(self.ids)):
+                    self._look(table, k)
+            else:
+                for vid in changed:
+                    for k in self.by_id.get(vid, ()):
+                        self._look(table, k)
+            self.gen = table.generation
+        if self.new:
+            for k in self.new:
+                self._look(table, k)
+            self.new.clear()
+
+
 def gate_vector(table: NeighbourTable) -> F64:
     g = table.gates
     return np.array(
@@ -142,52 +273,39 @@ def offer_batch(
 ) -> None:
     """``table.offer(payload, now_s, key_id)`` for each (key, payload), in order (key_id: the
     key's last chunk, ``fts/F/state/<id>``)."""
-    n = len(items)
+    offer_keyed(table, [k for k, _ in items], [p for _, p in items], now_s, gates)
+
+
+def offer_keyed(
+    table: NeighbourTable,
+    keys: Sequence[str],
+    payloads: Sequence[bytes],
+    now_s: float,
+    gates: F64,
+) -> None:
+    """``offer_batch`` of the states ``payloads[i]`` on ``keys[i]`` (as the bus drains them:
+    ``Bus.subscribe_polled``). One thread at a time per table."""
+    n = len(payloads)
     if n == 0:
         return
-    heads = [p[:HEAD] if len(p) >= HEAD else _BLANK for _, p in items]
-    length = np.fromiter((len(p) for _, p in items), np.int64, n)
-    h = np.frombuffer(b"".join(heads), HEAD_DTYPE)
-    # contiguous copies: one layout whatever n, so one compiled signature (the cached one)
-    ver, kind, id_len, seq, stamp, pn, pe, pd, vn, ve = (
-        h[f].copy() for f in HEAD_DTYPE.names or ()
-    )
+    cache = table.ingest_cache
+    if not isinstance(cache, _KeyCache):
+        cache = table.ingest_cache = _KeyCache(table.own_id)
+    kidx = cache.indices(keys)
+    blob = np.frombuffer(b"".join(payloads), np.uint8)
+    off = np.zeros(n + 1, np.int64)
+    np.cumsum(np.fromiter(map(len, payloads), np.int64, n), out=off[1:])
     i = 0
-    row = np.empty(0, np.int64)
-    shape = (-1, -1)
+    counters = table.counters
     while i < n:
         with table._lock:  # rows looked up and written under the table's lock (offer's too)
-            # the rows move only with a new id or an eviction (offer, under this lock): look
-            # them up again then, not after every state offer decides
-            now_shape = (len(table._ids), table.counters["evicted"])
-            if now_shape != shape:
-                row, shape = _rows(table, items, i), now_shape
-            j, stored, own = _kernel(i, ver, kind, id_len, seq, stamp, pn, pe, pd, vn, ve, length,
-                                     row, table._data, now_s, gates)  # fmt: skip
+            cache.refresh(table)
+            j, stored, own = _kernel(i, blob, off, kidx, cache.krow, cache.kid, cache.klen,
+                                     table._data, now_s, gates)  # fmt: skip
         if stored:
-            table.counters["accepted"] += stored
+            counters["accepted"] += stored
         if own:
-            table.counters["own"] += own
+            counters["own"] += own
         if j < n:
-            key, payload = items[j]
-            table.offer(payload, now_s, key.rpartition("/")[2])
+            table.offer(payloads[j], now_s, keys[j].rpartition("/")[2])
         i = j + 1
-
-
-def _rows(table: NeighbourTable, items: Sequence[tuple[str, bytes]], start: int) -> I64:
-    """The table row of each state's id (from ``start``): NEEDS_OFFER where ``offer`` must
-    decide, OWN for our own id on our own key."""
-    rows = table._rows
-    own = table.own_id
-    out = np.full(len(items), NEEDS_OFFER, np.int64)
-    for i in range(start, len(items)):
-        key, p = items[i]
-        if len(p) <= HEAD:
-            continue
-        try:
-            vid = p[HEAD:].decode("utf-8")
-        except UnicodeDecodeError:
-            continue
-        if key.rpartition("/")[2] == vid:  # the key's id is the payload's
-            out[i] = OWN if vid == own else rows.get(vid, NEEDS_OFFER)
-    return out

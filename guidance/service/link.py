@@ -36,6 +36,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from ..errors import GuidanceError
 from ..geo import GeoPoint
+from .mavframe import codec_version, finish_send, pack_setpoint, parse_position
 from .modes import Autopilot, do_set_mode_params
 
 log = logging.getLogger(__name__)
@@ -284,6 +285,10 @@ class MavlinkLink:
         self.info: AutopilotInfo | None = None
         self.counters: Counter[str] = Counter()
         self._pending: list[Event] = []
+        # the tick's two messages framed by hand (mavframe.py): the codec they were framed for
+        self.fast_frames = True
+        self._codec: Any = None
+        self._codec_version = 2
         self.rx_t = 0.0
         self.tx_t = 0.0  # perf_counter() when the last setpoint was handed to the write
         self._dispatch: dict[str, Callable[[Any], Event | None]] = {
@@ -446,13 +451,16 @@ class MavlinkLink:
 
     # -- inbound --------------------------------------------------------------------------------
     def _raw_recv(self, timeout_s: float) -> Any:
-        """Next parsed message or None. Waits with select on the link's fd so that the arrival
-        time (``rx_t``, perf_counter) is taken when the bytes arrive, before parsing."""
+        """Next parsed message (or, on the fast path, the PositionSample itself) or None. Waits
+        with select on the link's fd so that the arrival time (``rx_t``, perf_counter) is
+        taken when the bytes arrive, before parsing."""
         conn = self._conn
         if conn is None:
             return None
         try:
-            msg = conn.recv_msg()  # whatever is buffered already
+            # whatever is buffered already (none to look for when pymavlink holds no bytes and
+            # the datagram fast path reads the socket after the select)
+            msg = None if self._fast_ok(conn) else self._next(conn)
             if msg is None:
                 fd = getattr(conn, "fd", None)
                 if fd is None:
@@ -460,15 +468,50 @@ class MavlinkLink:
                 if not select.select([fd], [], [], timeout_s)[0]:
                     return None
                 self.rx_t = time.perf_counter()
-                msg = conn.recv_msg()
+                msg = self._next(conn)
             else:
                 self.rx_t = time.perf_counter()
+            if type(msg) is tuple:  # the fast path's LOCAL_POSITION_NED (_next)
+                t, x, y, z, vx, vy, vz = msg
+                return PositionSample(t, x, y, z, self.rx_t, vx, vy, vz)
             return msg
         except (OSError, ValueError, mavlink.MAVError) as exc:
             self.counters["recv_error"] += 1
             log.debug("recv error on %s: %s", self.url, exc)
             time.sleep(min(timeout_s, 0.05))
             return None
+
+    def _fast_ok(self, conn: Any) -> bool:
+        mav = conn.mav
+        return bool(
+            self.fast_frames
+            and self.info is not None
+            and self.udp_peer is not None  # a udpin link locked to its autopilot (_guard_udp)
+            and mav.signing.secret_key is None
+            and mav.buf_len() == 0
+        )
+
+    def _next(self, conn: Any) -> Any:
+        """``conn.recv_msg()``, except that a UDP datagram which is exactly one unsigned
+        LOCAL_POSITION_NED of our autopilot (no signing configured, nothing half-parsed in
+        pymavlink's buffer) becomes its PositionSample without pymavlink (mavframe.py); every
+        other datagram is pymavlink's, as in its own ``recv_msg``."""
+        if not self._fast_ok(conn):
+            return conn.recv_msg()
+        info, mav = self.info, conn.mav
+        assert info is not None  # (_fast_ok)
+        conn.pre_message()
+        data = conn.recv()
+        if data:
+            if conn.first_byte:
+                conn.auto_mavlink_version(data)
+            fast = parse_position(data) if conn.mav is mav else None
+            if fast is not None and fast[0] == info.sysid and fast[1] == info.compid:
+                return fast[2]  # (time_boot_ms, x, y, z, vx, vy, vz): _raw_recv makes the sample
+        m = conn.mav.parse_char(data)
+        if m is not None:
+            conn.post_message(m)
+        return m
 
     def recv(self, timeout_s: float) -> Event | None:
         if self._pending:
@@ -481,6 +524,8 @@ class MavlinkLink:
             msg = self._raw_recv(left)
             if msg is None:
                 continue
+            if type(msg) is PositionSample:  # the fast path (_next): our autopilot's already
+                return msg
             ev = self.dispatch(msg)
             if ev is not None:
                 return ev
@@ -661,6 +706,17 @@ class MavlinkLink:
         yaw = 0.0 if sp.type_mask & YAW_IGNORE else sp.yaw_rad
 
         def send(mav: Any) -> None:
+            if self.fast_frames and mav.send_callback is None:
+                # framed by hand (mavframe.py: pymavlink's bytes, signing included)
+                if mav is not self._codec:
+                    self._codec, self._codec_version = mav, codec_version(mav)
+                frame = pack_setpoint(mav, self._codec_version, t_ms, ts, tc,
+                                      mavlink.MAV_FRAME_LOCAL_NED, sp.type_mask, sp.vel_ned_mps,
+                                      sp.acc_ned_mps2, yaw, 0.0)  # fmt: skip
+                self.tx_t = time.perf_counter()  # (taken before the write: see below)
+                mav.file.write(frame)
+                finish_send(mav, frame)
+                return
             msg = mav.set_position_target_local_ned_encode(
                 t_ms, ts, tc, mavlink.MAV_FRAME_LOCAL_NED, sp.type_mask,
                 0.0, 0.0, 0.0, vn, ve, vd, an, ae, ad, yaw, 0.0,

@@ -22,7 +22,7 @@ from ..wire import KIND_HELD, KIND_VEHICLE, NeighbourState, state_key
 from .bus import Bus
 from .config import ServiceConfig
 from .controller import Controller, TickResult
-from .ingest import gate_vector, offer_batch
+from .ingest import gate_vector, offer_keyed
 from .link import Link, PositionSample
 from .neighbours import NeighbourTable, Snapshot, StaleRule
 from .records import RunRecord
@@ -30,7 +30,6 @@ from .streamer import Streamer
 
 log = logging.getLogger(__name__)
 
-_get_ident = threading.get_ident
 LATENCY_WINDOW = 5000  # loop latencies kept for the status percentiles
 HELD_SPEED_MPS = 0.5  # handed to the hold mode and slower than this: published as held
 
@@ -71,8 +70,7 @@ class TickLoop:
         self._gate_vector = gate_vector(self.table)
         self._tick_period_s = 1.0 / cfg.position_hz
         self._first_tick_s: float | None = None
-        self._batch: list[tuple[str, bytes]] = []
-        self._batch_thread: int | None = None
+        self._ingest_lock = threading.Lock()  # the tick's drain, the main thread's idle one
         self.controller: Controller | None = None
         self.first_sample: PositionSample | None = None  # before the controller exists
         self.brake_requested = False
@@ -94,11 +92,16 @@ class TickLoop:
 
     def on_state(self, key: str, payload: bytes) -> None:
         """A neighbour's state from the bus: stored, latest wins (neighbours.py); its payload
-        id must be its key's (``fts/F/state/<id>``). Drained by the tick: batched (ingest.py)."""
-        if self._batch_thread == _get_ident():
-            self._batch.append((key, payload))  # (the key's id: ingest.offer_batch)
-        else:
+        id must be its key's (``fts/F/state/<id>``)."""
+        with self._ingest_lock:
             self.table.offer(payload, self.wall(), key.rpartition("/")[2])
+
+    def on_states(self, keys: list[str], payloads: list[bytes]) -> None:
+        """The neighbour states waiting on the bus (``Bus.subscribe_polled``), in order: into
+        the table as one batch (``offer``'s semantics, compiled: ingest.py). Received-at is
+        one time for the batch, taken after the drain (no state is stamped after it)."""
+        with self._ingest_lock:
+            offer_keyed(self.table, keys, payloads, self.wall(), self._gate_vector)
 
     def _count_tick(self, now_s: float) -> None:
         """``ticks`` (samples that produced a setpoint) and ``missed_ticks``: the control
@@ -113,18 +116,6 @@ class TickLoop:
         expected = int((now_s - self._first_tick_s) / self._tick_period_s) + 1
         if expected - c["ticks"] > c["missed_ticks"]:
             c["missed_ticks"] = expected - c["ticks"]
-
-    def _drain_bus(self, bus: Bus) -> None:
-        """The states waiting since the last tick, into the table as one batch (``offer``'s
-        semantics, compiled: ingest.py)."""
-        self._batch_thread = _get_ident()
-        try:
-            bus.poll()
-        finally:
-            self._batch_thread = None
-        items, self._batch = self._batch, []
-        if items:
-            offer_batch(self.table, items, self.wall(), self._gate_vector)
 
     def _neighbours_at(self, r_hat: tuple[float, float]) -> tuple[Neighbours, bool]:
         snap = self.table.snapshot(r_hat, self.wall())
@@ -153,7 +144,7 @@ class TickLoop:
             return
         t_tick = time.monotonic()
         if self.bus is not None:
-            self._drain_bus(self.bus)  # neighbour states waiting since the last tick (bus.py)
+            self.bus.poll()  # neighbour states waiting since the last tick: on_states
         self._geofence(ctl, s)
         res = ctl.tick(s, self._neighbours_at, active, self.brake_requested)
         if ctl.unreliable and "position_unreliable" not in self.flags:

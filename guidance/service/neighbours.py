@@ -51,6 +51,7 @@ from .snapcore import classify
 
 log = logging.getLogger(__name__)
 F64 = NDArray[np.float64]
+MAX_CHANGES = 1024  # row changes listed for the batch ingest (beyond: it looks at every id)
 
 
 @dataclass(frozen=True)
@@ -113,6 +114,12 @@ class NeighbourTable:
         self._data = np.zeros((16, 8), dtype=np.float64)
         self._target_index: dict[str, int] = {}
         self.counters: Counter[str] = Counter()
+        # bumped whenever an id gains, loses or changes its row (a new id, an eviction, a
+        # forget), with the ids in ``_changes`` (None: too many to list): the batch ingest
+        # (ingest.py, its cache in ``ingest_cache``) looks those rows up again, and only then
+        self.generation = 0
+        self._changes: list[str] | None = []
+        self.ingest_cache: object = None
 
     # -- transport side -------------------------------------------------------------------------
     def offer(self, payload: bytes, now_s: float, key_id: str | None = None) -> None:
@@ -164,6 +171,7 @@ class NeighbourTable:
                     self._data = np.concatenate([self._data, np.zeros_like(self._data)])
                 self._rows[st.id] = row
                 self._ids.append(st.id)
+                self._changed(st.id)
             held = st.kind == KIND_HELD
             self._data[row] = (
                 st.north_m,
@@ -178,6 +186,22 @@ class NeighbourTable:
         self.counters["accepted"] += 1
         if held:
             self.counters["held"] += 1
+
+    def _changed(self, *ids: str) -> None:
+        """Rows of ``ids`` changed (caller holds the lock)."""
+        self.generation += 1
+        ch = self._changes
+        if ch is not None:
+            if len(ch) >= MAX_CHANGES:
+                self._changes = None
+            else:
+                ch.extend(ids)
+
+    def take_changes(self) -> list[str] | None:
+        """The ids whose row changed since the last call (None: too many, look at every id);
+        caller holds the lock."""
+        ch, self._changes = self._changes, []
+        return ch
 
     def _gate_alone(self, st: NeighbourState, now_s: float) -> str | None:
         """The gates that need no history: stamp, speed, position."""
@@ -229,6 +253,7 @@ class NeighbourTable:
         self._rows[moved] = i
         self._ids.pop()
         del self._rows[vid]
+        self._changed(vid, moved)
         self.counters["evicted"] += 1
         if "table_full" not in self.flags:
             log.warning("neighbour table full (%d ids): evicting the longest silent (%s)",
@@ -294,6 +319,7 @@ class NeighbourTable:
                 self._rows[moved] = row
                 self._ids.pop()
                 del self._rows[vid]
+                self._changed(vid, moved)
                 log.warning("forgot neighbour %s: silent for > %g s", vid, self.rule.forget_s)
                 self.counters["forgotten"] += 1
 

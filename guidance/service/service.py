@@ -432,7 +432,7 @@ class Service:
         self.loop.goal_m = self.goals.goal_m
         if self.bus is not None:
             f = self.cfg.fleet.name
-            self.bus.subscribe(state_wildcard(f), self.loop.on_state, polled=True)
+            self.bus.subscribe_polled(state_wildcard(f), self.loop.on_states)
             self.bus.subscribe(goal_wildcard(f), self.goals.on_announcement)
             self.bus.serve_requests(goal_key(f, self.id), self._serve_goal)
             self.bus.serve(status_key(f, self.id), self._serve_status)

@@ -7,7 +7,13 @@ import fnmatch
 import threading
 from collections import deque
 
-from ..service.bus import POLL_CAPACITY, QueryHandler, RequestHandler, SampleHandler
+from ..service.bus import (
+    POLL_CAPACITY,
+    BatchHandler,
+    QueryHandler,
+    RequestHandler,
+    SampleHandler,
+)
 
 
 class MemoryHub:
@@ -28,6 +34,7 @@ class MemoryBus:
         self.requester = requester  # what this bus's queries claim to be (source_info)
         self.published: list[tuple[str, bytes]] = []
         self._polled: list[tuple[SampleHandler, deque[tuple[str, bytes]]]] = []
+        self._batched: list[tuple[BatchHandler, deque[tuple[str, bytes]]]] = []
 
     def publish(self, key: str, payload: bytes) -> None:
         self.published.append((key, payload))
@@ -49,6 +56,12 @@ class MemoryBus:
         if queue is not None:
             self._polled.append((handler, queue))
 
+    def subscribe_polled(self, key_expr: str, handler: BatchHandler) -> None:
+        queue: deque[tuple[str, bytes]] = deque(maxlen=POLL_CAPACITY)
+        with self.hub.lock:
+            self.hub.subs.append((key_expr, lambda k, p: None, queue))
+        self._batched.append((handler, queue))
+
     def poll(self) -> int:
         n = 0
         for handler, queue in self._polled:
@@ -56,6 +69,13 @@ class MemoryBus:
                 key, payload = queue.popleft()
                 handler(key, payload)
                 n += 1
+        for batch, queue in self._batched:
+            items = []
+            while queue:
+                items.append(queue.popleft())
+            if items:
+                batch([k for k, _ in items], [p for _, p in items])
+                n += len(items)
         return n
 
     def serve(self, key: str, handler: QueryHandler) -> None:
