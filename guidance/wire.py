@@ -96,6 +96,32 @@ def cmd_key(fleet: str, vehicle_id: str) -> str:
     return f"fts/{check_chunk('fleet', fleet)}/cmd/{check_chunk('id', vehicle_id)}"
 
 
+_FIELDS = ("stamp_s", "north_m", "east_m", "down_m", "vn_mps", "ve_mps")
+
+
+def encode_state(
+    raw_id: bytes,
+    kind: int,
+    seq: int,
+    stamp_s: float,
+    north_m: float,
+    east_m: float,
+    down_m: float,
+    vn_mps: float,
+    ve_mps: float,
+) -> bytes:
+    """``NeighbourState(...).encode()`` with the id already UTF-8 (1..MAX_ID_BYTES bytes, the
+    caller's to check): the service's own state every tick, without the dataclass. Raises
+    ``WireError`` naming the first non-finite field (NaN never leaves)."""
+    v = (stamp_s, north_m, east_m, down_m, vn_mps, ve_mps)
+    if (stamp_s * 0.0 + north_m * 0.0 + east_m * 0.0 + down_m * 0.0 + vn_mps * 0.0
+            + ve_mps * 0.0) != 0.0:  # fmt: skip
+        for name, x in zip(_FIELDS, v, strict=True):
+            if not math.isfinite(x):
+                raise WireError(name, f"{x!r} is not finite (NaN never leaves)")
+    return STATE_STRUCT.pack(SCHEMA_VERSION, kind, len(raw_id), seq & 0xFFFFFFFF, *v) + raw_id
+
+
 @dataclass(frozen=True)
 class NeighbourState:
     """A body's state in the fleet frame: what neighbours sense of it (before injected error)."""
@@ -114,24 +140,8 @@ class NeighbourState:
         raw_id = self.id.encode("utf-8")
         if not 1 <= len(raw_id) <= MAX_ID_BYTES:
             raise WireError("id", f"must be 1..{MAX_ID_BYTES} UTF-8 bytes, got {len(raw_id)}")
-        for name in ("stamp_s", "north_m", "east_m", "down_m", "vn_mps", "ve_mps"):
-            if not math.isfinite(getattr(self, name)):
-                raise WireError(name, f"{getattr(self, name)!r} is not finite (NaN never leaves)")
-        return (
-            STATE_STRUCT.pack(
-                SCHEMA_VERSION,
-                self.kind,
-                len(raw_id),
-                self.seq & 0xFFFFFFFF,
-                self.stamp_s,
-                self.north_m,
-                self.east_m,
-                self.down_m,
-                self.vn_mps,
-                self.ve_mps,
-            )
-            + raw_id
-        )
+        return encode_state(raw_id, self.kind, self.seq, self.stamp_s, self.north_m,
+                            self.east_m, self.down_m, self.vn_mps, self.ve_mps)  # fmt: skip
 
     @staticmethod
     def decode(payload: bytes) -> NeighbourState:

@@ -152,3 +152,23 @@ def test_missed_ticks_are_the_periods_without_a_tick() -> None:
     assert share["missed_tick_share"] == round(2 / 100, 5)
     assert share["missed_tick_share_max"] == round(2 / 8, 5)
     assert set(share["missed_ticks"]) == {"v0", "v1"}
+
+
+def test_encode_state_is_the_dataclass_encode() -> None:
+    """The service's own state, packed without the dataclass (wire.encode_state), is
+    ``NeighbourState.encode``'s bytes, and refuses the same non-finite fields by name."""
+    from guidance.wire import WireError, encode_state
+
+    for kind, vals in ((0, (1.7e9, 3.0, -4.5, -20.0, 0.5, -0.25)), (2, (1.0, 0.0, 0.0, 0.0, 0.0,
+                       0.0)), (1, (2.5, 1e300, -1e300, 3.0, 1e30, -1e30))):  # fmt: skip
+        st = NeighbourState("v\u00e9", kind, 2**33 + 5, *vals)
+        assert encode_state("v\u00e9".encode(), kind, 2**33 + 5, *vals) == st.encode()
+    for i, name in enumerate(("stamp_s", "north_m", "east_m", "down_m", "vn_mps", "ve_mps")):
+        for bad in (math.nan, math.inf, -math.inf):
+            vals = [1.0] * 6
+            vals[i] = bad
+            with pytest.raises(WireError) as ref:
+                NeighbourState("v0", 0, 1, *vals).encode()
+            with pytest.raises(WireError) as got:
+                encode_state(b"v0", 0, 1, *vals)
+            assert got.value.field == ref.value.field == name

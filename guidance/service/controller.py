@@ -132,7 +132,8 @@ def _clip(x: float, y: float, limit: float) -> tuple[float, float, bool]:
 
 
 def _t2(a: F64) -> tuple[float, float]:
-    return float(a[0]), float(a[1])
+    x, y = a.tolist()
+    return x, y
 
 
 class Controller:
@@ -179,12 +180,21 @@ class Controller:
         self._ramping = True  # A5: ramp the acceleration in at the next engage
         self.liveness = Liveness(law, 1)  # D21
         self.guarantee = GuaranteeMonitor(law.params)
+        self._guarantee_text: tuple[object, object, str] = (None, None, self.guarantee.text)
+        # the latest sample's fleet-frame position (to_fleet), (sample, (n, e, d))
+        self._fleet_of: tuple[PositionSample | None, tuple[float, float, float]] = (
+            None, (math.nan, math.nan, math.nan))  # fmt: skip
 
     def to_fleet(self, s: PositionSample) -> tuple[float, float, float]:
+        if s is self._fleet_of[0]:  # the geofence and the tick ask for the same sample
+            return self._fleet_of[1]
         if self.frame is not None:
-            return self.frame.to_fleet(s.north_m, s.east_m, s.down_m)
-        on, oe, od = self.offset_ned_m
-        return s.north_m + on, s.east_m + oe, s.down_m + od
+            out = self.frame.to_fleet(s.north_m, s.east_m, s.down_m)
+        else:
+            on, oe, od = self.offset_ned_m
+            out = s.north_m + on, s.east_m + oe, s.down_m + od
+        self._fleet_of = (s, out)
+        return out
 
     def vertical_mps(self, local_down_m: float) -> float:
         """v_down = gain (down_target - down), clipped; the band's down in the local frame."""
@@ -349,6 +359,15 @@ class Controller:
             return a, 0
         return np.array([[px + dx, py + dy]]), FLAG_RAMP
 
+    def _guarantee(self) -> str:
+        """``guarantee.text``, built again only when what it is made of changed."""
+        g = self.guarantee
+        at, inflight, text = self._guarantee_text
+        if g.at_engage is not at or g.in_flight is not inflight:
+            text = g.text
+            self._guarantee_text = (g.at_engage, g.in_flight, text)
+        return text
+
     def tick(
         self,
         s: PositionSample,
@@ -392,7 +411,7 @@ class Controller:
         live = active and not brake and dt > 0.0
         goal = self.liveness.goal_for(live, ob.r_hat_m, goal_true, neighbours,
                                       s.time_boot_ms / 1e3, dt)  # fmt: skip
-        if np.array_equal(goal, goal_true):
+        if goal[0, 0] == goal_true[0, 0] and goal[0, 1] == goal_true[0, 1]:  # (array_equal)
             goal, f_app = self._approach_goal(ob.r_hat_m[0])  # A2
             flags |= f_app
         # else: a D21 escape, a rotated goal at the same distance (far from the goal, where the
@@ -450,5 +469,5 @@ class Controller:
             dt_s=dt,
             stalled=bool(self.liveness.stalled[0]),
             stall_time_s=float(self.liveness.stall_time_s[0]),
-            guarantee=self.guarantee.text,
+            guarantee=self._guarantee(),
         )

@@ -164,7 +164,9 @@ class LocalSetpoint:
 
     def finite(self) -> bool:
         yaw = 0.0 if self.type_mask & YAW_IGNORE else self.yaw_rad
-        return all(math.isfinite(x) for x in (*self.vel_ned_mps, *self.acc_ned_mps2, yaw))
+        (vn, ve, vd), (an, ae, ad) = self.vel_ned_mps, self.acc_ned_mps2
+        # x * 0 is 0 for every finite x and NaN for inf and NaN: one expression, no overflow
+        return (vn * 0.0 + ve * 0.0 + vd * 0.0 + an * 0.0 + ae * 0.0 + ad * 0.0 + yaw * 0.0) == 0.0
 
 
 def with_yaw(sp: LocalSetpoint, yaw_rad: float) -> LocalSetpoint:

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from ..errors import GuidanceError
 from ..law import Neighbours
 from ..sensing import SensingError
-from ..wire import KIND_HELD, KIND_VEHICLE, NeighbourState, state_key
+from ..wire import KIND_HELD, KIND_VEHICLE, STATE_STRUCT, NeighbourState, encode_state, state_key
 from .bus import Bus
 from .config import ServiceConfig
 from .controller import Controller, TickResult
@@ -68,6 +68,14 @@ class TickLoop:
             cfg.neighbour_gates(),
         )
         self._gate_vector = gate_vector(self.table)
+        # our own state's key and id bytes, checked once (wire.state_key, NeighbourState.encode);
+        # an id they refuse is refused at each publish as before (counted publish_error)
+        try:
+            self._state_key: str | None = state_key(cfg.fleet.name, vehicle_id)
+            self._raw_id = NeighbourState(vehicle_id, KIND_VEHICLE, 0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                                          0.0).encode()[STATE_STRUCT.size :]  # fmt: skip
+        except (GuidanceError, ValueError):
+            self._state_key, self._raw_id = None, b""
         self._tick_period_s = 1.0 / cfg.position_hz
         self._first_tick_s: float | None = None
         self._ingest_lock = threading.Lock()  # the tick's drain, the main thread's idle one
@@ -251,11 +259,14 @@ class TickLoop:
             self.held_published += 1
         else:
             self.held_published = 0
-        st = NeighbourState(
-            self.id, kind, self._seq, self.wall(), r.y_m[0], r.y_m[1], r.down_m, vn, ve
-        )  # fmt: skip
         try:
-            self.bus.publish(state_key(self.cfg.fleet.name, self.id), st.encode())
+            key = self._state_key
+            if key is None:  # raises WireError naming the key or the id
+                key = state_key(self.cfg.fleet.name, self.id)
+                NeighbourState(self.id, kind, self._seq, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).encode()
+            payload = encode_state(self._raw_id, kind, self._seq, self.wall(), r.y_m[0], r.y_m[1],
+                                   r.down_m, vn, ve)  # fmt: skip
+            self.bus.publish(key, payload)
         except (GuidanceError, ValueError) as exc:
             self.counters["publish_error"] += 1
             log.warning("state not published: %s", exc)
