@@ -83,6 +83,21 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _zenoh_cpu_s(pid: int) -> float:
+    """CPU seconds of the process's Zenoh runtime threads (``ZENOH_THREADS``, by name)."""
+    total = 0.0
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            stat = (task / "stat").read_text()
+        except OSError:  # the thread ended meanwhile
+            continue
+        name = stat[stat.index("(") + 1 : stat.rindex(")")]
+        if name.startswith(ZENOH_THREADS):
+            f = stat.rsplit(")", 1)[1].split()
+            total += (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    return total
+
+
 def _status(bus: ZenohBus) -> dict[str, Any]:
     for reply in bus.query(status_key("bench", "me"), b"", 0.5):
         return json.loads(reply)  # type: ignore[no-any-return]
@@ -160,16 +175,19 @@ class _Rig:
         self.seq = 0
         self.sent: dict[int, float] = {}
         self.lat: list[float] = []
-        self.cpu0 = self.wall0 = 0.0
+        self.cpu0 = self.wall0 = self.zcpu0 = self.zenoh_share = 0.0
         self.active = False
 
-    def publish_neighbours(self) -> None:
-        self.seq += 1
+    def publish_neighbours(self, group: int = 0, n_groups: int = 1) -> None:
+        """The states of neighbours j with j % n_groups == group (all of them by default); the
+        sequence number moves on with group 0 (once per period)."""
+        if group == 0:
+            self.seq += 1
         now = time.time()
-        for j, key in enumerate(self.keys):
+        for j in range(group, self.k, n_groups):
             st = NeighbourState(f"n{j}", KIND_VEHICLE, self.seq, now, self.nb[j, 0],
                                 self.nb[j, 1], -ALT_M, 0.5, -0.5)  # fmt: skip
-            self.bus.publish(key, st.encode())
+            self.bus.publish(self.keys[j], st.encode())
 
     def send(self, tag: int) -> float:
         self.ap.pos = [0.0, 0.0, -ALT_M + tag * 1e-4]  # v_down tag: see on_setpoint
@@ -191,10 +209,10 @@ class _Rig:
         """The service's own latency window starts here."""
         self.gcs.query(cmd_key("bench", "me"), b'{"cmd": "reset_stats"}', 10.0)
         self.cpu0, self.wall0 = _cpu_s(self.proc.pid), time.monotonic()
+        self.zcpu0 = _zenoh_cpu_s(self.proc.pid)
 
     def sample(self, i: int) -> None:
         tag = 1000 + (i % 4000)  # unique within the window a reply can come back in
-        self.publish_neighbours()
         with self.lock:
             self.arrivals.pop(tag, None)
         self.sent[tag] = self.send(tag)
@@ -207,7 +225,11 @@ class _Rig:
                     del self.arrivals[t_tag]
 
     def finish(self) -> tuple[list[float], float, dict[str, Any]]:
-        cpu = (_cpu_s(self.proc.pid) - self.cpu0) / (time.monotonic() - self.wall0)
+        """(round trips [us], CPU share, the service's latency percentiles); ``zenoh_share``:
+        the part of the CPU share in Zenoh's own threads."""
+        wall = time.monotonic() - self.wall0
+        cpu = (_cpu_s(self.proc.pid) - self.cpu0) / wall
+        self.zenoh_share = (_zenoh_cpu_s(self.proc.pid) - self.zcpu0) / wall
         inside = _status(self.gcs).get("loop_latency_us") or {}
         return self.lat, cpu, inside
 
@@ -224,12 +246,41 @@ class _Rig:
         self._tmpdir.cleanup()
 
 
+ZENOH_THREADS = ("rx-", "tx-", "net-", "app-", "acc-")  # Zenoh's runtime threads, by name
+ZENOH_SHARE: list[float] = []  # the last _cases': each service's CPU share in Zenoh's threads
+
+
+def _schedule(n_rigs: int, groups: int) -> list[tuple[float, int, int]]:
+    """One period's events, (offset in periods, rig, group), in time order: -1 the rig's
+    position sample (rig j at j / n_rigs); else group g of the rig's K neighbours.
+    ``groups`` = 1: the K states as one burst half a slot before the rig's sample (all of them
+    in at its tick, whatever the profile's path); ``groups`` > 1: each group at its own phase,
+    spread over the period (never at a sample's instant), as the unsynchronised vehicles of a
+    fleet publish."""
+    ev = [(j / n_rigs, j, -1) for j in range(n_rigs)]
+    if groups == 1:
+        ev += [(((j - 0.5) / n_rigs) % 1.0, j, 0) for j in range(n_rigs)]
+    else:
+        ev += [((g + (j + 0.5) / n_rigs) / groups, j, g)
+               for j in range(n_rigs) for g in range(groups)]  # fmt: skip
+    return sorted(ev)
+
+
 def _cases(
-    k: int, n_samples: int, secure: tuple[bool, ...]
+    k: int, n_samples: int, secure: tuple[bool, ...], groups: int = 1
 ) -> list[tuple[list[float], float, dict[str, Any]]]:
     """One service per entry of ``secure``, all running at once and sampled interleaved: at
     50 Hz each, their samples evenly spaced within each period (so each sees the same machine
-    over the same window, and only one of them handles a sample at a time)."""
+    over the same window, and only one of them handles a sample at a time).
+
+    Each rig's K neighbours publish once per period at the phases ``_schedule`` gives: by
+    default one burst half a slot before the rig's sample, so every profile has the K states
+    in at its tick. (Before, the burst went out just before each sample: the insecure service
+    had the states in before its tick, the fleet-tls one, a router and two TLS links further,
+    took most of them in during its tick, so its p99 was a tick with the neighbour traffic on
+    top against one without it. Measured under load: fewer than 40 of the 50 states were in at
+    the tick in 13 % of the ticks insecure, 44 % over fleet-tls.) ``groups`` > 1 spreads them
+    over the period (``loop_cpu_share_spread``)."""
     rigs: list[_Rig] = []
     try:
         for sec in secure:
@@ -246,19 +297,24 @@ def _cases(
             time.sleep(period)
         for r in rigs:
             r.start_window()
+        events = _schedule(len(rigs), groups)
         next_t = time.monotonic()
         for i in range(n_samples):
-            for j, r in enumerate(rigs):
-                slot = next_t + j * period / len(rigs)
-                time.sleep(max(slot - time.monotonic(), 0.0))
-                r.sample(i)
+            for offset, j, group in events:
+                time.sleep(max(next_t + offset * period - time.monotonic(), 0.0))
+                if group < 0:
+                    rigs[j].sample(i)
+                else:
+                    rigs[j].publish_neighbours(group, groups)
             next_t += period
             for r in rigs:
                 r.collect()
         time.sleep(0.1)
         for r in rigs:
             r.collect()
-        return [r.finish() for r in rigs]
+        out = [r.finish() for r in rigs]
+        ZENOH_SHARE[:] = [r.zenoh_share for r in rigs]
+        return out
     finally:
         for r in rigs:
             r.close()
@@ -415,12 +471,23 @@ def run(quick: bool = False) -> dict[str, Any]:
     (lat, cpu, inside), (_lat_s, cpu_s, secure) = _cases(50, n, (False, True))
     if not lat or not inside or not secure:
         raise RuntimeError("no setpoint came back with 50 neighbours")
+    zenoh, zenoh_s = ZENOH_SHARE
     out["loop_latency_us"]["50"] = _inside(inside)
     out["loop_roundtrip_us"]["50"] = _pct(lat)
     out["loop_cpu_share"] = round(cpu, 4)
+    out["loop_cpu_share_zenoh"] = round(zenoh, 4)
     out["loop_cpu_share_fleet_tls"] = round(cpu_s, 4)
+    out["loop_cpu_share_fleet_tls_zenoh"] = round(zenoh_s, 4)
     out["loop_latency_us_fleet_tls"] = {"50": _inside(secure)}
     out["loop_fleet_tls_p99_ratio"] = round(secure["p99"] / inside["p99"], 3)
+    # the same K = 50 with each neighbour at its own phase of the period (a fleet whose
+    # autopilots are not in step): Zenoh takes every state in by itself, one wake-up each
+    lat, cpu, inside = _cases(50, n, (False,), groups=50)[0]
+    if not lat or not inside:
+        raise RuntimeError("no setpoint came back with 50 spread neighbours")
+    out["loop_latency_us_spread"] = {"50": _inside(inside)}
+    out["loop_cpu_share_spread"] = round(cpu, 4)
+    out["loop_cpu_share_spread_zenoh"] = round(ZENOH_SHARE[0], 4)
     return out
 
 
