@@ -172,3 +172,37 @@ def test_encode_state_is_the_dataclass_encode() -> None:
             with pytest.raises(WireError) as got:
                 encode_state(b"v0", 0, 1, *vals)
             assert got.value.field == ref.value.field == name
+
+
+def test_offer_batch_through_key_cache_resets(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A flood of fresh ids (more keys than the cache keeps, batches longer than a chunk, so the
+    cache starts again in the middle of a batch): still ``offer`` one by one, state by state."""
+    from guidance.service import ingest
+
+    monkeypatch.setattr(ingest, "MAX_KEYS", 64)
+    monkeypatch.setattr(ingest, "CHUNK", 16)
+    rng = np.random.default_rng(11)
+    now0 = 1.7e9
+    gates = Gates(clock_skew_s=1.0, vehicle_speed_mps=12.0, fence_m=(-500.0, 500.0, -500.0, 500.0),
+                  jump_slack_m=2.0, max_rate_hz=100.0, max_bodies=40)  # fmt: skip
+    one = NeighbourTable("me", 100.0, StaleRule(), None, gates)
+    many = NeighbourTable("me", 100.0, StaleRule(), None, gates)
+    gv = gate_vector(many)
+    for t in range(40):
+        now = now0 + 0.02 * t
+        items = []
+        for _ in range(int(rng.integers(10, 60))):
+            j = int(rng.integers(0, 300))  # fresh ids and known ones, repeated keys
+            key_id = f"n{j}" if rng.random() > 0.05 else f"n{j + 1}"  # some mismatches
+            st = NeighbourState(f"n{j}", KIND_VEHICLE, t + 1, now - 0.01, float(j % 50),
+                                float(j // 50), -20.0, 0.5, 0.0)  # fmt: skip
+            items.append((f"fts/f/state/{key_id}", st.encode()))
+        for key, payload in items:
+            one.offer(payload, now + 0.005, key.rpartition("/")[2])
+        offer_batch(many, items, now + 0.005, gv)
+        n = len(one._ids)
+        assert many._ids == one._ids and many._rows == one._rows
+        np.testing.assert_array_equal(many._data[:n], one._data[:n])
+    assert many.counters == one.counters
+    assert one.counters["evicted"] > 0 and one.counters["id_mismatch"] > 0
+    assert many.ingest_cache.epoch > 0  # type: ignore[attr-defined]  # (it did start again)

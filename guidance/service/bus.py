@@ -132,7 +132,10 @@ class ZenohBus:
                 keys: list[str] = []
                 payloads: list[bytes] = []
                 add_key, add_payload, recv = keys.append, payloads.append, sub.try_recv
-                while (sample := recv()) is not None:
+                # at most a ring's worth per poll: a flood never keeps the tick draining
+                for _ in range(POLL_CAPACITY):
+                    if (sample := recv()) is None:
+                        break
                     add_key(str(sample.key_expr))
                     add_payload(sample.payload.to_bytes())
                 if keys:

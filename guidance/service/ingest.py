@@ -162,7 +162,8 @@ def _kernel(
     return n, stored, own
 
 
-MAX_KEYS = 8192  # keys remembered by a _KeyCache (> bus.POLL_CAPACITY: one batch never resets it)
+MAX_KEYS = 8192  # keys remembered by a _KeyCache (then it starts again)
+CHUNK = 2048  # states mapped at a time: twice that (a reset's repeats) stays below MAX_KEYS
 
 
 class _Index(dict[str, int]):
@@ -225,12 +226,15 @@ class _KeyCache:
         return k
 
     def indices(self, keys: Sequence[str]) -> I64:
+        """The index of each key (at most CHUNK keys: one reset at most while mapping them,
+        and none while mapping them again)."""
         n = len(keys)
-        epoch = self.epoch
-        kidx = np.fromiter(map(self.index.__getitem__, keys), np.int64, n)
-        if self.epoch != epoch:  # reset while mapping: the earlier indices are gone
+        for _ in range(3):
+            epoch = self.epoch
             kidx = np.fromiter(map(self.index.__getitem__, keys), np.int64, n)
-        return kidx
+            if self.epoch == epoch:  # no reset while mapping: every index is of this cache
+                return kidx
+        raise RuntimeError(f"key cache reset on every pass over {n} keys")
 
     def _look(self, table: NeighbourTable, k: int) -> None:
         vid = self.ids[k]
@@ -285,12 +289,24 @@ def offer_keyed(
 ) -> None:
     """``offer_batch`` of the states ``payloads[i]`` on ``keys[i]`` (as the bus drains them:
     ``Bus.subscribe_polled``). One thread at a time per table."""
-    n = len(payloads)
-    if n == 0:
-        return
     cache = table.ingest_cache
     if not isinstance(cache, _KeyCache):
         cache = table.ingest_cache = _KeyCache(table.own_id)
+    for c in range(0, len(payloads), CHUNK):  # in order, CHUNK at a time (_KeyCache.indices)
+        _offer_chunk(table, cache, keys[c : c + CHUNK], payloads[c : c + CHUNK], now_s, gates)
+
+
+def _offer_chunk(
+    table: NeighbourTable,
+    cache: _KeyCache,
+    keys: Sequence[str],
+    payloads: Sequence[bytes],
+    now_s: float,
+    gates: F64,
+) -> None:
+    n = len(payloads)
+    if n == 0:
+        return
     kidx = cache.indices(keys)
     blob = np.frombuffer(b"".join(payloads), np.uint8)
     off = np.zeros(n + 1, np.int64)
