@@ -308,13 +308,13 @@ class Controller:
             ob = ObserverState(r, u, e, ob.a_mps2)
         return ob, flags
 
-    def _approach_goal(self, r_hat: F64) -> tuple[F64, int]:
+    def _approach_goal(self, r_hat: F64, goal: F64 | None = None) -> tuple[F64, int]:
         """A2: the goal the law sees, ``(1, 2)``. The law's nominal speed u_ic(D) (eq. 14a) at
         the distance D to the real goal is capped at v_b = sqrt(2 a_b D + (a_b tau)^2) - a_b tau
         (a braking profile: sqrt(2 a_b D) far out, D / tau near the goal; tau = settle_s): the
         goal is moved along the same ray to the distance u_ic^-1(v_b) < D. Direction (eq. 3)
         unchanged."""
-        g = np.array([self.goal_m], dtype=np.float64)
+        g = np.array([self.goal_m], dtype=np.float64) if goal is None else goal
         a_b, tau = self.shaping.approach_mps2, self.shaping.settle_s
         dx, dy = g[0, 0] - r_hat[0], g[0, 1] - r_hat[1]
         dist = math.hypot(dx, dy)
@@ -404,7 +404,8 @@ class Controller:
         flags |= f_bound
         self.observer = ob
         self.counters["ticks"] += 1
-        neighbours, lost_near = neighbours_at(_t2(ob.r_hat_m[0]))
+        r_hat = _t2(ob.r_hat_m[0])
+        neighbours, lost_near = neighbours_at(r_hat)
         brake = brake or lost_near
         nb = _BRAKE_NEIGHBOURS if (brake and active) else neighbours
         goal_true = np.array([self.goal_m], dtype=np.float64)
@@ -412,7 +413,7 @@ class Controller:
         goal = self.liveness.goal_for(live, ob.r_hat_m, goal_true, neighbours,
                                       s.time_boot_ms / 1e3, dt)  # fmt: skip
         if goal[0, 0] == goal_true[0, 0] and goal[0, 1] == goal_true[0, 1]:  # (array_equal)
-            goal, f_app = self._approach_goal(ob.r_hat_m[0])  # A2
+            goal, f_app = self._approach_goal(ob.r_hat_m[0], goal_true)  # A2
             flags |= f_app
         # else: a D21 escape, a rotated goal at the same distance (far from the goal, where the
         # A2 braking profile does not bind)
@@ -435,10 +436,11 @@ class Controller:
         self.observer = ob.with_command(a)
         v_sp, a_sp = setpoint_from_state(ob.u_hat_mps, a, w)
         vz = self.vertical_mps(s.down_m)
+        vel_sp, acc_sp = _t2(v_sp[0]), _t2(a_sp[0])
         if active:
             sp = LocalSetpoint(
-                (float(v_sp[0, 0]), float(v_sp[0, 1]), vz),
-                (float(a_sp[0, 0]), float(a_sp[0, 1]), 0.0),
+                (vel_sp[0], vel_sp[1], vz),
+                (acc_sp[0], acc_sp[1], 0.0),
                 self.type_mask,
             )
         elif priming and v_m is not None:
@@ -456,12 +458,12 @@ class Controller:
             t_s=s.time_boot_ms / 1000.0,
             y_m=(n, e),
             down_m=d,
-            r_hat_m=_t2(ob.r_hat_m[0]),
+            r_hat_m=r_hat,
             u_hat_mps=u_hat,
             velocity_estimate_mps=(u_hat[0] + w[0], u_hat[1] + w[1]),
             u_id_mps=_t2(out.u_id_mps[0]),
-            vel_sp_mps=_t2(v_sp[0]),
-            acc_sp_mps2=_t2(a_sp[0]),
+            vel_sp_mps=vel_sp,
+            acc_sp_mps2=acc_sp,
             setpoint=sp,
             flags=flags,
             n_neighbours=int(out.in_range[0]) if not brake else 0,

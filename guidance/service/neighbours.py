@@ -276,11 +276,10 @@ class NeighbourTable:
         keep_i, p2, v2, near_i, forget_i, j, nearest, n_stale, max_age = classify(
             raw, now_s, sx, sy, rule.stale_s, rule.hold_s, rule.forget_s, rule.max_speed_mps, R_c
         )
-        lost_near = tuple(sorted(ids_all[i] for i in near_i))
+        lost_near = tuple(sorted(ids_all[i] for i in near_i.tolist())) if len(near_i) else ()
         nearest_id = ids_all[j] if j >= 0 else None
-        forget = [ids_all[i] for i in forget_i]
-        if forget:
-            self._forget(forget, now_s)
+        if len(forget_i):
+            self._forget([ids_all[i] for i in forget_i.tolist()], now_s)
         k = len(keep_i)
         p = p2.reshape(1, k, 2)
         v = v2.reshape(1, k, 2)
