@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from itertools import accumulate
 
 import numpy as np
 from numba import njit
@@ -309,8 +310,7 @@ def _offer_chunk(
         return
     kidx = cache.indices(keys)
     blob = np.frombuffer(b"".join(payloads), np.uint8)
-    off = np.zeros(n + 1, np.int64)
-    np.cumsum(np.fromiter(map(len, payloads), np.int64, n), out=off[1:])
+    off = np.fromiter(accumulate(map(len, payloads), initial=0), np.int64, n + 1)
     i = 0
     counters = table.counters
     while i < n:
