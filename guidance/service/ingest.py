@@ -13,6 +13,12 @@ applied to the states in arrival order, but does the common case in one compiled
   state) stops the compiled pass at that state, which goes through ``offer`` itself (so every
   counter, log line, eviction and new row is ``offer``'s own), and the pass resumes after it.
 
+The pass reads the payloads as the bus hands them (``offer_keyed``: the keys and the payloads
+of a drain, ``Bus.subscribe_polled``), joined into one byte array: no Python object per state.
+A key's id bytes (for the identity binding, compared byte for byte with the payload's id) and
+its table row come from ``_KeyCache``; the rows are looked up again only when the table says
+they moved (``NeighbourTable.generation`` / ``take_changes``).
+
 So ``offer`` stays the one definition (and the readable reference: tests/test_service_ingest.py
 holds the two to the same table and counters), and the batch only skips its Python for states
 it would have accepted unchanged. The received-at time is one ``now`` for the batch (taken
