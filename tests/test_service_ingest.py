@@ -159,6 +159,7 @@ def test_encode_state_is_the_dataclass_encode() -> None:
     ``NeighbourState.encode``'s bytes, and refuses the same non-finite fields by name."""
     from guidance.wire import WireError, encode_state
 
+    vals: list[float] | tuple[float, ...]
     for kind, vals in ((0, (1.7e9, 3.0, -4.5, -20.0, 0.5, -0.25)), (2, (1.0, 0.0, 0.0, 0.0, 0.0,
                        0.0)), (1, (2.5, 1e300, -1e300, 3.0, 1e30, -1e30))):  # fmt: skip
         st = NeighbourState("v\u00e9", kind, 2**33 + 5, *vals)

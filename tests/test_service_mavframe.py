@@ -82,7 +82,8 @@ def test_setpoint_frames_are_pymavlinks(module: object, signed: bool) -> None:
 def _position_frame(module: object, values: tuple[float, ...], t_ms: int = 123456) -> bytes:
     mav = _codec(module, False)
     mav.local_position_ned_send(t_ms, *values)  # type: ignore[attr-defined]
-    return mav.file.frames[-1]  # type: ignore[attr-defined]
+    frame: bytes = mav.file.frames[-1]  # type: ignore[attr-defined]
+    return frame
 
 
 @pytest.mark.parametrize("module", [v10, v20])
