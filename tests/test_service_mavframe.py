@@ -93,11 +93,12 @@ def test_position_frames_parse_as_pymavlink(module: object) -> None:
         frame = _position_frame(module, values)
         got = parse_position(frame)
         assert got is not None
-        ref = module.MAVLink(_Sink()).parse_char(frame)  # type: ignore[attr-defined]
-        assert ref.get_type() == "LOCAL_POSITION_NED"
-        assert got[:2] == (ref.get_srcSystem(), ref.get_srcComponent())
-        want = (ref.time_boot_ms, ref.x, ref.y, ref.z, ref.vx, ref.vy, ref.vz)
-        assert [str(a) for a in got[2]] == [str(b) for b in want]  # NaN == NaN by its text
+        for codec in (v10, v20):  # either codec (the link's before and after its switch to 2)
+            ref = codec.MAVLink(_Sink()).parse_char(frame)
+            assert ref.get_type() == "LOCAL_POSITION_NED"
+            assert got[:2] == (ref.get_srcSystem(), ref.get_srcComponent())
+            want = (ref.time_boot_ms, ref.x, ref.y, ref.z, ref.vx, ref.vy, ref.vz)
+            assert [str(a) for a in got[2]] == [str(b) for b in want]  # NaN == NaN by its text
 
 
 def test_what_the_fast_parser_leaves_to_pymavlink() -> None:
