@@ -132,7 +132,8 @@ def _clip(x: float, y: float, limit: float) -> tuple[float, float, bool]:
 
 
 def _t2(a: F64) -> tuple[float, float]:
-    return float(a[0]), float(a[1])
+    x, y = a.tolist()
+    return x, y
 
 
 class Controller:
@@ -179,12 +180,21 @@ class Controller:
         self._ramping = True  # A5: ramp the acceleration in at the next engage
         self.liveness = Liveness(law, 1)  # D21
         self.guarantee = GuaranteeMonitor(law.params)
+        self._guarantee_text: tuple[object, object, str] = (None, None, self.guarantee.text)
+        # the latest sample's fleet-frame position (to_fleet), (sample, (n, e, d))
+        self._fleet_of: tuple[PositionSample | None, tuple[float, float, float]] = (
+            None, (math.nan, math.nan, math.nan))  # fmt: skip
 
     def to_fleet(self, s: PositionSample) -> tuple[float, float, float]:
+        if s is self._fleet_of[0]:  # the geofence and the tick ask for the same sample
+            return self._fleet_of[1]
         if self.frame is not None:
-            return self.frame.to_fleet(s.north_m, s.east_m, s.down_m)
-        on, oe, od = self.offset_ned_m
-        return s.north_m + on, s.east_m + oe, s.down_m + od
+            out = self.frame.to_fleet(s.north_m, s.east_m, s.down_m)
+        else:
+            on, oe, od = self.offset_ned_m
+            out = s.north_m + on, s.east_m + oe, s.down_m + od
+        self._fleet_of = (s, out)
+        return out
 
     def vertical_mps(self, local_down_m: float) -> float:
         """v_down = gain (down_target - down), clipped; the band's down in the local frame."""
@@ -298,13 +308,13 @@ class Controller:
             ob = ObserverState(r, u, e, ob.a_mps2)
         return ob, flags
 
-    def _approach_goal(self, r_hat: F64) -> tuple[F64, int]:
+    def _approach_goal(self, r_hat: F64, goal: F64 | None = None) -> tuple[F64, int]:
         """A2: the goal the law sees, ``(1, 2)``. The law's nominal speed u_ic(D) (eq. 14a) at
         the distance D to the real goal is capped at v_b = sqrt(2 a_b D + (a_b tau)^2) - a_b tau
         (a braking profile: sqrt(2 a_b D) far out, D / tau near the goal; tau = settle_s): the
         goal is moved along the same ray to the distance u_ic^-1(v_b) < D. Direction (eq. 3)
         unchanged."""
-        g = np.array([self.goal_m], dtype=np.float64)
+        g = np.array([self.goal_m], dtype=np.float64) if goal is None else goal
         a_b, tau = self.shaping.approach_mps2, self.shaping.settle_s
         dx, dy = g[0, 0] - r_hat[0], g[0, 1] - r_hat[1]
         dist = math.hypot(dx, dy)
@@ -349,6 +359,15 @@ class Controller:
             return a, 0
         return np.array([[px + dx, py + dy]]), FLAG_RAMP
 
+    def _guarantee(self) -> str:
+        """``guarantee.text``, built again only when what it is made of changed."""
+        g = self.guarantee
+        at, inflight, text = self._guarantee_text
+        if g.at_engage is not at or g.in_flight is not inflight:
+            text = g.text
+            self._guarantee_text = (g.at_engage, g.in_flight, text)
+        return text
+
     def tick(
         self,
         s: PositionSample,
@@ -385,15 +404,16 @@ class Controller:
         flags |= f_bound
         self.observer = ob
         self.counters["ticks"] += 1
-        neighbours, lost_near = neighbours_at(_t2(ob.r_hat_m[0]))
+        r_hat = _t2(ob.r_hat_m[0])
+        neighbours, lost_near = neighbours_at(r_hat)
         brake = brake or lost_near
         nb = _BRAKE_NEIGHBOURS if (brake and active) else neighbours
         goal_true = np.array([self.goal_m], dtype=np.float64)
         live = active and not brake and dt > 0.0
         goal = self.liveness.goal_for(live, ob.r_hat_m, goal_true, neighbours,
                                       s.time_boot_ms / 1e3, dt)  # fmt: skip
-        if np.array_equal(goal, goal_true):
-            goal, f_app = self._approach_goal(ob.r_hat_m[0])  # A2
+        if goal[0, 0] == goal_true[0, 0] and goal[0, 1] == goal_true[0, 1]:  # (array_equal)
+            goal, f_app = self._approach_goal(ob.r_hat_m[0], goal_true)  # A2
             flags |= f_app
         # else: a D21 escape, a rotated goal at the same distance (far from the goal, where the
         # A2 braking profile does not bind)
@@ -416,10 +436,11 @@ class Controller:
         self.observer = ob.with_command(a)
         v_sp, a_sp = setpoint_from_state(ob.u_hat_mps, a, w)
         vz = self.vertical_mps(s.down_m)
+        vel_sp, acc_sp = _t2(v_sp[0]), _t2(a_sp[0])
         if active:
             sp = LocalSetpoint(
-                (float(v_sp[0, 0]), float(v_sp[0, 1]), vz),
-                (float(a_sp[0, 0]), float(a_sp[0, 1]), 0.0),
+                (vel_sp[0], vel_sp[1], vz),
+                (acc_sp[0], acc_sp[1], 0.0),
                 self.type_mask,
             )
         elif priming and v_m is not None:
@@ -437,12 +458,12 @@ class Controller:
             t_s=s.time_boot_ms / 1000.0,
             y_m=(n, e),
             down_m=d,
-            r_hat_m=_t2(ob.r_hat_m[0]),
+            r_hat_m=r_hat,
             u_hat_mps=u_hat,
             velocity_estimate_mps=(u_hat[0] + w[0], u_hat[1] + w[1]),
             u_id_mps=_t2(out.u_id_mps[0]),
-            vel_sp_mps=_t2(v_sp[0]),
-            acc_sp_mps2=_t2(a_sp[0]),
+            vel_sp_mps=vel_sp,
+            acc_sp_mps2=acc_sp,
             setpoint=sp,
             flags=flags,
             n_neighbours=int(out.in_range[0]) if not brake else 0,
@@ -450,5 +471,5 @@ class Controller:
             dt_s=dt,
             stalled=bool(self.liveness.stalled[0]),
             stall_time_s=float(self.liveness.stall_time_s[0]),
-            guarantee=self.guarantee.text,
+            guarantee=self._guarantee(),
         )

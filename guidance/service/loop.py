@@ -18,11 +18,11 @@ from collections.abc import Callable
 from ..errors import GuidanceError
 from ..law import Neighbours
 from ..sensing import SensingError
-from ..wire import KIND_HELD, KIND_VEHICLE, NeighbourState, state_key
+from ..wire import KIND_HELD, KIND_VEHICLE, STATE_STRUCT, NeighbourState, encode_state, state_key
 from .bus import Bus
 from .config import ServiceConfig
 from .controller import Controller, TickResult
-from .ingest import gate_vector, offer_batch
+from .ingest import gate_vector, offer_keyed
 from .link import Link, PositionSample
 from .neighbours import NeighbourTable, Snapshot, StaleRule
 from .records import RunRecord
@@ -30,7 +30,6 @@ from .streamer import Streamer
 
 log = logging.getLogger(__name__)
 
-_get_ident = threading.get_ident
 LATENCY_WINDOW = 5000  # loop latencies kept for the status percentiles
 HELD_SPEED_MPS = 0.5  # handed to the hold mode and slower than this: published as held
 
@@ -69,10 +68,17 @@ class TickLoop:
             cfg.neighbour_gates(),
         )
         self._gate_vector = gate_vector(self.table)
+        # our own state's key and id bytes, checked once (wire.state_key, NeighbourState.encode);
+        # an id they refuse is refused at each publish as before (counted publish_error)
+        try:
+            self._state_key: str | None = state_key(cfg.fleet.name, vehicle_id)
+            self._raw_id = NeighbourState(vehicle_id, KIND_VEHICLE, 0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                                          0.0).encode()[STATE_STRUCT.size :]  # fmt: skip
+        except (GuidanceError, ValueError):
+            self._state_key, self._raw_id = None, b""
         self._tick_period_s = 1.0 / cfg.position_hz
         self._first_tick_s: float | None = None
-        self._batch: list[tuple[str, bytes]] = []
-        self._batch_thread: int | None = None
+        self._ingest_lock = threading.Lock()  # the tick's drain, the main thread's idle one
         self.controller: Controller | None = None
         self.first_sample: PositionSample | None = None  # before the controller exists
         self.brake_requested = False
@@ -94,11 +100,16 @@ class TickLoop:
 
     def on_state(self, key: str, payload: bytes) -> None:
         """A neighbour's state from the bus: stored, latest wins (neighbours.py); its payload
-        id must be its key's (``fts/F/state/<id>``). Drained by the tick: batched (ingest.py)."""
-        if self._batch_thread == _get_ident():
-            self._batch.append((key, payload))  # (the key's id: ingest.offer_batch)
-        else:
+        id must be its key's (``fts/F/state/<id>``)."""
+        with self._ingest_lock:
             self.table.offer(payload, self.wall(), key.rpartition("/")[2])
+
+    def on_states(self, keys: list[str], payloads: list[bytes]) -> None:
+        """The neighbour states waiting on the bus (``Bus.subscribe_polled``), in order: into
+        the table as one batch (``offer``'s semantics, compiled: ingest.py). Received-at is
+        one time for the batch, taken after the drain (no state is stamped after it)."""
+        with self._ingest_lock:
+            offer_keyed(self.table, keys, payloads, self.wall(), self._gate_vector)
 
     def _count_tick(self, now_s: float) -> None:
         """``ticks`` (samples that produced a setpoint) and ``missed_ticks``: the control
@@ -113,18 +124,6 @@ class TickLoop:
         expected = int((now_s - self._first_tick_s) / self._tick_period_s) + 1
         if expected - c["ticks"] > c["missed_ticks"]:
             c["missed_ticks"] = expected - c["ticks"]
-
-    def _drain_bus(self, bus: Bus) -> None:
-        """The states waiting since the last tick, into the table as one batch (``offer``'s
-        semantics, compiled: ingest.py)."""
-        self._batch_thread = _get_ident()
-        try:
-            bus.poll()
-        finally:
-            self._batch_thread = None
-        items, self._batch = self._batch, []
-        if items:
-            offer_batch(self.table, items, self.wall(), self._gate_vector)
 
     def _neighbours_at(self, r_hat: tuple[float, float]) -> tuple[Neighbours, bool]:
         snap = self.table.snapshot(r_hat, self.wall())
@@ -153,7 +152,7 @@ class TickLoop:
             return
         t_tick = time.monotonic()
         if self.bus is not None:
-            self._drain_bus(self.bus)  # neighbour states waiting since the last tick (bus.py)
+            self.bus.poll()  # neighbour states waiting since the last tick: on_states
         self._geofence(ctl, s)
         res = ctl.tick(s, self._neighbours_at, active, self.brake_requested)
         if ctl.unreliable and "position_unreliable" not in self.flags:
@@ -260,11 +259,14 @@ class TickLoop:
             self.held_published += 1
         else:
             self.held_published = 0
-        st = NeighbourState(
-            self.id, kind, self._seq, self.wall(), r.y_m[0], r.y_m[1], r.down_m, vn, ve
-        )  # fmt: skip
         try:
-            self.bus.publish(state_key(self.cfg.fleet.name, self.id), st.encode())
+            key = self._state_key
+            if key is None:  # raises WireError naming the key or the id
+                key = state_key(self.cfg.fleet.name, self.id)
+                NeighbourState(self.id, kind, self._seq, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).encode()
+            payload = encode_state(self._raw_id, kind, self._seq, self.wall(), r.y_m[0], r.y_m[1],
+                                   r.down_m, vn, ve)  # fmt: skip
+            self.bus.publish(key, payload)
         except (GuidanceError, ValueError) as exc:
             self.counters["publish_error"] += 1
             log.warning("state not published: %s", exc)
