@@ -30,6 +30,7 @@ from guidance.service.controller import (
     FLAG_APPROACH,
     FLAG_INACTIVE,
     FLAG_RAMP,
+    FLAG_TERMINAL,
     Controller,
     Shaping,
     TickResult,
@@ -137,16 +138,21 @@ class VelocityLoop:
     acc: np.ndarray = field(default_factory=lambda: np.zeros(2))
     cmd: np.ndarray = field(default_factory=lambda: np.zeros(2))
     vel: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    # the estimator's velocity error: the loop controls, and the sample reports, vel + bias
+    # (PX4 SIH: its EKF velocity wanders 0.1-0.3 m/s off the truth while it hovers)
+    bias: np.ndarray = field(default_factory=lambda: np.zeros(2))
     t_ms: int = 1000
 
     def sample(self) -> PositionSample:
+        v = self.vel + self.bias
         return PositionSample(self.t_ms, float(self.pos[0]), float(self.pos[1]), -10.0, 0.0,
-                              float(self.vel[0]), float(self.vel[1]), 0.0)  # fmt: skip
+                              float(v[0]), float(v[1]), 0.0)  # fmt: skip
 
     def step(self, r: TickResult, follow: bool = True) -> None:
         sp = r.setpoint
         a_ff = np.zeros(2) if sp.type_mask == TYPE_MASK_VEL_ONLY else np.array(sp.acc_ned_mps2[:2])
-        a = a_ff + self.gain_per_s * (np.array(sp.vel_ned_mps[:2]) - self.vel) if follow else 0
+        v_est: np.ndarray = self.vel + self.bias
+        a = a_ff + self.gain_per_s * (np.array(sp.vel_ned_mps[:2]) - v_est) if follow else 0
         n = float(np.hypot(*a)) if follow else 0.0
         if follow and n > self.accel_mps2:
             a = a * self.accel_mps2 / n
@@ -236,6 +242,67 @@ def test_no_hunting_at_the_goal_on_a_jerk_limited_loop() -> None:
                 tail.append(float(np.hypot(*plant.vel)))
         speeds[name] = max(tail)
     assert speeds["full"] > 0.3 and speeds["ardupilot"] < 0.05, speeds
+
+
+def test_terminal_zone_removes_the_offset_of_a_biased_velocity_loop_without_steps() -> None:
+    """A6 (PX4's setting): within terminal_m of the goal the velocity setpoint is a linear
+    reference toward the goal from the measured position (with integral action near it), so
+    a loop that controls a biased velocity estimate still ends on the goal; without the
+    integral it stops bias / gain short, and with eq. (27) at the goal as before (terminal
+    off) the arrival is the A2-A4 one. Entering and leaving the zone the setpoint moves by
+    <= accel_max x dt and its acceleration by <= jerk x dt."""
+    lim, opt = limits_from_params("px4", PX4_DEFAULTS), AirframeOptions()
+    law = limit_law(SITL_LAW, lim, opt)
+    base = shaping(law, lim, opt, SITL_LAW)
+    assert base.terminal_m == 2.0 and base.terminal_int_per_s2 > 0.0
+    assert shaping(law, limits_from_params("ardupilot", AP_DEFAULTS), opt, SITL_LAW).terminal_m == 0
+    goal, bias = (40.0, 0.0), np.array([-0.25, 0.1])
+    out: dict[str, dict[str, float]] = {}
+    for name, sh in (("a6", base), ("no_int", replace(base, terminal_int_per_s2=0.0))):
+        plant = VelocityLoop(5.0, bias=bias.copy())
+        c = controller(law, sh, goal)
+        prev: TickResult | None = None
+        dv = da = 0.0
+        term = 0
+        for _ in range(2000):
+            r = c.tick(plant.sample(), no_neighbours, active=True)
+            assert r is not None
+            term += bool(r.flags & FLAG_TERMINAL)
+            if prev is not None:
+                dv = max(dv, math.dist(r.vel_sp_mps, prev.vel_sp_mps) / (law.accel_max * DT))
+                if (r.flags ^ prev.flags) & FLAG_TERMINAL:  # entering: the feed-forward ramps
+                    da = max(da, math.dist(r.acc_sp_mps2, prev.acc_sp_mps2) / (sh.jerk_mps3 * DT))
+            prev = r
+            plant.step(r)
+        out[name] = {"final_m": float(np.hypot(*(plant.pos - goal))), "dv": dv, "da": da,
+                     "terminal_ticks": term}  # fmt: skip
+    a6, no_int = out["a6"], out["no_int"]
+    assert a6["terminal_ticks"] > 1000 and a6["final_m"] < 0.05, out
+    assert no_int["final_m"] > 0.2, out  # |bias| / gain = 0.27 m
+    # no step: the velocity setpoint within accel_max x dt per tick all along (5 % rounding),
+    # the acceleration feed-forward within jerk x dt at the zone's edge
+    assert a6["dv"] <= 1.05 and 0.0 < a6["da"] <= 1.05, out
+
+
+def test_terminal_zone_yields_to_the_law_when_a_neighbour_is_in_range() -> None:
+    """A6 acts only with nothing in range (the law's collision avoidance decides otherwise)."""
+    lim, opt = limits_from_params("px4", PX4_DEFAULTS), AirframeOptions()
+    law = limit_law(SITL_LAW, lim, opt)
+    c = controller(law, shaping(law, lim, opt, SITL_LAW), (1.0, 0.0))
+    near = Neighbours(np.array([[[1.0, 15.0]]]), np.zeros((1, 1, 2)), np.ones((1, 1), dtype=bool))
+    plant = VelocityLoop(5.0)
+    for k in range(200):
+        r = c.tick(plant.sample(), lambda _r: (near, False), active=True)
+        assert r is not None and r.n_neighbours == 1
+        assert not r.flags & FLAG_TERMINAL, (k, r.flags)
+        plant.step(r)
+    flags = 0
+    for _ in range(500):  # alone again: back to the goal, and the zone takes over
+        r = c.tick(plant.sample(), no_neighbours, active=True)
+        assert r is not None
+        flags |= r.flags
+        plant.step(r)
+    assert flags & FLAG_TERMINAL
 
 
 def test_approach_goal_caps_the_nominal_speed_at_the_braking_profile() -> None:

@@ -51,6 +51,12 @@ PARAM_RETRY_S = 0.5  # PARAM_REQUEST_READ re-sent this often for the ones not an
 # +-accel_max, ~1.2 s period); half the gain and only the innovation beyond 0.4 m/s do not.
 VELOCITY_LOOP = {"px4": (10.0, 0.0), "ardupilot": (5.0, 0.4)}
 DEFAULT_LOOP = (10.0, 0.0)
+# A6 per autopilot: the terminal zone radius [m] in which the autopilot's own velocity loop
+# tracks a linear reference toward the goal (velocity only). PX4 SIH: eq. (27)'s finite-time
+# tracking on the measured velocity (A3) against OFFBOARD's velocity PID settles into a limit
+# cycle at the goal (the vehicle circled 0.3-0.6 m from it at 0.4-0.5 m/s, +-3 m/s^2, ~1.2 s
+# period, for as long as it hovered); ArduCopter arrives within 0.2 m without it (off).
+TERMINAL_M = {"px4": 2.0}
 
 PX4_PARAMS = (
     "MPC_XY_VEL_MAX",
@@ -79,6 +85,9 @@ class AirframeOptions:
     velocity_bound_mps: float = 1.5  # |u_hat - (v_measured - w_av)| bound; 0: off (A3)
     position_bound_fraction: float = 0.5  # |y - r_hat| bound as a share of delta_e; 0: off (A4)
     jerk_mps3: float = 0.0  # engage ramp (A5); 0: the autopilot's, else accel_max / 0.5 s
+    terminal_m: float = -1.0  # A6 terminal zone radius [m]; 0: off; < 0: TERMINAL_M
+    terminal_gain_per_s: float = 1.0  # A6: reference speed = gain x distance to the goal
+    terminal_int_per_s2: float = 0.5  # A6: integral gain in the zone's inner half; 0: off
 
 
 @dataclass(frozen=True)
@@ -206,6 +215,9 @@ def shaping(
         position_bound_m=opt.position_bound_fraction * law.delta_e,
         jerk_mps3=jerk,
         use_velocity=opt.measured_velocity,
+        terminal_m=TERMINAL_M.get(lim.autopilot, 0.0) if opt.terminal_m < 0.0 else opt.terminal_m,
+        terminal_gain_per_s=opt.terminal_gain_per_s,
+        terminal_int_per_s2=opt.terminal_int_per_s2,
     )
 
 
@@ -218,5 +230,6 @@ def describe(before: LawParams, after: LawParams, lim: AirframeLimits, sh: Shapi
         f"{before.accel_max:g} -> {after.accel_max:g} m/s^2; arrival braking "
         f"{sh.approach_mps2:g} m/s^2, engage jerk {sh.jerk_mps3:g} m/s^3, velocity gain "
         f"{sh.velocity_gain_per_s:g} /s beyond {sh.velocity_deadband_mps:g} m/s, bound {sh.velocity_bound_mps:g} m/s, position bound "
-        f"{sh.position_bound_m:g} m"
+        f"{sh.position_bound_m:g} m, terminal zone {sh.terminal_m:g} m at "
+        f"{sh.terminal_gain_per_s:g} /s"
     )

@@ -66,7 +66,10 @@ FLAG_APPROACH = 1 << 19  # A2: the arrival braking profile lowered the nominal s
 FLAG_VEL_BOUND = 1 << 20  # A3: u_hat pulled to within velocity_bound_mps of the measured
 FLAG_POS_BOUND = 1 << 21  # A4: r_hat pulled to within position_bound_m of y
 FLAG_RAMP = 1 << 22  # A5: the acceleration setpoint is ramping in after engage
+FLAG_TERMINAL = 1 << 23  # A6: terminal zone, the autopilot's velocity loop tracks toward the goal
 _NO_RAMP = FLAG_BRAKE | FLAG_SAFETY_BRAKE | FLAG_SAFETY_PROJECT | FLAG_SAFETY_INFEASIBLE
+TERMINAL_INT_SHARE = 0.25  # A6: the integral's share of the reference at the zone's edge
+TERMINAL_INT_SPEED_MPS = 0.3  # A6: the integral acts only when the measured speed is below
 ACCEL_TAU_S = 0.2  # low-pass of the measured acceleration (differenced measured velocity)
 
 _BRAKE_NEIGHBOURS = Neighbours(
@@ -122,6 +125,9 @@ class Shaping:
     position_bound_m: float = 0.0  # A4: |y - r_hat| bound [m]; 0: off
     jerk_mps3: float = 0.0  # A5: acceleration setpoint ramp at engage [m/s^3]; 0: no ramp
     use_velocity: bool = False  # A3/A5: use the measured velocity, when the samples carry it
+    terminal_m: float = 0.0  # A6: terminal zone radius about the goal [m] (measured y); 0: off
+    terminal_gain_per_s: float = 1.0  # A6: velocity reference = gain x (goal - y), capped
+    terminal_int_per_s2: float = 0.0  # A6: + this x the integral of (goal - y) near the goal
 
 
 def _clip(x: float, y: float, limit: float) -> tuple[float, float, bool]:
@@ -177,6 +183,9 @@ class Controller:
         self._a_meas = (0.0, 0.0)  # low-passed measured acceleration [m/s^2]
         self._a_prev = (0.0, 0.0)  # acceleration commanded at the previous tick
         self._ramping = True  # A5: ramp the acceleration in at the next engage
+        self._v_sp_prev: tuple[float, float] | None = None  # last horizontal velocity sent
+        self._terminal = False  # A6: in the terminal zone
+        self._term_int = (0.0, 0.0)  # A6: integral of (goal - y) in the inner half [m s]
         self.liveness = Liveness(law, 1)  # D21
         self.guarantee = GuaranteeMonitor(law.params)
 
@@ -349,6 +358,59 @@ class Controller:
             return a, 0
         return np.array([[px + dx, py + dy]]), FLAG_RAMP
 
+    def _terminal_velocity(
+        self,
+        y: F64,
+        v_m: tuple[float, float] | None,
+        escaping: bool,
+        flags: int,
+        in_range: int,
+        dt: float,
+    ) -> tuple[float, float] | None:
+        """A6: in the terminal zone (the measured position within ``terminal_m`` of the real
+        goal; left beyond 1.5 x that) with nothing in range, no brake and no safety-filter
+        action, the velocity setpoint (velocity only) is the linear reference
+        min(gain x D, sqrt(2 a_b D)) toward the goal from y, moved from the previous setpoint
+        by <= accel_max x dt; None: the law's setpoint stands."""
+        sh = self.shaping
+        if (
+            sh.terminal_m <= 0.0
+            or self._v_sp_prev is None
+            or dt <= 0.0
+            or in_range > 0
+            or (flags & (_NO_RAMP | FLAG_SERVICE_BRAKE))
+            or escaping
+        ):
+            self._terminal, self._term_int = False, (0.0, 0.0)
+            return None
+        dx, dy = self.goal_m[0] - y[0, 0], self.goal_m[1] - y[0, 1]
+        dist = math.hypot(dx, dy)
+        if dist > (1.5 if self._terminal else 1.0) * sh.terminal_m or not math.isfinite(dist):
+            self._terminal, self._term_int = False, (0.0, 0.0)
+            return None
+        self._terminal = True
+        speed = sh.terminal_gain_per_s * dist
+        if sh.approach_mps2 > 0.0:
+            speed = min(speed, math.sqrt(2.0 * sh.approach_mps2 * dist))
+        f = speed / dist if dist > 0.0 else 0.0
+        rx, ry = f * dx, f * dy
+        if sh.terminal_int_per_s2 > 0.0:
+            # integral action only near the goal and nearly still (no wind-up on the way in,
+            # which overshot), its share of the reference <= INT_SHARE x gain x terminal_m: it
+            # removes the steady offset a biased velocity estimate leaves (PX4 SIH: its EKF
+            # velocity wanders 0.1-0.3 m/s off the truth)
+            ix, iy = self._term_int
+            slow = v_m is not None and math.hypot(*v_m) <= TERMINAL_INT_SPEED_MPS
+            if dist <= 0.25 * sh.terminal_m and slow:
+                ix, iy = ix + dx * dt, iy + dy * dt
+            cap = TERMINAL_INT_SHARE * sh.terminal_gain_per_s * sh.terminal_m
+            ix, iy, _ = _clip(ix, iy, cap / sh.terminal_int_per_s2)
+            self._term_int = (ix, iy)
+            rx, ry = rx + sh.terminal_int_per_s2 * ix, ry + sh.terminal_int_per_s2 * iy
+        px, py = self._v_sp_prev
+        sx, sy, _ = _clip(rx - px, ry - py, self.law.params.accel_max * dt)
+        return px + sx, py + sy
+
     def tick(
         self,
         s: PositionSample,
@@ -392,7 +454,8 @@ class Controller:
         live = active and not brake and dt > 0.0
         goal = self.liveness.goal_for(live, ob.r_hat_m, goal_true, neighbours,
                                       s.time_boot_ms / 1e3, dt)  # fmt: skip
-        if np.array_equal(goal, goal_true):
+        escaping = not np.array_equal(goal, goal_true)
+        if not escaping:
             goal, f_app = self._approach_goal(ob.r_hat_m[0])  # A2
             flags |= f_app
         # else: a D21 escape, a rotated goal at the same distance (far from the goal, where the
@@ -404,17 +467,35 @@ class Controller:
         if brake:
             flags |= FLAG_SERVICE_BRAKE
         a = out.accel_mps2
+        v_term = None
         if not active:
             a = np.zeros((1, 2))
             flags |= FLAG_INACTIVE
             self._ramping = True
             self._a_prev = self._a_meas
+            self._terminal = False
         else:
-            a, f_ramp = self._ramp(a, flags, dt)
-            flags |= f_ramp
+            v_term = self._terminal_velocity(y, v_m, escaping, flags, int(out.in_range[0]), dt)
+            if v_term is not None:
+                # A6: the reference's own acceleration as the feed-forward, reached from the
+                # previous one at jerk_mps3 (no step entering the zone); u_hat is the reference
+                # (the law's velocity setpoint leaving the zone continues from it)
+                assert self._v_sp_prev is not None
+                a_ref = np.array([[(v_term[0] - self._v_sp_prev[0]) / dt,
+                                   (v_term[1] - self._v_sp_prev[1]) / dt]])  # fmt: skip
+                self._ramping = True
+                a, _ = self._ramp(a_ref, flags, dt)
+                self._ramping = True  # leaving the zone, the law's acceleration ramps in (A5)
+                flags |= FLAG_TERMINAL
+                ob = ObserverState(ob.r_hat_m, np.array([[v_term[0] - w[0], v_term[1] - w[1]]]),
+                                   ob.e_m, ob.a_mps2)  # fmt: skip
+            else:
+                a, f_ramp = self._ramp(a, flags, dt)
+                flags |= f_ramp
             self._a_prev = (float(a[0, 0]), float(a[0, 1]))
         self.observer = ob.with_command(a)
         v_sp, a_sp = setpoint_from_state(ob.u_hat_mps, a, w)
+        self._v_sp_prev = (float(v_sp[0, 0]), float(v_sp[0, 1])) if active else None
         vz = self.vertical_mps(s.down_m)
         if active:
             sp = LocalSetpoint(
