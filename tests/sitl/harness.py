@@ -26,6 +26,7 @@ import math
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -56,6 +57,25 @@ PX4_RTL = (4 << 16) | (5 << 24)
 AP_GUIDED, AP_BRAKE = 4, 17
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 LOCK_DIR = Path(tempfile.gettempdir()) / "fts-sitl-locks"
+# Parameters the harness sets on each SITL at boot over its truth link (PARAM_SET, re-sent
+# until the autopilot echoes the value; docs/sitl.md "Parameters the SITL gets"). Read from
+# the environment as NAME=VALUE,... in FTS_SITL_PX4_PARAMS to try others.
+PX4_SITL_PARAMS: dict[str, float] = {}
+PARAM_INT = 6  # MAV_PARAM_TYPE_INT32: PX4 sends and takes it bytewise in the float
+
+
+def sitl_params(kind: str) -> dict[str, float]:
+    """The parameters set on a ``kind`` SITL at boot (PX4_SITL_PARAMS, or the env override)."""
+    if kind != "px4":
+        return {}
+    text = os.environ.get("FTS_SITL_PX4_PARAMS")
+    if text is None:
+        return dict(PX4_SITL_PARAMS)
+    out = {}
+    for item in filter(None, (x.strip() for x in text.split(","))):
+        name, _, value = item.partition("=")
+        out[name.strip()] = float(value)
+    return out
 
 
 def sitl_script(kind: str) -> Path | None:
@@ -129,6 +149,13 @@ class Sample:
     est_yaw_rad: float = math.nan  # the autopilot's latest ATTITUDE.yaw (its own estimate)
 
 
+def _param(value: float) -> tuple[float, int]:
+    """(param_value, param_type) for PARAM_SET: an integral value as INT32, bytewise."""
+    if float(value).is_integer():
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0], PARAM_INT
+    return float(value), 9  # MAV_PARAM_TYPE_REAL32
+
+
 class Truth(threading.Thread):
     """Reads the autopilot's ground truth and heartbeat on its own link (second to the
     service's), until ``stop``."""
@@ -143,6 +170,8 @@ class Truth(threading.Thread):
         self.halt = threading.Event()
         self.error: str | None = None
         self.est_yaw_rad = math.nan
+        self.params_pending = sitl_params(kind)  # PARAM_SET until echoed
+        self.params_set: dict[str, float] = {}
 
     @property
     def url(self) -> str:
@@ -173,7 +202,7 @@ class Truth(threading.Thread):
         except Exception as exc:  # reported through .error
             self.error = f"{self.url}: {exc}"
             return
-        last_req = -math.inf
+        last_req = last_param = -math.inf
         try:
             while not self.halt.is_set():
                 now = time.monotonic()
@@ -188,6 +217,10 @@ class Truth(threading.Thread):
                         conn.mav.command_long_send(self.sysid, 1, 511, 0, 164, 50000, 0, 0, 0, 0, 0)
                     conn.mav.command_long_send(self.sysid, 1, 511, 0, 30, 40000, 0, 0, 0, 0, 0)
                     last_req = now
+                if self.params_pending and now - last_param > 1.0 and self.samples:
+                    for name, value in list(self.params_pending.items()):
+                        conn.mav.param_set_send(self.sysid, 1, name.encode(), *_param(value))
+                    last_param = now
                 try:
                     m = conn.recv_match(blocking=True, timeout=0.2)
                 except OSError:  # the SITL went away (its teardown) or reset the link
@@ -211,6 +244,14 @@ class Truth(threading.Thread):
             s = Sample(wall, m.lat * 1e-7, m.lng * 1e-7, math.nan, float(m.yaw))
         elif t == "ATTITUDE":
             self.est_yaw_rad = float(m.yaw)
+            return
+        elif t == "PARAM_VALUE":
+            name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+            name = name.strip("\x00")
+            want = self.params_pending.get(name)
+            if want is not None and _param(want)[0] == m.param_value:
+                with self.lock:
+                    self.params_set[name] = self.params_pending.pop(name)
             return
         elif t == "HEARTBEAT":
             armed = bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)

@@ -36,7 +36,9 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Run]:
     tmp: Path = tmp_path_factory.mktemp("sitl-px4")
     with fleet_run(tmp, "sitl-px4", crossing_vehicles(["px4"] * 3, "p")) as r:
         if "crossing" in r.legs:
-            write_figures("px4_crossing", figures(r, r.legs["crossing"]))
+            fig = figures(r, r.legs["crossing"])
+            fig["params_set"] = {vid: v.t.params_set for vid, v in r.fleet.vehicles.items()}
+            write_figures("px4_crossing", fig)
         yield r
 
 
@@ -54,14 +56,16 @@ def test_px4_crossing_arrivals_within_Delta_e(run: Run) -> None:
     assert max(errs.values()) <= LAW["Delta_e"], errs
 
 
-# Not strict: after A1-A3 (docs/decisions.md) PX4 SIH arrivals overshoot 0-0.7 m (one in ~20 up
-# to 1.2 m), from 1.5-2.3 m; all within 0.5 m in 1 run of 3. What is left: eq. (27)
-# chatters at the goal around the firmware's velocity loop (+-0.1-0.3 m, ~1.2 s period).
-@pytest.mark.xfail(strict=False, reason="issue 13: PX4 overshoot 0-0.7 m after A1-A3 (was "
-                   "1.5-2.3 m); the law chatters at the goal around PX4's velocity loop")  # fmt: skip
+# Not strict: by SIH truth PX4 overshoots 0-1.3 m after A1-A6 (13 of 45 arrivals > 0.5 m in 5
+# runs; A1-A5: 9 of 27 in 3 runs; 1.5-2.3 m before A1-A3). A6 removed the limit cycle at the
+# goal; what is left is PX4's own after braking: its EKF 0.45-0.6 m off the truth and the
+# vehicle flying away from the goal for 1-3 s against the velocity setpoint (docs/sitl.md 3).
+@pytest.mark.xfail(strict=False, reason="issue 13: PX4 SIH overshoot by truth 0-1.3 m after "
+                   "A1-A6 (about 1 arrival in 3 > 0.5 m): after braking its EKF is 0.45-0.6 m "
+                   "off the truth and it flies 1-3 s away from the goal against the setpoint")  # fmt: skip
 def test_px4_crossing_no_overshoot(run: Run) -> None:
-    """docs/decisions.md A1-A3: the airframe's limits (MPC_*), the arrival braking profile and
-    the measured velocity in the observer (1.5-2.3 m before them)."""
+    """docs/decisions.md A1-A3, A6: the airframe's limits (MPC_*), the arrival braking profile,
+    the measured velocity in the observer and the terminal zone (1.5-2.3 m before them)."""
     o = overshoots(run.leg("crossing"))
     assert max(o.values()) <= 0.5, o
 
