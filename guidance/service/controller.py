@@ -6,7 +6,7 @@ sample bookkeeping (dt from the samples' own ``time_boot_ms``, duplicates, gaps)
 change (fleet = local + origin offset; velocities and accelerations are the same vectors in both
 flat-earth frames), the altitude hold and the brake. No I/O, threads or clocks.
 
-Real velocity loops (issue 13; docs/decisions.md A1-A5): ``Shaping`` holds the service-side
+Real velocity loops (issue 13; docs/decisions.md A1-A6): ``Shaping`` holds the service-side
 measures; all default off, so a ``Controller`` without one is the paper's observer and law.
 With LOCAL_POSITION_NED's measured velocity v_m (``PositionSample.vn_mps``, ``ve_mps``):
 
@@ -22,7 +22,11 @@ With LOCAL_POSITION_NED's measured velocity v_m (``PositionSample.vn_mps``, ``ve
   setpoint is v_m (velocity only), so the mode switch finds the vehicle's own velocity; the
   observer (re)starts with u_hat(0) = u_m (Thm 4 starts from 0); on engage the acceleration
   setpoint ramps from the measured acceleration to the law's at ``jerk_mps3`` (released once
-  it meets it, or at once when a brake or the safety filter acts).
+  it meets it, or at once when a brake or the safety filter acts);
+- A6 terminal zone: within ``terminal_m`` of the goal (measured position), nothing in range, no
+  brake or safety-filter action, the velocity setpoint is min(gain D, sqrt(2 a_b D)) toward the
+  goal from y (+ an integral term near it), reached at <= accel_max x dt, its feed-forward the
+  reference's own (ramped in at ``jerk_mps3``), u_hat set to it (the law continues from it).
 
 Brake: the law's own D8 brake (u_hat_id = -w_av, eq. 27 tracking it), reached by handing it one
 non-finite neighbour slot, so the velocity setpoint u_hat + w_av ramps down within accel_max and
@@ -113,7 +117,7 @@ class PositionGate:
 
 @dataclass(frozen=True)
 class Shaping:
-    """The service-side measures for a real velocity loop (A2-A5); each 0 / inf is off.
+    """The service-side measures for a real velocity loop (A2-A6); each 0 / inf is off.
     ``guidance.service.airframe.shaping`` builds them from the autopilot's parameters."""
 
     approach_mps2: float = 0.0  # A2: arrival braking budget [m/s^2]; 0: off
