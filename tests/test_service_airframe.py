@@ -248,9 +248,9 @@ def test_terminal_zone_removes_the_offset_of_a_biased_velocity_loop_without_step
     """A6 (PX4's setting): within terminal_m of the goal the velocity setpoint is a linear
     reference toward the goal from the measured position (with integral action near it), so
     a loop that controls a biased velocity estimate still ends on the goal; without the
-    integral it stops bias / gain short, and with eq. (27) at the goal as before (terminal
-    off) the arrival is the A2-A4 one. Entering and leaving the zone the setpoint moves by
-    <= accel_max x dt and its acceleration by <= jerk x dt."""
+    integral it stops bias / gain short; a plant that only integrates the feed-forward (the
+    paper's) arrives too. The velocity setpoint moves by <= accel_max x dt per tick and, at
+    the zone's edge, its acceleration by <= jerk x dt."""
     lim, opt = limits_from_params("px4", PX4_DEFAULTS), AirframeOptions()
     law = limit_law(SITL_LAW, lim, opt)
     base = shaping(law, lim, opt, SITL_LAW)
@@ -276,6 +276,14 @@ def test_terminal_zone_removes_the_offset_of_a_biased_velocity_loop_without_step
             plant.step(r)
         out[name] = {"final_m": float(np.hypot(*(plant.pos - goal))), "dv": dv, "da": da,
                      "terminal_ticks": term}  # fmt: skip
+    # the paper's plant (eq. 1: the feed-forward integrated, no velocity loop; fts-sim "paper")
+    paper = VelocityLoop(5.0, gain_per_s=0.0)
+    c = controller(law, base, goal)
+    for _ in range(2000):
+        r = c.tick(paper.sample(), no_neighbours, active=True)
+        assert r is not None
+        paper.step(r)
+    assert float(np.hypot(*(paper.pos - goal))) < 0.05, paper.pos
     a6, no_int = out["a6"], out["no_int"]
     assert a6["terminal_ticks"] > 1000 and a6["final_m"] < 0.05, out
     assert no_int["final_m"] > 0.2, out  # |bias| / gain = 0.27 m

@@ -26,7 +26,8 @@ With LOCAL_POSITION_NED's measured velocity v_m (``PositionSample.vn_mps``, ``ve
 - A6 terminal zone: within ``terminal_m`` of the goal (measured position), nothing in range, no
   brake or safety-filter action, the velocity setpoint is min(gain D, sqrt(2 a_b D)) toward the
   goal from y (+ an integral term near it), reached at <= accel_max x dt, its feed-forward the
-  reference's own (ramped in at ``jerk_mps3``), u_hat set to it (the law continues from it).
+  reference's own plus (v_ref - v_m) / TERMINAL_TAU_S (ramped in at ``jerk_mps3``), u_hat set
+  to it (the law continues from it).
 
 Brake: the law's own D8 brake (u_hat_id = -w_av, eq. 27 tracking it), reached by handing it one
 non-finite neighbour slot, so the velocity setpoint u_hat + w_av ramps down within accel_max and
@@ -74,6 +75,7 @@ FLAG_TERMINAL = 1 << 23  # A6: terminal zone, the autopilot's velocity loop trac
 _NO_RAMP = FLAG_BRAKE | FLAG_SAFETY_BRAKE | FLAG_SAFETY_PROJECT | FLAG_SAFETY_INFEASIBLE
 TERMINAL_INT_SHARE = 0.25  # A6: the integral's share of the reference at the zone's edge
 TERMINAL_INT_SPEED_MPS = 0.3  # A6: the integral acts only when the measured speed is below
+TERMINAL_TAU_S = 0.5  # A6: the feed-forward's velocity-tracking time constant [s]
 ACCEL_TAU_S = 0.2  # low-pass of the measured acceleration (differenced measured velocity)
 
 _BRAKE_NEIGHBOURS = Neighbours(
@@ -485,8 +487,13 @@ class Controller:
                 # previous one at jerk_mps3 (no step entering the zone); u_hat is the reference
                 # (the law's velocity setpoint leaving the zone continues from it)
                 assert self._v_sp_prev is not None
-                a_ref = np.array([[(v_term[0] - self._v_sp_prev[0]) / dt,
-                                   (v_term[1] - self._v_sp_prev[1]) / dt]])  # fmt: skip
+                # + a linear velocity-tracking term on the measured velocity: a plant that
+                # integrates the feed-forward (the paper's, eq. 1) follows the reference too
+                vx, vy = v_m if v_m is not None else self._v_sp_prev
+                ax = (v_term[0] - self._v_sp_prev[0]) / dt + (v_term[0] - vx) / TERMINAL_TAU_S
+                ay = (v_term[1] - self._v_sp_prev[1]) / dt + (v_term[1] - vy) / TERMINAL_TAU_S
+                ax, ay, _ = _clip(ax, ay, self.law.params.accel_max)
+                a_ref = np.array([[ax, ay]])
                 self._ramping = True
                 a, _ = self._ramp(a_ref, flags, dt)
                 self._ramping = True  # leaving the zone, the law's acceleration ramps in (A5)
