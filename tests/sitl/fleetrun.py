@@ -41,8 +41,8 @@ from .harness import (
 
 # PX4 arrivals judged by the SIH truth (test_px4.py, test_mixed.py; docs/sitl.md defect 5)
 ARRIVAL_REASON = (
-    "issue 13: PX4 arrivals by SIH truth end 0.07-0.94 m from the goal after A1-A6 (1 of 45 outside "
-    "Delta_e = 0.88 m in 5 runs; A1-A5: 0.06-0.92 m, 1 of 27): the legs end when LOCAL_POSITION_NED "
+    "issue 13: PX4 arrivals by SIH truth end 0.07-1.3 m from the goal after A1-A6 (2 of 63 outside "
+    "Delta_e = 0.88 m in 7 runs; A1-A5: 0.06-0.92 m, 1 of 27): the legs end when LOCAL_POSITION_NED "
     "is within Delta_e and the truth still, and PX4's EKF is 0.02-0.45 m off the truth there "
     "(0.45-0.6 m right after braking), which the service cannot see; intermittent, so not strict"
 )
@@ -292,8 +292,8 @@ def check_rejoin(rj: dict[str, Any]) -> None:
 PX4_HEADING_REASON = (
     "issue 13: PX4 SIH holds the commanded heading by its own estimate (ATTITUDE) within ~2.5 deg "
     "except transients of 6-14 deg for < 1 s at the law's acceleration steps (yaw is "
-    "deprioritised while the tilt saturates): control part 0.9-9.3 deg in 8 runs; its EKF yaw is "
-    "4.5-22 deg off the truth in the crossing, an error born in AUTO.TAKEOFF's climb that no "
+    "deprioritised while the tilt saturates): control part 0.9-9.3 deg in 12 runs; its EKF yaw is "
+    "4.1-22 deg off the truth in the crossing, an error born in AUTO.TAKEOFF's climb that no "
     "parameter tried removed (EKF2_MAG_TYPE=1, CAL_MAG1_PRIO=0; docs/sitl.md 2); intermittent"
 )
 

@@ -56,7 +56,7 @@ def test_px4_crossing_arrivals_within_Delta_e(run: Run) -> None:
     assert max(errs.values()) <= LAW["Delta_e"], errs
 
 
-# Not strict: by SIH truth PX4 overshoots 0-1.3 m after A1-A6 (13 of 45 arrivals > 0.5 m in 5
+# Not strict: by SIH truth PX4 overshoots 0-1.3 m after A1-A6 (19 of 63 arrivals > 0.5 m in 7
 # runs; A1-A5: 9 of 27 in 3 runs; 1.5-2.3 m before A1-A3). A6 removed the limit cycle at the
 # goal; what is left is PX4's own after braking: its EKF 0.45-0.6 m off the truth and the
 # vehicle flying away from the goal for 1-3 s against the velocity setpoint (docs/sitl.md 3).
