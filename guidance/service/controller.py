@@ -6,7 +6,7 @@ sample bookkeeping (dt from the samples' own ``time_boot_ms``, duplicates, gaps)
 change (fleet = local + origin offset; velocities and accelerations are the same vectors in both
 flat-earth frames), the altitude hold and the brake. No I/O, threads or clocks.
 
-Real velocity loops (issue 13; docs/decisions.md A1-A5): ``Shaping`` holds the service-side
+Real velocity loops (issue 13; docs/decisions.md A1-A6): ``Shaping`` holds the service-side
 measures; all default off, so a ``Controller`` without one is the paper's observer and law.
 With LOCAL_POSITION_NED's measured velocity v_m (``PositionSample.vn_mps``, ``ve_mps``):
 
@@ -22,7 +22,12 @@ With LOCAL_POSITION_NED's measured velocity v_m (``PositionSample.vn_mps``, ``ve
   setpoint is v_m (velocity only), so the mode switch finds the vehicle's own velocity; the
   observer (re)starts with u_hat(0) = u_m (Thm 4 starts from 0); on engage the acceleration
   setpoint ramps from the measured acceleration to the law's at ``jerk_mps3`` (released once
-  it meets it, or at once when a brake or the safety filter acts).
+  it meets it, or at once when a brake or the safety filter acts);
+- A6 terminal zone: within ``terminal_m`` of the goal (measured position), nothing in range, no
+  brake or safety-filter action, the velocity setpoint is min(gain D, sqrt(2 a_b D)) toward the
+  goal from y (+ an integral term near it), reached at <= accel_max x dt, its feed-forward the
+  reference's own plus (v_ref - v_m) / TERMINAL_TAU_S (ramped in at ``jerk_mps3``), u_hat set
+  to it (the law continues from it).
 
 Brake: the law's own D8 brake (u_hat_id = -w_av, eq. 27 tracking it), reached by handing it one
 non-finite neighbour slot, so the velocity setpoint u_hat + w_av ramps down within accel_max and
@@ -66,7 +71,11 @@ FLAG_APPROACH = 1 << 19  # A2: the arrival braking profile lowered the nominal s
 FLAG_VEL_BOUND = 1 << 20  # A3: u_hat pulled to within velocity_bound_mps of the measured
 FLAG_POS_BOUND = 1 << 21  # A4: r_hat pulled to within position_bound_m of y
 FLAG_RAMP = 1 << 22  # A5: the acceleration setpoint is ramping in after engage
+FLAG_TERMINAL = 1 << 23  # A6: terminal zone, the autopilot's velocity loop tracks toward the goal
 _NO_RAMP = FLAG_BRAKE | FLAG_SAFETY_BRAKE | FLAG_SAFETY_PROJECT | FLAG_SAFETY_INFEASIBLE
+TERMINAL_INT_SHARE = 0.25  # A6: the integral's share of the reference at the zone's edge
+TERMINAL_INT_SPEED_MPS = 0.3  # A6: the integral acts only when the measured speed is below
+TERMINAL_TAU_S = 0.5  # A6: the feed-forward's velocity-tracking time constant [s]
 ACCEL_TAU_S = 0.2  # low-pass of the measured acceleration (differenced measured velocity)
 
 _BRAKE_NEIGHBOURS = Neighbours(
@@ -110,7 +119,7 @@ class PositionGate:
 
 @dataclass(frozen=True)
 class Shaping:
-    """The service-side measures for a real velocity loop (A2-A5); each 0 / inf is off.
+    """The service-side measures for a real velocity loop (A2-A6); each 0 / inf is off.
     ``guidance.service.airframe.shaping`` builds them from the autopilot's parameters."""
 
     approach_mps2: float = 0.0  # A2: arrival braking budget [m/s^2]; 0: off
@@ -122,6 +131,9 @@ class Shaping:
     position_bound_m: float = 0.0  # A4: |y - r_hat| bound [m]; 0: off
     jerk_mps3: float = 0.0  # A5: acceleration setpoint ramp at engage [m/s^3]; 0: no ramp
     use_velocity: bool = False  # A3/A5: use the measured velocity, when the samples carry it
+    terminal_m: float = 0.0  # A6: terminal zone radius about the goal [m] (measured y); 0: off
+    terminal_gain_per_s: float = 1.0  # A6: velocity reference = gain x (goal - y), capped
+    terminal_int_per_s2: float = 0.0  # A6: + this x the integral of (goal - y) near the goal
 
 
 def _clip(x: float, y: float, limit: float) -> tuple[float, float, bool]:
@@ -178,6 +190,9 @@ class Controller:
         self._a_meas = (0.0, 0.0)  # low-passed measured acceleration [m/s^2]
         self._a_prev = (0.0, 0.0)  # acceleration commanded at the previous tick
         self._ramping = True  # A5: ramp the acceleration in at the next engage
+        self._v_sp_prev: tuple[float, float] | None = None  # last horizontal velocity sent
+        self._terminal = False  # A6: in the terminal zone
+        self._term_int = (0.0, 0.0)  # A6: integral of (goal - y) in the inner half [m s]
         self.liveness = Liveness(law, 1)  # D21
         self.guarantee = GuaranteeMonitor(law.params)
         self._guarantee_text: tuple[object, object, str] = (None, None, self.guarantee.text)
@@ -368,6 +383,59 @@ class Controller:
             self._guarantee_text = (g.at_engage, g.in_flight, text)
         return text
 
+    def _terminal_velocity(
+        self,
+        y: F64,
+        v_m: tuple[float, float] | None,
+        escaping: bool,
+        flags: int,
+        in_range: int,
+        dt: float,
+    ) -> tuple[float, float] | None:
+        """A6: in the terminal zone (the measured position within ``terminal_m`` of the real
+        goal; left beyond 1.5 x that) with nothing in range, no brake and no safety-filter
+        action, the velocity setpoint (velocity only) is the linear reference
+        min(gain x D, sqrt(2 a_b D)) toward the goal from y, moved from the previous setpoint
+        by <= accel_max x dt; None: the law's setpoint stands."""
+        sh = self.shaping
+        if (
+            sh.terminal_m <= 0.0
+            or self._v_sp_prev is None
+            or dt <= 0.0
+            or in_range > 0
+            or (flags & (_NO_RAMP | FLAG_SERVICE_BRAKE))
+            or escaping
+        ):
+            self._terminal, self._term_int = False, (0.0, 0.0)
+            return None
+        dx, dy = self.goal_m[0] - y[0, 0], self.goal_m[1] - y[0, 1]
+        dist = math.hypot(dx, dy)
+        if dist > (1.5 if self._terminal else 1.0) * sh.terminal_m or not math.isfinite(dist):
+            self._terminal, self._term_int = False, (0.0, 0.0)
+            return None
+        self._terminal = True
+        speed = sh.terminal_gain_per_s * dist
+        if sh.approach_mps2 > 0.0:
+            speed = min(speed, math.sqrt(2.0 * sh.approach_mps2 * dist))
+        f = speed / dist if dist > 0.0 else 0.0
+        rx, ry = f * dx, f * dy
+        if sh.terminal_int_per_s2 > 0.0:
+            # integral action only near the goal and nearly still (no wind-up on the way in,
+            # which overshot), its share of the reference <= INT_SHARE x gain x terminal_m: it
+            # removes the steady offset a biased velocity estimate leaves (PX4 SIH: its EKF
+            # velocity wanders 0.1-0.3 m/s off the truth)
+            ix, iy = self._term_int
+            slow = v_m is not None and math.hypot(*v_m) <= TERMINAL_INT_SPEED_MPS
+            if dist <= 0.25 * sh.terminal_m and slow:
+                ix, iy = ix + dx * dt, iy + dy * dt
+            cap = TERMINAL_INT_SHARE * sh.terminal_gain_per_s * sh.terminal_m
+            ix, iy, _ = _clip(ix, iy, cap / sh.terminal_int_per_s2)
+            self._term_int = (ix, iy)
+            rx, ry = rx + sh.terminal_int_per_s2 * ix, ry + sh.terminal_int_per_s2 * iy
+        px, py = self._v_sp_prev
+        sx, sy, _ = _clip(rx - px, ry - py, self.law.params.accel_max * dt)
+        return px + sx, py + sy
+
     def tick(
         self,
         s: PositionSample,
@@ -412,7 +480,8 @@ class Controller:
         live = active and not brake and dt > 0.0
         goal = self.liveness.goal_for(live, ob.r_hat_m, goal_true, neighbours,
                                       s.time_boot_ms / 1e3, dt)  # fmt: skip
-        if goal[0, 0] == goal_true[0, 0] and goal[0, 1] == goal_true[0, 1]:  # (array_equal)
+        escaping = not (goal[0, 0] == goal_true[0, 0] and goal[0, 1] == goal_true[0, 1])
+        if not escaping:  # (array_equal, without its cost)
             goal, f_app = self._approach_goal(ob.r_hat_m[0], goal_true)  # A2
             flags |= f_app
         # else: a D21 escape, a rotated goal at the same distance (far from the goal, where the
@@ -424,17 +493,40 @@ class Controller:
         if brake:
             flags |= FLAG_SERVICE_BRAKE
         a = out.accel_mps2
+        v_term = None
         if not active:
             a = np.zeros((1, 2))
             flags |= FLAG_INACTIVE
             self._ramping = True
             self._a_prev = self._a_meas
+            self._terminal = False
         else:
-            a, f_ramp = self._ramp(a, flags, dt)
-            flags |= f_ramp
+            v_term = self._terminal_velocity(y, v_m, escaping, flags, int(out.in_range[0]), dt)
+            if v_term is not None:
+                # A6: the reference's own acceleration as the feed-forward, reached from the
+                # previous one at jerk_mps3 (no step entering the zone); u_hat is the reference
+                # (the law's velocity setpoint leaving the zone continues from it)
+                assert self._v_sp_prev is not None
+                # + a linear velocity-tracking term on the measured velocity: a plant that
+                # integrates the feed-forward (the paper's, eq. 1) follows the reference too
+                vx, vy = v_m if v_m is not None else self._v_sp_prev
+                ax = (v_term[0] - self._v_sp_prev[0]) / dt + (v_term[0] - vx) / TERMINAL_TAU_S
+                ay = (v_term[1] - self._v_sp_prev[1]) / dt + (v_term[1] - vy) / TERMINAL_TAU_S
+                ax, ay, _ = _clip(ax, ay, self.law.params.accel_max)
+                a_ref = np.array([[ax, ay]])
+                self._ramping = True
+                a, _ = self._ramp(a_ref, flags, dt)
+                self._ramping = True  # leaving the zone, the law's acceleration ramps in (A5)
+                flags |= FLAG_TERMINAL
+                ob = ObserverState(ob.r_hat_m, np.array([[v_term[0] - w[0], v_term[1] - w[1]]]),
+                                   ob.e_m, ob.a_mps2)  # fmt: skip
+            else:
+                a, f_ramp = self._ramp(a, flags, dt)
+                flags |= f_ramp
             self._a_prev = (float(a[0, 0]), float(a[0, 1]))
         self.observer = ob.with_command(a)
         v_sp, a_sp = setpoint_from_state(ob.u_hat_mps, a, w)
+        self._v_sp_prev = (float(v_sp[0, 0]), float(v_sp[0, 1])) if active else None
         vz = self.vertical_mps(s.down_m)
         vel_sp, acc_sp = _t2(v_sp[0]), _t2(a_sp[0])
         if active:
