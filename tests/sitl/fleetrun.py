@@ -261,16 +261,23 @@ def kill_restart(run: Run, victim: str, failsafe_modes: set[int], after: str) ->
 
 def ctrl_c_hold(run: Run) -> dict[str, Any]:
     """SIGINT every service; each hands its vehicle to the hold mode and exits 0; the truth
-    then shows the vehicle in that mode, still, for ~5 s of samples."""
+    then shows the vehicle in that mode, still, for ~5 s of samples from the moment the truth
+    link first reports the hold mode (``drift_m``; ``handover_s``: SIGINT to that moment). The
+    drift before it is the service's own last setpoints, not the hold's: from the SIGINT it is
+    ``drift_from_sigint_m`` (PX4 SIH: 0.4-1.5 m when a vehicle still circled its goal)."""
     t0 = time.time()
     rcs = {vid: run.svc.signal(vid, signal.SIGINT) for vid in run.ids}
     out: dict[str, Any] = {"rcs": rcs, "vehicles": {}}
     for vid in run.ids:
         v = run.v(vid)
         in_hold = wait_until(lambda v=v: (v.t.mode() or (0, False))[0] == v.hold_mode, 10.0)
+        t_hold = next((t for t, m, _ in list(v.t.modes) if t >= t0 and m == v.hold_mode), t0)
         yaw_ref = run.state.get("engage_yaw", {}).get(vid, (math.nan, math.nan))
+        from_sigint = hold_drift(v.t, t0, 100, yaw_ref)["drift_m"]
         out["vehicles"][vid] = {"hold_mode": in_hold, "mode": v.t.mode(),
-                                **hold_drift(v.t, t0, 100, yaw_ref)}  # fmt: skip
+                                "handover_s": round(t_hold - t0, 2),
+                                "drift_from_sigint_m": from_sigint,
+                                **hold_drift(v.t, t_hold, 100, yaw_ref)}  # fmt: skip
     write_figures("ctrl_c_hold", out)
     run.state["hold"] = out
     return out

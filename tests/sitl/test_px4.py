@@ -135,7 +135,11 @@ def test_px4_ctrl_c_hands_over_to_loiter(run: Run) -> None:
     assert set(out["rcs"].values()) == {0}, (out, run.debug())
     for vid, v in out["vehicles"].items():
         assert v["hold_mode"], (vid, v, run.debug())
-        assert v["drift_m"] < 1.5, (vid, v)
+        # PX4 SIH holds its EKF's position: 0.1-1.0 m by truth from the hold's start in AUTO.LOITER
+        # (the EKF 0.45-0.6 m off the truth after braking, converging; a hover wanders 0.03-0.25
+        # m/s), 0.4-1.9 m from the SIGINT; what this must catch (RTL's 30 m climb, the last
+        # setpoint flown on) is metres per second
+        assert v["drift_m"] < 2.0, (vid, v)
 
 
 def test_px4_heading_held_into_loiter(run: Run) -> None:
