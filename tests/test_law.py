@@ -548,7 +548,9 @@ def test_docs_name_functions_and_tests_that_exist(doc: str) -> None:
             if re.fullmatch(r"[A-Za-z_]\w*(\.\w+)+", tok):
                 obj = _resolve(tok)
                 is_module = isinstance(obj, types.ModuleType)
-                module = obj if is_module else importlib.import_module(obj.__module__)
+                # a constant (a dict, a float) has no __module__: the module it is named in
+                owner = getattr(obj, "__module__", None) or tok.rsplit(".", 1)[0]
+                module = obj if is_module else importlib.import_module(owner)
                 checked += 1
             elif re.fullmatch(r"[A-Za-z_]\w*", tok) and module is not None:
                 if module.__name__ in ("guidance.law", "guidance.observer", "guidance.constants"):
