@@ -55,6 +55,21 @@ def _hold(live: Liveness, r: np.ndarray, g: np.ndarray, seconds: float, t0: floa
     return t
 
 
+def _never_stalled(
+    live: Liveness, r: np.ndarray, g: np.ndarray, pos: np.ndarray, vel: np.ndarray, blocked: float
+) -> None:
+    """Three windows beside one sensed neighbour: the goal is given as is at every tick, never
+    a stall or an escape, and the neighbour is seen as ``blocked`` (1: resting at the goal,
+    2: traffic in range)."""
+    mask = np.ones((1, 1), bool)
+    t = 0.0
+    for _ in range(round(3 * P.liveness_window_s / DT)):
+        o = live.goal(r, g, pos, vel, mask, t, DT)
+        t += DT
+        assert np.array_equal(o, g)
+    assert not live.stalled[0] and live.state[0, BLOCKED] == blocked and live.escapes[0] == 0
+
+
 def test_a_held_agent_is_stalled_after_the_window_and_escapes_by_a_rotated_goal() -> None:
     live = Liveness(LAW, 1)
     r, g = np.array([[0.0, 0.0]]), np.array([[800.0, 0.0]])
@@ -112,13 +127,7 @@ def test_traffic_in_range_is_not_a_stall() -> None:
     r, g = np.array([[0.0, 0.0]]), np.array([[800.0, 0.0]])
     pos = np.array([[[50.0, 30.0]]])
     vel = np.array([[[0.0, P.liveness_rest_mps + 0.5]]])
-    mask = np.ones((1, 1), bool)
-    t = 0.0
-    for _ in range(round(3 * P.liveness_window_s / DT)):
-        o = live.goal(r, g, pos, vel, mask, t, DT)
-        t += DT
-        assert np.array_equal(o, g)
-    assert not live.stalled[0] and live.state[0, BLOCKED] == 2.0 and live.escapes[0] == 0
+    _never_stalled(live, r, g, pos, vel, blocked=2.0)
 
 
 @pytest.mark.slow
@@ -140,13 +149,7 @@ def test_a_resting_neighbour_at_the_goal_blocks_and_is_not_a_stall() -> None:
     r, g = np.array([[0.0, 0.0]]), np.array([[300.0, 0.0]])
     pos = np.array([[[300.0 - 20.0, 5.0]]])  # resting 20.6 m from the goal
     vel = np.array([[[1.0, -2.0]]])  # sensed with a bias, slower than liveness_rest_mps
-    mask = np.ones((1, 1), bool)
-    t = 0.0
-    for _ in range(round(3 * P.liveness_window_s / DT)):
-        o = live.goal(r, g, pos, vel, mask, t, DT)
-        t += DT
-        assert np.array_equal(o, g)
-    assert not live.stalled[0] and live.state[0, BLOCKED] == 1.0 and live.escapes[0] == 0
+    _never_stalled(live, r, g, pos, vel, blocked=1.0)
 
 
 def test_off_near_the_goal_nonfinite_and_new_goal_give_the_goal_as_is() -> None:

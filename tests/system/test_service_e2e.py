@@ -151,11 +151,12 @@ class Fleet:
         return True
 
 
-def _restart_v3_and_arrive(f: Fleet) -> Any:
-    """Restart v3's killed service; every vehicle reaches its goal, separation kept, every
-    service exits 0 (the simulator's truth). Returns the truth record."""
-    f.spawn("v3", arm=False)
-    wait_for(lambda: bool(f.status("v3").get("active")), 40.0, "v3 re-engaged")
+def _restart_and_arrive(f: Fleet, vid: str = "v3") -> Any:
+    """Restart ``vid``'s killed service (the vehicle armed and flying: it takes over); every
+    vehicle reaches its goal, separation kept, every service exits 0 (the simulator's truth).
+    Returns the truth record."""
+    f.spawn(vid, arm=False)
+    wait_for(lambda: bool(f.status(vid).get("active")), 40.0, f"{vid} re-engaged")
     wait_for(lambda: f.all_near_goals(0.5), 90.0, "every vehicle at its goal")
     rcs = f.stop()
     assert set(rcs.values()) == {0}, rcs
@@ -163,7 +164,7 @@ def _restart_v3_and_arrive(f: Fleet) -> Any:
     assert metrics["min_separation_m"] >= LAW["d_m"], metrics
     pos = tr["pos_a_m"][-1]
     for i, a in enumerate(f.agents):
-        assert np.hypot(*(pos[i] - np.array(a["goal"]))) < 1.0
+        assert np.hypot(*(pos[i] - np.array(a["goal"]))) < 1.0, (i, pos[i], a["goal"])
     return tr
 
 
@@ -224,16 +225,7 @@ def test_px4_autopilot_plant_goal_change_kill_restart(fleet_factory: Callable[..
     # the service set at setup (COM_OBL_RC_ACT: PX4's no-RC default RTL flies blind)
     f.kill("v2")
     wait_heartbeat_mode(f.gcs["v2"], f.sysid["v2"], PX4_LOITER, 15.0)
-    f.spawn("v2", arm=False)  # restarted: the vehicle is armed and flying; it takes over
-    wait_for(lambda: bool(f.status("v2").get("active")), 40.0, "v2 re-engaged")
-    wait_for(lambda: f.all_near_goals(0.5), 90.0, "every vehicle at its goal")
-    rcs = f.stop()
-    assert set(rcs.values()) == {0}, rcs
-    metrics, tr = truth(f)
-    assert metrics["min_separation_m"] >= LAW["d_m"], metrics
-    pos = tr["pos_a_m"][-1]
-    for i, a in enumerate(f.agents):
-        assert np.hypot(*(pos[i] - np.array(a["goal"]))) < 1.0, (i, pos[i], a["goal"])
+    tr = _restart_and_arrive(f, "v2")
     assert not (tr["custom_mode"][:, 2] == PX4_RTL).any()  # never flown home through the fleet
     assert (tr["custom_mode"][-1] == PX4_LOITER).all()  # handed to AUTO.LOITER on SIGTERM
     _no_jump(f.live.record_path("v2", 1))
@@ -266,7 +258,7 @@ def test_ardupilot_paper_plant_wind_kill_restart(fleet_factory: Callable[..., Fl
     assert st["autopilot"] == "ardupilot" and st["mode"] == "GUIDED"
     wait_for(lambda: (f.status("v3").get("distance_to_goal_m") or 999) < 64.0, 20.0, "v3 moving")
     f.kill("v3")  # mid-run: GUID_TIMEOUT (3 s) brakes the vehicle, still GUIDED
-    tr = _restart_v3_and_arrive(f)
+    tr = _restart_and_arrive(f)
     assert (tr["custom_mode"][-1] == 17).all()  # BRAKE after the clean shutdown
     _no_jump(f.live.record_path("v3", 1))
 
@@ -289,7 +281,7 @@ def test_ardupilot_rejoin_while_moving_has_no_setpoint_step(
 
     wait_for(fast, 30.0, "v3 flying > 3 m/s")
     f.kill("v3")  # the vehicle flies on at its last setpoint (GUID_TIMEOUT 30 s)
-    _restart_v3_and_arrive(f)
+    _restart_and_arrive(f)
     rec = load(f.live.record_path("v3", 1))
     k = int(np.argmax(rec["active"] > 0.5))
     t, yn, ye = rec["t_s"], rec["y_n_m"], rec["y_e_m"]
