@@ -404,11 +404,12 @@ def test_zenoh_polled_subscription_waits_for_poll() -> None:
     try:
         got: list[tuple[str, bytes, str]] = []
         pushed = threading.Event()
-        a.subscribe(
-            "t/polled/*",
-            lambda k, p: got.append((k, p, threading.current_thread().name)),
-            polled=True,
-        )
+
+        def on_batch(keys: list[str], payloads: list[bytes]) -> None:
+            name = threading.current_thread().name
+            got.extend((k, p, name) for k, p in zip(keys, payloads, strict=True))
+
+        a.subscribe_polled("t/polled/*", on_batch)
         a.subscribe("t/pushed/*", lambda k, p: pushed.set())
 
         def link_up() -> bool:

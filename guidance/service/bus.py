@@ -34,7 +34,7 @@ POLL_CAPACITY = 4096  # samples a polled subscription holds between polls (the o
 class Bus(Protocol):
     def publish(self, key: str, payload: bytes) -> None: ...
 
-    def subscribe(self, key_expr: str, handler: SampleHandler, polled: bool = False) -> None: ...
+    def subscribe(self, key_expr: str, handler: SampleHandler) -> None: ...
 
     def subscribe_polled(self, key_expr: str, handler: BatchHandler) -> None: ...
 
@@ -65,7 +65,6 @@ class ZenohBus:
         self._zenoh = zenoh
         self._session: Any = open_session(zc, mode, link_wait_s, acl)
         self._keep: list[Any] = []
-        self._polled: list[tuple[str, Any, SampleHandler]] = []
         self._batched: list[tuple[str, Any, BatchHandler]] = []
         self._poll_lock = threading.Lock()
         self._pubs: dict[str, Any] = {}
@@ -81,19 +80,9 @@ class ZenohBus:
                 self._pubs[key] = pub
         pub.put(payload)
 
-    def subscribe(self, key_expr: str, handler: SampleHandler, polled: bool = False) -> None:
-        """``polled=False``: ``handler`` runs in Zenoh's thread on every sample. ``polled=True``:
-        samples wait in a ring channel inside Zenoh (no Python runs on arrival, the oldest is
-        dropped beyond ``POLL_CAPACITY``) and ``poll()`` hands them to ``handler`` in the
-        caller's thread. The control tick polls: 50 neighbours' callbacks taking the GIL in
-        Zenoh's threads were most of its p99 latency."""
-        if polled:
-            sub = self._session.declare_subscriber(
-                key_expr, self._zenoh.handlers.RingChannel(POLL_CAPACITY)
-            )
-            self._keep.append(sub)
-            self._polled.append((key_expr, sub, handler))
-            return
+    def subscribe(self, key_expr: str, handler: SampleHandler) -> None:
+        """``handler`` runs in Zenoh's thread on every sample (``subscribe_polled``: in the
+        caller's, at ``poll()``)."""
 
         def cb(sample: Any) -> None:
             try:
@@ -104,9 +93,11 @@ class ZenohBus:
         self._keep.append(self._session.declare_subscriber(key_expr, cb))
 
     def subscribe_polled(self, key_expr: str, handler: BatchHandler) -> None:
-        """A polled subscription (as ``subscribe(..., polled=True)``) whose handler takes every
-        sample waiting at a ``poll()`` in one call: ``handler(keys, payloads)`` (not called when
-        none waits). The drain crosses into Zenoh three times per sample (``try_recv``, the
+        """A polled subscription: samples wait in a ring channel inside Zenoh (no Python runs on
+        arrival, the oldest is dropped beyond ``POLL_CAPACITY``), and its handler takes every
+        sample waiting at a ``poll()`` in one call, in the caller's thread:
+        ``handler(keys, payloads)`` (not called when none waits). The control tick polls: 50
+        neighbours' callbacks taking the GIL in Zenoh's threads were most of its p99 latency. The drain crosses into Zenoh three times per sample (``try_recv``, the
         key, the payload's bytes) and runs no other Python per sample."""
         sub = self._session.declare_subscriber(
             key_expr, self._zenoh.handlers.RingChannel(POLL_CAPACITY)
@@ -121,13 +112,6 @@ class ZenohBus:
             return 0
         n = 0
         try:
-            for key_expr, sub, handler in self._polled:
-                while (sample := sub.try_recv()) is not None:
-                    n += 1
-                    try:
-                        handler(str(sample.key_expr), sample.payload.to_bytes())
-                    except Exception:
-                        log.exception("subscriber %s handler failed", key_expr)
             for key_expr, sub, batch in self._batched:
                 keys: list[str] = []
                 payloads: list[bytes] = []

@@ -98,12 +98,6 @@ class TickLoop:
         self.parked: Callable[[], bool] = lambda: False
         self.held_published = 0  # KIND_HELD states published since the last normal one
 
-    def on_state(self, key: str, payload: bytes) -> None:
-        """A neighbour's state from the bus: stored, latest wins (neighbours.py); its payload
-        id must be its key's (``fts/F/state/<id>``)."""
-        with self._ingest_lock:
-            self.table.offer(payload, self.wall(), key.rpartition("/")[2])
-
     def on_states(self, keys: list[str], payloads: list[bytes]) -> None:
         """The neighbour states waiting on the bus (``Bus.subscribe_polled``), in order: into
         the table as one batch (``offer``'s semantics, compiled: ingest.py). Received-at is

@@ -33,7 +33,6 @@ class MemoryBus:
         self.hub = hub
         self.requester = requester  # what this bus's queries claim to be (source_info)
         self.published: list[tuple[str, bytes]] = []
-        self._polled: list[tuple[SampleHandler, deque[tuple[str, bytes]]]] = []
         self._batched: list[tuple[BatchHandler, deque[tuple[str, bytes]]]] = []
 
     def publish(self, key: str, payload: bytes) -> None:
@@ -49,12 +48,9 @@ class MemoryBus:
                 else:
                     queue.append((key, payload))  # like Zenoh's ring channel
 
-    def subscribe(self, key_expr: str, handler: SampleHandler, polled: bool = False) -> None:
-        queue: deque[tuple[str, bytes]] | None = deque(maxlen=POLL_CAPACITY) if polled else None
+    def subscribe(self, key_expr: str, handler: SampleHandler) -> None:
         with self.hub.lock:
-            self.hub.subs.append((key_expr, handler, queue))
-        if queue is not None:
-            self._polled.append((handler, queue))
+            self.hub.subs.append((key_expr, handler, None))
 
     def subscribe_polled(self, key_expr: str, handler: BatchHandler) -> None:
         queue: deque[tuple[str, bytes]] = deque(maxlen=POLL_CAPACITY)
@@ -64,11 +60,6 @@ class MemoryBus:
 
     def poll(self) -> int:
         n = 0
-        for handler, queue in self._polled:
-            while queue:
-                key, payload = queue.popleft()
-                handler(key, payload)
-                n += 1
         for batch, queue in self._batched:
             items = []
             while queue:
